@@ -1,0 +1,63 @@
+//! HTTP: the `/api/v1` JSON routes and the embedded viewer. Handlers only translate HTTP to
+//! calls on the store (and later the docking layer) and back; each resource module exposes its
+//! own `router()`.
+
+pub mod error;
+pub mod health;
+pub mod static_files;
+
+use std::time::Instant;
+
+use axum::Router;
+use axum::http::Uri;
+use tower_http::trace::{DefaultMakeSpan, DefaultOnResponse, TraceLayer};
+use tracing::Level;
+
+pub use error::{ApiError, ApiJson};
+
+use crate::store::Store;
+
+/// Largest request body accepted, bytes.
+pub const MAX_BODY_BYTES: usize = 1 << 20;
+
+/// What every handler can reach.
+#[derive(Clone, Debug)]
+pub struct AppState {
+    pub store: Store,
+    pub started: Instant,
+    /// `"sim"` or `"serial"`.
+    pub hardware: &'static str,
+}
+
+/// The whole HTTP application.
+pub fn app(state: AppState) -> Router {
+    let api = Router::new()
+        .merge(health::router())
+        .fallback(api_not_found);
+    Router::new()
+        .nest("/api/v1", api)
+        .fallback(fallback)
+        .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(
+            TraceLayer::new_for_http()
+                .make_span_with(DefaultMakeSpan::new().level(Level::INFO))
+                .on_response(DefaultOnResponse::new().level(Level::INFO)),
+        )
+        .with_state(state)
+}
+
+/// Outside `/api/v1`: API-looking paths get the JSON 404, everything else is the viewer.
+async fn fallback(uri: Uri) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    if uri.path() == "/api" || uri.path().starts_with("/api/") {
+        api_not_found(axum::extract::OriginalUri(uri))
+            .await
+            .into_response()
+    } else {
+        static_files::serve_static(uri).await
+    }
+}
+
+async fn api_not_found(axum::extract::OriginalUri(uri): axum::extract::OriginalUri) -> ApiError {
+    ApiError::not_found(format!("no API route {}", uri.path()))
+}

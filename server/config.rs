@@ -1,0 +1,170 @@
+//! The `serve` configuration: built-in defaults, overridden by a TOML file, overridden by
+//! `TUBEDOCK_*` environment variables, overridden by command-line flags.
+//!
+//! clap resolves flag-over-environment for each option (both land in [`ServeArgs`] as
+//! `Some`); [`ServeConfig::resolve`] then falls back to the file and finally the default.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+
+use serde::Deserialize;
+
+/// Default listening address.
+pub const DEFAULT_ADDR: &str = "127.0.0.1:8080";
+/// Default database path (relative to the working directory).
+pub const DEFAULT_DB: &str = "tubedock.db";
+
+/// Options of `tubedock serve`, as the user gave them (flag or environment).
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ServeArgs {
+    /// Address to listen on, host:port [default: 127.0.0.1:8080]. Port 0 picks a free port.
+    #[arg(long, env = "TUBEDOCK_ADDR", value_name = "HOST:PORT")]
+    pub addr: Option<String>,
+    /// SQLite database file; created and migrated on first start [default: ./tubedock.db].
+    #[arg(long, env = "TUBEDOCK_DB", value_name = "PATH")]
+    pub db: Option<PathBuf>,
+    /// TOML configuration file; its keys are the long option names (addr, db, ...).
+    #[arg(long, env = "TUBEDOCK_CONFIG", value_name = "FILE")]
+    pub config: Option<PathBuf>,
+}
+
+/// The configuration file's contents. Every key is optional; unknown keys are errors.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConfigFile {
+    pub addr: Option<String>,
+    pub db: Option<PathBuf>,
+}
+
+/// The resolved configuration the server runs with.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ServeConfig {
+    pub addr: SocketAddr,
+    pub db: PathBuf,
+}
+
+/// A configuration that cannot be used; the message names the source and the field.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    #[error("cannot read configuration file {path}: {source}")]
+    Read {
+        path: PathBuf,
+        source: std::io::Error,
+    },
+    #[error("configuration file {path}: {message}")]
+    Parse { path: PathBuf, message: String },
+    #[error("invalid addr {value:?} (from {origin}): expected HOST:PORT, e.g. 127.0.0.1:8080")]
+    Addr { value: String, origin: &'static str },
+    #[error("invalid db (from {origin}): the path is empty")]
+    EmptyDb { origin: &'static str },
+}
+
+impl ConfigFile {
+    /// Reads and parses a TOML configuration file.
+    pub fn load(path: &Path) -> Result<ConfigFile, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        ConfigFile::parse(&text).map_err(|message| ConfigError::Parse {
+            path: path.to_path_buf(),
+            message,
+        })
+    }
+
+    /// Parses TOML text; the error is toml's one-line message (it names the key and line).
+    pub fn parse(text: &str) -> Result<ConfigFile, String> {
+        toml::from_str(text).map_err(|e| e.message().to_string() + &location(text, e.span()))
+    }
+}
+
+fn location(text: &str, span: Option<std::ops::Range<usize>>) -> String {
+    match span {
+        Some(span) => {
+            let line = text[..span.start.min(text.len())].matches('\n').count() + 1;
+            format!(" (line {line})")
+        }
+        None => String::new(),
+    }
+}
+
+impl ServeConfig {
+    /// Resolves flag/env > file > default, validating each value and naming where it came from.
+    pub fn resolve(args: &ServeArgs) -> Result<ServeConfig, ConfigError> {
+        let file = match &args.config {
+            Some(path) => ConfigFile::load(path)?,
+            None => ConfigFile::default(),
+        };
+        let (addr_text, addr_origin) = pick(
+            args.addr.clone(),
+            file.addr.clone(),
+            DEFAULT_ADDR.to_string(),
+        );
+        let addr = addr_text
+            .parse::<SocketAddr>()
+            .map_err(|_| ConfigError::Addr {
+                value: addr_text.clone(),
+                origin: addr_origin,
+            })?;
+        let (db, db_origin) = pick(args.db.clone(), file.db.clone(), PathBuf::from(DEFAULT_DB));
+        if db.as_os_str().is_empty() {
+            return Err(ConfigError::EmptyDb { origin: db_origin });
+        }
+        Ok(ServeConfig { addr, db })
+    }
+}
+
+fn pick<T>(cli_or_env: Option<T>, file: Option<T>, default: T) -> (T, &'static str) {
+    match (cli_or_env, file) {
+        (Some(v), _) => (v, "flag or environment"),
+        (None, Some(v)) => (v, "configuration file"),
+        (None, None) => (default, "default"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn defaults_apply_without_flags_or_file() {
+        let c = ServeConfig::resolve(&ServeArgs::default()).unwrap();
+        assert_eq!(c.addr, DEFAULT_ADDR.parse().unwrap());
+        assert_eq!(c.db, PathBuf::from(DEFAULT_DB));
+    }
+
+    #[test]
+    fn flag_beats_file_beats_default() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "addr = \"127.0.0.1:9001\"\ndb = \"from-file.db\"\n").unwrap();
+        let args = ServeArgs {
+            addr: Some("127.0.0.1:9002".into()),
+            db: None,
+            config: Some(path),
+        };
+        let c = ServeConfig::resolve(&args).unwrap();
+        assert_eq!(c.addr.port(), 9002);
+        assert_eq!(c.db, PathBuf::from("from-file.db"));
+    }
+
+    #[test]
+    fn unknown_key_is_named() {
+        let err = ConfigFile::parse("addr = \"127.0.0.1:1\"\nport = 3\n").unwrap_err();
+        assert!(err.contains("port"), "{err}");
+        assert!(err.contains("line 2"), "{err}");
+    }
+
+    #[test]
+    fn bad_addr_names_value_and_origin() {
+        let args = ServeArgs {
+            addr: Some("localhost".into()),
+            ..Default::default()
+        };
+        let err = ServeConfig::resolve(&args).unwrap_err().to_string();
+        assert!(
+            err.contains("\"localhost\"") && err.contains("flag or environment"),
+            "{err}"
+        );
+    }
+}

@@ -1,0 +1,3 @@
+//! The pure core: geometry, kinematics, sensing, vision, calibration, planning and collision.
+//! No I/O, no async, no clock, no global state; randomness arrives as a seed. Nothing here
+//! depends on any other module of the crate.

@@ -1,0 +1,76 @@
+//! The `tubedock` command line. Human text by default, one JSON document with `--json`;
+//! errors are one line on stderr and a non-zero exit.
+
+use std::process::ExitCode;
+
+use clap::{Parser, Subcommand};
+
+use tubedock::config::{ServeArgs, ServeConfig};
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "tubedock",
+    version,
+    about = "Autonomous docking of a six-axis arm to a steam-generator tubesheet"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Serve the operator console and the REST API (simulated hardware by default).
+    ///
+    /// Every option can also be set as a TUBEDOCK_* environment variable or in the --config
+    /// TOML file; precedence is flag > environment > file > default.
+    Serve(ServeArgs),
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging();
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
+}
+
+fn init_logging() {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .init();
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Serve(args) => serve(args),
+    }
+}
+
+fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let config = ServeConfig::resolve(&args)?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let server = tubedock::serve::start(&config, true).await?;
+        let url = match server.addr {
+            std::net::SocketAddr::V4(a) if a.ip().is_unspecified() => {
+                format!("http://127.0.0.1:{}/", a.port())
+            }
+            a => format!("http://{a}/"),
+        };
+        println!(
+            "tubedock serving on {url} (database {})",
+            config.db.display()
+        );
+        server.wait().await
+    })
+}

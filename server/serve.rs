@@ -1,0 +1,155 @@
+//! `tubedock serve`: opens the store, binds the listener, serves the app, and shuts down
+//! gracefully (stop accepting, finish in-flight requests, audit `server.stop`, close the
+//! database) on SIGINT/SIGTERM or when asked by the embedding code (tests).
+
+use std::net::SocketAddr;
+use std::time::Instant;
+
+use anyhow::Context;
+use tokio::net::TcpListener;
+use tokio::sync::oneshot;
+
+use crate::api::{self, AppState};
+use crate::config::ServeConfig;
+use crate::store::Store;
+use crate::store::audit::{self, Actor, AuditEntry};
+
+/// A server that has bound its address and is serving.
+pub struct RunningServer {
+    pub addr: SocketAddr,
+    pub store: Store,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl RunningServer {
+    /// Asks the server to shut down gracefully and waits until it has.
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.task.await.context("server task panicked")?
+    }
+
+    /// Waits until the server stops by itself (a signal).
+    pub async fn wait(mut self) -> anyhow::Result<()> {
+        let _keep_open = self.stop.take();
+        self.task.await.context("server task panicked")?
+    }
+}
+
+/// Opens the database, binds, audits `server.start` and starts serving in a task.
+pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result<RunningServer> {
+    let listener = TcpListener::bind(config.addr).await.map_err(|e| {
+        let hint = match e.kind() {
+            std::io::ErrorKind::AddrInUse => {
+                " (the port is in use: stop the other server or pick --addr)"
+            }
+            std::io::ErrorKind::PermissionDenied => " (permission denied: pick a port above 1023)",
+            _ => "",
+        };
+        anyhow::anyhow!("cannot listen on {}: {e}{hint}", config.addr)
+    })?;
+    let addr = listener.local_addr()?;
+    // Bound first, so a port in use fails before the database is touched.
+    let db_path = config.db.clone();
+    let store = tokio::task::spawn_blocking(move || Store::open(&db_path))
+        .await
+        .context("database worker failed")??;
+    store.with_conn(|c| {
+        audit::record(
+            c,
+            &AuditEntry {
+                actor: &Actor::system(),
+                action: "server.start",
+                target: Some(&addr.to_string()),
+                outcome: "ok",
+                details: serde_json::json!({
+                    "version": env!("CARGO_PKG_VERSION"),
+                    "db": store.path().display().to_string(),
+                    "hardware": "sim",
+                }),
+            },
+        )
+    })?;
+    let state = AppState {
+        store: store.clone(),
+        started: Instant::now(),
+        hardware: "sim",
+    };
+    let app = api::app(state);
+    let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let task_store = store.clone();
+    let task = tokio::spawn(async move {
+        let shutdown = async move {
+            let reason = if handle_signals {
+                tokio::select! {
+                    r = stop_rx => if r.is_ok() { "requested" } else { "handle dropped" },
+                    s = termination_signal() => s,
+                }
+            } else {
+                let _ = stop_rx.await;
+                "requested"
+            };
+            tracing::info!(
+                reason,
+                "shutting down: no new connections, finishing requests in flight"
+            );
+        };
+        let served = axum::serve(listener, app)
+            .with_graceful_shutdown(shutdown)
+            .await;
+        let served_ok = served.is_ok();
+        let stopped = tokio::task::spawn_blocking(move || {
+            task_store.with_conn(|c| {
+                audit::record(
+                    c,
+                    &AuditEntry {
+                        actor: &Actor::system(),
+                        action: "server.stop",
+                        target: None,
+                        outcome: if served_ok { "ok" } else { "error" },
+                        details: serde_json::json!({}),
+                    },
+                )
+            })?;
+            task_store.close()
+        })
+        .await
+        .context("database worker failed")?;
+        served.context("server failed")?;
+        stopped.context("closing the database")?;
+        tracing::info!("database closed; server stopped");
+        Ok(())
+    });
+    Ok(RunningServer {
+        addr,
+        store,
+        stop: Some(stop_tx),
+        task,
+    })
+}
+
+async fn termination_signal() -> &'static str {
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut term = match signal(SignalKind::terminate()) {
+            Ok(s) => s,
+            Err(e) => {
+                tracing::warn!(error = %e, "cannot watch SIGTERM; only Ctrl-C stops the server");
+                let _ = tokio::signal::ctrl_c().await;
+                return "SIGINT";
+            }
+        };
+        tokio::select! {
+            _ = tokio::signal::ctrl_c() => "SIGINT",
+            _ = term.recv() => "SIGTERM",
+        }
+    }
+    #[cfg(not(unix))]
+    {
+        let _ = tokio::signal::ctrl_c().await;
+        "Ctrl-C"
+    }
+}

@@ -1,0 +1,124 @@
+//! The audit log: every state-changing action goes through [`record`], and so does every
+//! refused one (with its outcome). Rows are never updated or deleted.
+
+use rusqlite::{Connection, params};
+use serde::Serialize;
+
+use super::{StoreError, iso_sql, now_ms};
+
+/// Who did something: a token's name and role, the CLI, or the server itself.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize)]
+pub struct Actor {
+    pub name: String,
+    pub role: Option<String>,
+}
+
+impl Actor {
+    /// The server acting on its own (start, stop, recovery).
+    pub fn system() -> Actor {
+        Actor {
+            name: "system".into(),
+            role: None,
+        }
+    }
+
+    /// A person at the command line.
+    pub fn cli() -> Actor {
+        Actor {
+            name: "cli".into(),
+            role: None,
+        }
+    }
+}
+
+/// One audit entry to write.
+#[derive(Debug, Clone)]
+pub struct AuditEntry<'a> {
+    pub actor: &'a Actor,
+    pub action: &'a str,
+    pub target: Option<&'a str>,
+    /// `"ok"`, or why the action was refused.
+    pub outcome: &'a str,
+    pub details: serde_json::Value,
+}
+
+/// An audit row as read back.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AuditRow {
+    pub id: i64,
+    pub t_ms: i64,
+    pub time: String,
+    pub actor: String,
+    pub role: Option<String>,
+    pub action: String,
+    pub target: Option<String>,
+    pub outcome: String,
+    pub details: serde_json::Value,
+}
+
+/// Appends an entry; returns its id.
+pub fn record(conn: &Connection, entry: &AuditEntry<'_>) -> Result<i64, StoreError> {
+    conn.execute(
+        "INSERT INTO audit_log (t_ms, actor, role, action, target, outcome, details) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+        params![
+            now_ms(),
+            entry.actor.name,
+            entry.actor.role,
+            entry.action,
+            entry.target,
+            entry.outcome,
+            entry.details.to_string()
+        ],
+    )?;
+    Ok(conn.last_insert_rowid())
+}
+
+/// Filters for reading the log. `None` means "any".
+#[derive(Debug, Clone, Default)]
+pub struct AuditQuery {
+    pub action: Option<String>,
+    pub actor: Option<String>,
+    pub since_ms: Option<i64>,
+    pub until_ms: Option<i64>,
+    /// Only rows with an id greater than this (cursor pagination).
+    pub after_id: Option<i64>,
+    pub limit: usize,
+}
+
+/// Reads entries in id order.
+pub fn query(conn: &Connection, q: &AuditQuery) -> Result<Vec<AuditRow>, StoreError> {
+    let sql = format!(
+        "SELECT id, t_ms, {}, actor, role, action, target, outcome, details FROM audit_log
+         WHERE (?1 IS NULL OR action = ?1) AND (?2 IS NULL OR actor = ?2)
+           AND (?3 IS NULL OR t_ms >= ?3) AND (?4 IS NULL OR t_ms < ?4) AND (?5 IS NULL OR id > ?5)
+         ORDER BY id LIMIT ?6",
+        iso_sql("t_ms")
+    );
+    let mut stmt = conn.prepare(&sql)?;
+    let rows = stmt.query_map(
+        params![
+            q.action,
+            q.actor,
+            q.since_ms,
+            q.until_ms,
+            q.after_id,
+            q.limit as i64
+        ],
+        |r| {
+            let details: String = r.get(8)?;
+            Ok(AuditRow {
+                id: r.get(0)?,
+                t_ms: r.get(1)?,
+                time: r.get(2)?,
+                actor: r.get(3)?,
+                role: r.get(4)?,
+                action: r.get(5)?,
+                target: r.get(6)?,
+                outcome: r.get(7)?,
+                details: serde_json::from_str(&details)
+                    .unwrap_or(serde_json::Value::String(details)),
+            })
+        },
+    )?;
+    Ok(rows.collect::<Result<Vec<_>, _>>()?)
+}
