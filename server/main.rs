@@ -7,6 +7,8 @@ use clap::{Parser, Subcommand};
 
 use tubedock::config::{ServeArgs, ServeConfig};
 
+mod cli;
+
 #[derive(Debug, Parser)]
 #[command(
     name = "tubedock",
@@ -25,6 +27,32 @@ enum Command {
     /// Every option can also be set as a TUBEDOCK_* environment variable or in the --config
     /// TOML file; precedence is flag > environment > file > default.
     Serve(ServeArgs),
+    /// Inspect a scenario (the cell's geometry).
+    #[command(subcommand)]
+    Scenario(ScenarioCommand),
+    /// Run the simulator by itself.
+    #[command(subcommand)]
+    Sim(SimCommand),
+    /// Find the nearest plate configuration whose range footprints miss every hole
+    /// (configuration-space planner, the report's section 7).
+    Plan(cli::compute::PlanArgs),
+    /// Calibrate the camera from point correspondences (Tsai's method, refined).
+    Calibrate(cli::compute::CalibrateArgs),
+    /// Benchmarks (release builds): they print their measured figures.
+    #[command(subcommand)]
+    Bench(cli::compute::BenchCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum ScenarioCommand {
+    /// Summarise a scenario: hole count, pitch, bounds, pegs, sensors, arm joints and limits.
+    Show(cli::scenario::ShowArgs),
+}
+
+#[derive(Debug, Subcommand)]
+enum SimCommand {
+    /// Render the simulated camera's view at an arm pose, with the true hole positions.
+    Render(cli::scenario::RenderArgs),
 }
 
 fn main() -> ExitCode {
@@ -51,6 +79,11 @@ fn init_logging() {
 fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(args) => serve(args),
+        Command::Scenario(ScenarioCommand::Show(args)) => cli::scenario::show(args),
+        Command::Sim(SimCommand::Render(args)) => cli::scenario::render(args),
+        Command::Plan(args) => cli::compute::plan(args),
+        Command::Calibrate(args) => cli::compute::calibrate(args),
+        Command::Bench(cmd) => cli::compute::bench(cmd),
     }
 }
 

@@ -4,6 +4,7 @@
 
 pub mod error;
 pub mod health;
+pub mod scene;
 pub mod static_files;
 
 use std::time::Instant;

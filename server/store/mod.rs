@@ -9,6 +9,7 @@
 //! instead of being migrated.
 
 pub mod audit;
+pub mod models;
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};

@@ -1,0 +1,179 @@
+//! `tubedock plan`, `tubedock calibrate` and `tubedock bench ...`.
+
+use std::path::PathBuf;
+
+use anyhow::Context;
+
+use tubedock::tools;
+
+#[derive(Debug, clap::Args)]
+pub struct PlanArgs {
+    /// Planning problem (JSON; hole centres, obstacles and start in the tubesheet plane in mm,
+    /// sensors and plate polygon in the plate frame in mm, yaw in degrees).
+    pub problem: PathBuf,
+    /// Print one JSON document (the default prints a summary).
+    #[arg(long)]
+    pub json: bool,
+    /// Also draw the problem, the explored cells and the path as SVG (the report's figures 5/6).
+    #[arg(long, value_name = "OUT.svg")]
+    pub svg: Option<PathBuf>,
+}
+
+#[derive(Debug, clap::Args)]
+pub struct CalibrateArgs {
+    /// Points file (JSON): image_size, center_px, pixel_size_mm, points [{world_mm, image_px}].
+    #[arg(long)]
+    pub points: PathBuf,
+    /// Keep the given image centre fixed instead of refining it.
+    #[arg(long)]
+    pub fixed_center: bool,
+    /// Print one JSON document.
+    #[arg(long)]
+    pub json: bool,
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum BenchCommand {
+    /// Median planning time for the report's figure 5 and 6 scenes and a random set.
+    Plan {
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Number of random problems.
+        #[arg(long, default_value_t = 200)]
+        problems: usize,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Tsai calibration on seeded synthetic two-plane targets at about 6 in.
+    Calibration {
+        #[arg(long, default_value_t = 200)]
+        trials: usize,
+        /// Pixel noise σ, px.
+        #[arg(long, default_value_t = 0.25)]
+        noise_px: f64,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Monte Carlo trials of a range-sensing phase.
+    Range {
+        #[arg(long, default_value_t = 1000)]
+        trials: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Bow of the true face, degrees.
+        #[arg(long, default_value_t = 0.0)]
+        bow_deg: f64,
+        /// Inject gross errors (footprints on holes).
+        #[arg(long)]
+        gross: bool,
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+fn print(doc: &serde_json::Value, json: bool) {
+    if json {
+        println!("{doc}");
+    } else {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(doc).unwrap_or_else(|_| doc.to_string())
+        );
+    }
+}
+
+pub fn plan(args: PlanArgs) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&args.problem)
+        .with_context(|| format!("cannot read {}", args.problem.display()))?;
+    let ctx = |e: String| anyhow::anyhow!("{}: {e}", args.problem.display());
+    let doc = match &args.svg {
+        Some(out) => {
+            let (doc, svg) = tools::plan::plan_and_render(&text).map_err(ctx)?;
+            std::fs::write(out, svg).with_context(|| format!("cannot write {}", out.display()))?;
+            doc
+        }
+        None => tools::plan::run_plan(&text).map_err(ctx)?,
+    };
+    if args.json {
+        println!("{doc}");
+    } else if doc["found"] == true {
+        println!(
+            "goal {} (cost {:.3} mm, {} steps), {} nodes expanded, {} allocated, {:.2} ms",
+            doc["goal"],
+            doc["cost_mm"].as_f64().unwrap_or(f64::NAN),
+            doc["path"].as_array().map_or(0, |p| p.len()),
+            doc["nodes_expanded"],
+            doc["nodes_allocated"],
+            doc["ms"].as_f64().unwrap_or(f64::NAN)
+        );
+    } else {
+        println!(
+            "no valid configuration within the search bounds ({}); {} nodes expanded",
+            doc["reason"].as_str().unwrap_or("none found"),
+            doc["nodes_expanded"]
+        );
+    }
+    Ok(())
+}
+
+pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
+    let text = std::fs::read_to_string(&args.points)
+        .with_context(|| format!("cannot read {}", args.points.display()))?;
+    let doc = tools::calibration::run_calibrate(&text, args.fixed_center)
+        .map_err(|e| anyhow::anyhow!("{}: {e}", args.points.display()))?;
+    if args.json {
+        println!("{doc}");
+    } else {
+        println!(
+            "tsai: f = {:.4} mm, kappa1 = {:.4e}, kappa2 = {:.4e}, sx = {:.5}, centre {}, rms {:.4} px, object error mean {:.4} mm max {:.4} mm ({} iterations)",
+            doc["f_mm"].as_f64().unwrap_or(f64::NAN),
+            doc["kappa1"].as_f64().unwrap_or(f64::NAN),
+            doc["kappa2"].as_f64().unwrap_or(f64::NAN),
+            doc["sx"].as_f64().unwrap_or(f64::NAN),
+            doc["center_px"],
+            doc["rms_px"].as_f64().unwrap_or(f64::NAN),
+            doc["object_err_mm"]["mean"].as_f64().unwrap_or(f64::NAN),
+            doc["object_err_mm"]["max"].as_f64().unwrap_or(f64::NAN),
+            doc["iterations"]
+        );
+    }
+    Ok(())
+}
+
+pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
+    match cmd {
+        BenchCommand::Plan {
+            seed,
+            problems,
+            json,
+        } => print(&tools::plan::bench_plan(seed, problems), json),
+        BenchCommand::Calibration {
+            trials,
+            noise_px,
+            seed,
+            json,
+        } => {
+            if trials == 0 || !(noise_px.is_finite() && noise_px >= 0.0) {
+                anyhow::bail!("--trials must be at least 1 and --noise-px a non-negative number");
+            }
+            print(
+                &tools::calibration::bench_calibration(trials, noise_px, seed),
+                json,
+            )
+        }
+        BenchCommand::Range {
+            trials,
+            seed,
+            bow_deg,
+            gross,
+            json,
+        } => {
+            let doc = tools::range::try_monte_carlo(trials, seed, bow_deg, gross)
+                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            print(&doc, json)
+        }
+    }
+    Ok(())
+}

@@ -1,0 +1,4 @@
+//! The binary's subcommands, each a thin layer over the library.
+
+pub mod compute;
+pub mod scenario;

@@ -1,0 +1,268 @@
+//! The simulator behind the driver traits: the real arm (with its own kinematic errors and
+//! joint-level repeatability noise), the triad and the camera, all reading the TRUE world.
+//!
+//! Time: simulated seconds advance with motion and sensing. [`SimClock::RealTime`] sleeps so
+//! that simulated time runs at `speed` × wall time (serve); [`SimClock::AsFastAsPossible`]
+//! never sleeps (trials, tests).
+
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex};
+
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use tokio::sync::watch;
+
+use super::{
+    Arm, BoxFuture, Camera, DriverError, GrayImage, Hardware, JointState, MotionOutcome,
+    RangeTriad, TriadRaw,
+};
+use crate::engine::kinematics::Joints;
+use crate::engine::planning::trajectory::TimedTrajectory;
+use crate::sim::render::CameraRenderer;
+use crate::sim::triad::{SimTriadReading, read_triad};
+use crate::sim::world::TrueWorld;
+
+/// How simulated time relates to wall time.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum SimClock {
+    RealTime { speed: f64 },
+    AsFastAsPossible,
+}
+
+/// Simulated seconds a triad reading and a camera frame take.
+pub const TRIAD_READ_S: f64 = 0.05;
+pub const CAMERA_CAPTURE_S: f64 = 0.1;
+
+struct ArmState {
+    t_s: f64,
+    reported: Joints,
+    /// Physical joints = reported + the repeatability error of the last motion.
+    physical: Joints,
+    error: Joints,
+}
+
+/// The simulated cell: truth, arm state and sensors, shared by the three drivers.
+pub struct SimCell {
+    pub world: Arc<TrueWorld>,
+    renderer: CameraRenderer,
+    clock: SimClock,
+    state: Mutex<ArmState>,
+    states_tx: watch::Sender<JointState>,
+    stop: AtomicBool,
+    counter: AtomicU64,
+    rng: Mutex<ChaCha8Rng>,
+    /// Joint-state reporting rate while moving, Hz.
+    pub rate_hz: f64,
+    /// Every triad reading with its truth, for judging (never read by the engine).
+    pub triad_log: Mutex<Vec<SimTriadReading>>,
+}
+
+impl SimCell {
+    /// A cell with the arm at `start` joints.
+    pub fn new(world: TrueWorld, start: Joints, clock: SimClock) -> Result<Arc<SimCell>, String> {
+        let renderer = CameraRenderer::new(
+            world.holes.clone(),
+            world.face,
+            world.lighting,
+            crate::sim::render::Materials::default(),
+        )
+        .map_err(|e| e.to_string())?;
+        let initial = JointState {
+            t_s: 0.0,
+            joints: start,
+            moving: false,
+        };
+        let (states_tx, _) = watch::channel(initial);
+        let seed = world.seed;
+        Ok(Arc::new(SimCell {
+            world: Arc::new(world),
+            renderer,
+            clock,
+            state: Mutex::new(ArmState {
+                t_s: 0.0,
+                reported: start,
+                physical: start,
+                error: [0.0; 6],
+            }),
+            states_tx,
+            stop: AtomicBool::new(false),
+            counter: AtomicU64::new(0),
+            rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed ^ 0x5349_4d41_524d)),
+            rate_hz: 50.0,
+            triad_log: Mutex::new(Vec::new()),
+        }))
+    }
+
+    /// The drivers over this cell.
+    pub fn hardware(self: &Arc<Self>) -> Hardware {
+        Hardware {
+            kind: "sim",
+            arm: Arc::new(SimArm(self.clone())),
+            triad: Arc::new(SimTriad(self.clone())),
+            camera: Arc::new(SimCamera(self.clone())),
+        }
+    }
+
+    /// Simulated time now, s.
+    pub fn now_s(&self) -> f64 {
+        self.state.lock().map(|s| s.t_s).unwrap_or(0.0)
+    }
+
+    /// The arm's physical joints (truth).
+    pub fn physical_joints(&self) -> Joints {
+        self.state.lock().map(|s| s.physical).unwrap_or([0.0; 6])
+    }
+
+    async fn wait(&self, sim_s: f64) {
+        if let SimClock::RealTime { speed } = self.clock
+            && speed > 0.0
+        {
+            tokio::time::sleep(std::time::Duration::from_secs_f64(sim_s / speed)).await;
+        }
+    }
+
+    fn advance(&self, dt: f64) -> f64 {
+        let mut s = self.state.lock().unwrap_or_else(|p| p.into_inner());
+        s.t_s += dt;
+        s.t_s
+    }
+
+    fn next_seed(&self) -> u64 {
+        self.world.seed.wrapping_mul(0x9E37_79B9_7F4A_7C15)
+            ^ self.counter.fetch_add(1, Ordering::Relaxed)
+    }
+}
+
+struct SimArm(Arc<SimCell>);
+struct SimTriad(Arc<SimCell>);
+struct SimCamera(Arc<SimCell>);
+
+impl Arm for SimArm {
+    fn state(&self) -> JointState {
+        *self.0.states_tx.borrow()
+    }
+
+    fn subscribe(&self) -> watch::Receiver<JointState> {
+        self.0.states_tx.subscribe()
+    }
+
+    fn follow(
+        &self,
+        trajectory: TimedTrajectory,
+    ) -> BoxFuture<'_, Result<MotionOutcome, DriverError>> {
+        Box::pin(async move {
+            let cell = &self.0;
+            if cell.stop.load(Ordering::SeqCst) {
+                return Err(DriverError::Refused(
+                    "the arm is stopped (e-stop); reset it first".into(),
+                ));
+            }
+            let start = cell.state.lock().map(|s| s.reported).unwrap_or([0.0; 6]);
+            let first = trajectory.waypoints[0];
+            let off = (0..6)
+                .map(|j| (first[j] - start[j]).abs())
+                .fold(0.0, f64::max);
+            if off > 1e-6 {
+                return Err(DriverError::Refused(format!(
+                    "trajectory starts {off:.2e} rad away from the arm's joints"
+                )));
+            }
+            // The repeatability error of this motion, reached progressively as it runs.
+            let sigma = cell.world.scenario.arm.joint_repeatability_rad;
+            let (old_error, new_error) = {
+                let mut rng = cell.rng.lock().unwrap_or_else(|p| p.into_inner());
+                let mut e = [0.0; 6];
+                for v in e.iter_mut() {
+                    let u1: f64 = rng.random::<f64>().max(1e-300);
+                    let u2: f64 = rng.random();
+                    *v = sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos();
+                }
+                (cell.state.lock().map(|s| s.error).unwrap_or([0.0; 6]), e)
+            };
+            let duration = trajectory.duration_s();
+            let dt = 1.0 / cell.rate_hz;
+            let steps = (duration / dt).ceil().max(1.0) as usize;
+            for k in 1..=steps {
+                let t = (k as f64 * dt).min(duration);
+                cell.wait(t - (k - 1) as f64 * dt).await;
+                let stopped = cell.stop.load(Ordering::SeqCst);
+                let q = trajectory.sample(t);
+                let frac = if duration > 0.0 { t / duration } else { 1.0 };
+                let now = {
+                    let mut s = cell.state.lock().unwrap_or_else(|p| p.into_inner());
+                    s.t_s += dt.min(duration);
+                    s.reported = q;
+                    for j in 0..6 {
+                        s.error[j] = old_error[j] + frac * (new_error[j] - old_error[j]);
+                        s.physical[j] = q[j] + s.error[j];
+                    }
+                    s.t_s
+                };
+                let moving = k < steps && !stopped;
+                cell.states_tx.send_replace(JointState {
+                    t_s: now,
+                    joints: q,
+                    moving,
+                });
+                if stopped {
+                    return Ok(MotionOutcome::Stopped {
+                        joints: q,
+                        t_s: now,
+                    });
+                }
+            }
+            Ok(MotionOutcome::Completed {
+                joints: trajectory.sample(duration),
+            })
+        })
+    }
+
+    fn stop(&self) {
+        self.0.stop.store(true, Ordering::SeqCst);
+    }
+
+    fn reset_stop(&self) {
+        self.0.stop.store(false, Ordering::SeqCst);
+    }
+}
+
+impl RangeTriad for SimTriad {
+    fn read(&self) -> BoxFuture<'_, Result<TriadRaw, DriverError>> {
+        Box::pin(async move {
+            let cell = &self.0;
+            cell.wait(TRIAD_READ_S).await;
+            let physical = cell.physical_joints();
+            let flange = cell.world.base_from_flange(&physical);
+            let reading = read_triad(&cell.world, &flange, cell.next_seed());
+            let t_s = cell.advance(TRIAD_READ_S);
+            let ranges_m = reading.ranges_m;
+            cell.triad_log
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(reading);
+            Ok(TriadRaw { t_s, ranges_m })
+        })
+    }
+}
+
+impl Camera for SimCamera {
+    fn capture(&self) -> BoxFuture<'_, Result<GrayImage, DriverError>> {
+        Box::pin(async move {
+            let cell = &self.0;
+            cell.wait(CAMERA_CAPTURE_S).await;
+            let physical = cell.physical_joints();
+            let pose = cell.world.tubesheet_from_camera(&physical);
+            let frame = cell
+                .renderer
+                .render(&cell.world.camera, &pose, cell.next_seed())
+                .map_err(|e| DriverError::Io(format!("simulated camera: {e}")))?;
+            let t_s = cell.advance(CAMERA_CAPTURE_S);
+            Ok(GrayImage {
+                t_s,
+                width: frame.width,
+                height: frame.height,
+                pixels: frame.pixels,
+            })
+        })
+    }
+}

@@ -1,0 +1,8 @@
+//! The simulator: the ground truth that stands in for the plant — a true world drawn from the
+//! scenario by seeded deviations ([`world`]), the simulated camera ([`render`]) and range
+//! triad ([`triad`]). It stays separate from the model the engine sees; the drivers in
+//! `crate::drivers::sim` put it behind the hardware traits.
+
+pub mod render;
+pub mod triad;
+pub mod world;
