@@ -26,6 +26,15 @@ pub struct ServeArgs {
     /// TOML configuration file; its keys are the long option names (addr, db, ...).
     #[arg(long, env = "TUBEDOCK_CONFIG", value_name = "FILE")]
     pub config: Option<PathBuf>,
+    /// Scenario TOML file describing the cell [default: the built-in mock-up of the report].
+    #[arg(long, env = "TUBEDOCK_SCENARIO", value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Seed of the simulated true world [default: 1].
+    #[arg(long, env = "TUBEDOCK_SEED", value_name = "N")]
+    pub seed: Option<u64>,
+    /// Simulated motion runs this many times faster than real time [default: 1].
+    #[arg(long, env = "TUBEDOCK_SIM_SPEED", value_name = "X")]
+    pub sim_speed: Option<f64>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -34,6 +43,9 @@ pub struct ServeArgs {
 pub struct ConfigFile {
     pub addr: Option<String>,
     pub db: Option<PathBuf>,
+    pub scenario: Option<PathBuf>,
+    pub seed: Option<u64>,
+    pub sim_speed: Option<f64>,
 }
 
 /// The resolved configuration the server runs with.
@@ -41,6 +53,10 @@ pub struct ConfigFile {
 pub struct ServeConfig {
     pub addr: SocketAddr,
     pub db: PathBuf,
+    /// `None`: the built-in mock-up.
+    pub scenario: Option<PathBuf>,
+    pub seed: u64,
+    pub sim_speed: f64,
 }
 
 /// A configuration that cannot be used; the message names the source and the field.
@@ -57,6 +73,8 @@ pub enum ConfigError {
     Addr { value: String, origin: &'static str },
     #[error("invalid db (from {origin}): the path is empty")]
     EmptyDb { origin: &'static str },
+    #[error("invalid sim_speed {value} (from {origin}): expected a number from 0.01 to 1000")]
+    SimSpeed { value: f64, origin: &'static str },
 }
 
 impl ConfigFile {
@@ -110,7 +128,22 @@ impl ServeConfig {
         if db.as_os_str().is_empty() {
             return Err(ConfigError::EmptyDb { origin: db_origin });
         }
-        Ok(ServeConfig { addr, db })
+        let (sim_speed, speed_origin) = pick(args.sim_speed, file.sim_speed, 1.0);
+        if !(0.01..=1000.0).contains(&sim_speed) {
+            return Err(ConfigError::SimSpeed {
+                value: sim_speed,
+                origin: speed_origin,
+            });
+        }
+        let (seed, _) = pick(args.seed, file.seed, 1);
+        let scenario = args.scenario.clone().or(file.scenario.clone());
+        Ok(ServeConfig {
+            addr,
+            db,
+            scenario,
+            seed,
+            sim_speed,
+        })
     }
 }
 
@@ -140,8 +173,8 @@ mod tests {
         std::fs::write(&path, "addr = \"127.0.0.1:9001\"\ndb = \"from-file.db\"\n").unwrap();
         let args = ServeArgs {
             addr: Some("127.0.0.1:9002".into()),
-            db: None,
             config: Some(path),
+            ..Default::default()
         };
         let c = ServeConfig::resolve(&args).unwrap();
         assert_eq!(c.addr.port(), 9002);

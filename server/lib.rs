@@ -7,8 +7,10 @@
 
 pub mod api;
 pub mod config;
+pub mod docking;
 pub mod drivers;
 pub mod engine;
+pub mod hub;
 pub mod serve;
 pub mod setup;
 pub mod sim;

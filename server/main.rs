@@ -36,6 +36,8 @@ enum Command {
     /// Find the nearest plate configuration whose range footprints miss every hole
     /// (configuration-space planner, the report's section 7).
     Plan(cli::compute::PlanArgs),
+    /// Find the holes in images (Canny edges, circle Hough, robust circle fit).
+    DetectHoles(cli::compute::DetectArgs),
     /// Calibrate the camera from point correspondences (Tsai's method, refined).
     Calibrate(cli::compute::CalibrateArgs),
     /// Benchmarks (release builds): they print their measured figures.
@@ -83,6 +85,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Sim(SimCommand::Render(args)) => cli::scenario::render(args),
         Command::Plan(args) => cli::compute::plan(args),
         Command::Calibrate(args) => cli::compute::calibrate(args),
+        Command::DetectHoles(args) => cli::compute::detect_holes(args),
         Command::Bench(cmd) => cli::compute::bench(cmd),
     }
 }

@@ -11,6 +11,11 @@ use tokio::sync::oneshot;
 
 use crate::api::{self, AppState};
 use crate::config::ServeConfig;
+use crate::docking::Runtime;
+use crate::drivers::sim::{SimCell, SimClock};
+use crate::hub::Hub;
+use crate::setup::load_cell;
+use crate::sim::world::TrueWorld;
 use crate::store::Store;
 use crate::store::audit::{self, Actor, AuditEntry};
 
@@ -51,7 +56,9 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         anyhow::anyhow!("cannot listen on {}: {e}{hint}", config.addr)
     })?;
     let addr = listener.local_addr()?;
-    // Bound first, so a port in use fails before the database is touched.
+    // Bound first, so a port in use fails before the database is touched; then the cell, so
+    // a bad scenario is refused before anything is written.
+    let runtime = start_cell(config)?;
     let db_path = config.db.clone();
     let store = tokio::task::spawn_blocking(move || Store::open(&db_path))
         .await
@@ -67,15 +74,19 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
                 details: serde_json::json!({
                     "version": env!("CARGO_PKG_VERSION"),
                     "db": store.path().display().to_string(),
-                    "hardware": "sim",
+                    "hardware": runtime.hardware.kind,
+                    "scenario": runtime.cell.source,
+                    "seed": config.seed,
                 }),
             },
         )
     })?;
+    let publisher = runtime.spawn_joint_publisher();
     let state = AppState {
         store: store.clone(),
         started: Instant::now(),
-        hardware: "sim",
+        hardware: runtime.hardware.kind,
+        runtime,
     };
     let app = api::app(state);
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
@@ -99,6 +110,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         let served = axum::serve(listener, app)
             .with_graceful_shutdown(shutdown)
             .await;
+        publisher.abort();
         let served_ok = served.is_ok();
         let stopped = tokio::task::spawn_blocking(move || {
             task_store.with_conn(|c| {
@@ -128,6 +140,23 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         stop: Some(stop_tx),
         task,
     })
+}
+
+/// Loads the scenario and starts the simulated cell (the only hardware for now).
+fn start_cell(config: &ServeConfig) -> anyhow::Result<std::sync::Arc<Runtime>> {
+    let cell = load_cell(config.scenario.as_deref())?;
+    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, config.seed, None)?;
+    let home = cell.scenario.arm.home_rad;
+    let sim = SimCell::new(
+        world,
+        home,
+        SimClock::RealTime {
+            speed: config.sim_speed,
+        },
+    )
+    .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
+    let truth = Some(sim.world.clone());
+    Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
 }
 
 async fn termination_signal() -> &'static str {

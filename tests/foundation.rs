@@ -9,6 +9,9 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
     ServeConfig {
         addr: "127.0.0.1:0".parse().unwrap(),
         db: dir.path().join("tubedock.db"),
+        scenario: None,
+        seed: 1,
+        sim_speed: 1.0,
     }
 }
 
@@ -120,5 +123,46 @@ async fn unknown_api_route_is_json_404() {
             "{body}"
         );
     }
+    server.shutdown().await.unwrap();
+}
+
+#[tokio::test]
+async fn scene_urdf_and_stream_snapshot() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir), false).await.unwrap();
+    let (status, body) = common::http(server.addr, "GET", "/api/v1/scene", None).await;
+    assert_eq!(status, 200);
+    let scene: serde_json::Value = serde_json::from_str(&body).unwrap();
+    let holes = scene["tubesheet"]["holes"]["row"].as_array().unwrap().len();
+    assert!(holes >= 3000, "{holes}");
+    assert_eq!(scene["arm"]["joint_names"].as_array().unwrap().len(), 6);
+    assert!(
+        scene["truth"]["holes"]["x_m"].as_array().unwrap().len() == holes,
+        "sim truth overlay"
+    );
+    let (status, urdf) = common::http(server.addr, "GET", "/api/v1/arm.urdf", None).await;
+    assert_eq!(status, 200);
+    assert!(urdf.contains("<robot"));
+
+    // The stream opens with a snapshot.
+    let mut stream = tokio::net::TcpStream::connect(server.addr).await.unwrap();
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let req = format!(
+        "GET /api/v1/stream HTTP/1.1\r\nHost: {}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
+        server.addr
+    );
+    stream.write_all(req.as_bytes()).await.unwrap();
+    let mut buf = vec![0u8; 1 << 20];
+    let mut got = Vec::new();
+    while !String::from_utf8_lossy(&got).contains("\"type\":\"snapshot\"") {
+        let n = tokio::time::timeout(std::time::Duration::from_secs(10), stream.read(&mut buf))
+            .await
+            .expect("snapshot within 10 s")
+            .unwrap();
+        assert!(n > 0, "stream closed early");
+        got.extend_from_slice(&buf[..n]);
+    }
+    assert!(String::from_utf8_lossy(&got).starts_with("HTTP/1.1 101"));
+    drop(stream);
     server.shutdown().await.unwrap();
 }

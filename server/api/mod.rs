@@ -6,6 +6,7 @@ pub mod error;
 pub mod health;
 pub mod scene;
 pub mod static_files;
+pub mod stream;
 
 use std::time::Instant;
 
@@ -28,12 +29,15 @@ pub struct AppState {
     pub started: Instant,
     /// `"sim"` or `"serial"`.
     pub hardware: &'static str,
+    pub runtime: std::sync::Arc<crate::docking::Runtime>,
 }
 
 /// The whole HTTP application.
 pub fn app(state: AppState) -> Router {
     let api = Router::new()
         .merge(health::router())
+        .merge(scene::router())
+        .merge(stream::router())
         .fallback(api_not_found);
     Router::new()
         .nest("/api/v1", api)

@@ -11,6 +11,31 @@ use crate::engine::geometry::{Scenario, TubesheetModel};
 use crate::engine::kinematics::ArmModel;
 use crate::sim::world::TrueWorld;
 
+use axum::extract::State;
+use axum::http::header;
+use axum::response::IntoResponse;
+use axum::routing::get;
+use axum::{Json, Router};
+
+use super::AppState;
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/scene", get(get_scene))
+        .route("/arm.urdf", get(get_urdf))
+}
+
+async fn get_scene(State(state): State<AppState>) -> Json<Value> {
+    Json(state.runtime.scene())
+}
+
+async fn get_urdf(State(state): State<AppState>) -> impl IntoResponse {
+    (
+        [(header::CONTENT_TYPE, "application/xml")],
+        state.runtime.cell.urdf.clone(),
+    )
+}
+
 /// A pose as JSON.
 pub fn pose_json(iso: &Isometry3<f64>) -> Value {
     let t = iso.translation.vector;

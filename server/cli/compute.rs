@@ -32,8 +32,55 @@ pub struct CalibrateArgs {
     pub json: bool,
 }
 
+#[derive(Debug, clap::Args)]
+pub struct DetectArgs {
+    /// Smallest hole radius to search, px [default: a range that covers the mock-up's holes
+    /// from about 80 to 400 mm].
+    #[arg(long, value_name = "PX")]
+    pub min_radius: Option<f64>,
+    /// Largest hole radius to search, px.
+    #[arg(long, value_name = "PX")]
+    pub max_radius: Option<f64>,
+    /// `dark`: holes darker than the plate (front-lit); `bright`: lit from behind.
+    #[arg(long, value_enum, default_value_t = Polarity::Dark)]
+    pub polarity: Polarity,
+    /// One JSON line per image.
+    #[arg(long)]
+    pub json: bool,
+    /// 8-bit grey or RGB PNG/JPEG images.
+    #[arg(required = true)]
+    pub images: Vec<PathBuf>,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Polarity {
+    Dark,
+    Bright,
+}
+
 #[derive(Debug, clap::Subcommand)]
 pub enum BenchCommand {
+    /// Hole detection on simulator images with known truth (or the detector's own synthetic
+    /// generator with --synthetic).
+    Vision {
+        #[arg(long, default_value_t = 500)]
+        images: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        synthetic: bool,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Time of one 640x480 detection (median over many runs of the same image).
+    VisionSingle {
+        #[arg(long, default_value_t = 300)]
+        iterations: usize,
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Median planning time for the report's figure 5 and 6 scenes and a random set.
     Plan {
         #[arg(long, default_value_t = 1)]
@@ -53,6 +100,13 @@ pub enum BenchCommand {
         noise_px: f64,
         #[arg(long, default_value_t = 1)]
         seed: u64,
+        #[arg(long)]
+        json: bool,
+    },
+    /// Simulated camera: time to render one 640x480 frame of the true tubesheet.
+    Render {
+        #[arg(long, default_value_t = 200)]
+        frames: usize,
         #[arg(long)]
         json: bool,
     },
@@ -144,6 +198,34 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
 
 pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        BenchCommand::Vision {
+            images,
+            seed,
+            synthetic,
+            json,
+        } => {
+            if images == 0 {
+                anyhow::bail!("--images must be at least 1");
+            }
+            let doc = if synthetic {
+                tools::vision::bench_vision_synthetic(images, seed)
+            } else {
+                let cell = tubedock::setup::load_cell(None)?;
+                tools::vision_sim::bench_vision_sim(&cell, images, seed)
+                    .map_err(|e| anyhow::anyhow!(e))?
+            };
+            print(&doc, json)
+        }
+        BenchCommand::VisionSingle {
+            iterations,
+            seed,
+            json,
+        } => {
+            if iterations == 0 {
+                anyhow::bail!("--iterations must be at least 1");
+            }
+            print(&tools::vision::bench_vision_single(iterations, seed), json)
+        }
         BenchCommand::Plan {
             seed,
             problems,
@@ -163,6 +245,12 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
                 json,
             )
         }
+        BenchCommand::Render { frames, json } => {
+            if frames == 0 {
+                anyhow::bail!("--frames must be at least 1");
+            }
+            print(&tools::render::bench_render(frames), json)
+        }
         BenchCommand::Range {
             trials,
             seed,
@@ -174,6 +262,56 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
                 .map_err(|e| anyhow::anyhow!("{e}"))?;
             print(&doc, json)
         }
+    }
+    Ok(())
+}
+
+/// `detect-holes`: one line per image; an image that cannot be read gives an error line for
+/// that file and the others still run (exit status 1 if any failed).
+pub fn detect_holes(args: DetectArgs) -> anyhow::Result<()> {
+    let mut failed = 0;
+    for path in &args.images {
+        let p = path.display().to_string();
+        match tools::vision::detect_holes_file(
+            &p,
+            args.min_radius,
+            args.max_radius,
+            args.polarity == Polarity::Bright,
+        ) {
+            Ok(doc) if args.json => println!("{doc}"),
+            Ok(doc) => {
+                let holes = doc["holes"].as_array().cloned().unwrap_or_default();
+                println!(
+                    "{p}: {} holes ({:.2} ms)",
+                    holes.len(),
+                    doc["ms"].as_f64().unwrap_or(f64::NAN)
+                );
+                for h in holes {
+                    println!(
+                        "  x {:8.2}  y {:8.2}  r {:6.2}  score {:.2}{}",
+                        h["x"].as_f64().unwrap_or(f64::NAN),
+                        h["y"].as_f64().unwrap_or(f64::NAN),
+                        h["r"].as_f64().unwrap_or(f64::NAN),
+                        h["score"].as_f64().unwrap_or(f64::NAN),
+                        if h["partial"] == true {
+                            "  (partial)"
+                        } else {
+                            ""
+                        }
+                    );
+                }
+            }
+            Err(e) => {
+                failed += 1;
+                if args.json {
+                    println!("{}", serde_json::json!({"image": p, "error": e}));
+                }
+                eprintln!("error: {e}");
+            }
+        }
+    }
+    if failed > 0 {
+        anyhow::bail!("{failed} of {} images could not be read", args.images.len());
     }
     Ok(())
 }

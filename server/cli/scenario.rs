@@ -32,7 +32,7 @@ pub struct RenderArgs {
     pub seed: u64,
     /// Arm joints in degrees, j1,...,j6 [default: the camera under the default docking site's
     /// first hole at the scenario's camera standoff, solved by inverse kinematics].
-    #[arg(long, value_delimiter = ',', num_args = 6, allow_hyphen_values = true)]
+    #[arg(long, value_delimiter = ',', allow_hyphen_values = true)]
     pub joints: Option<Vec<f64>>,
     /// Output image (PNG).
     #[arg(long)]
@@ -172,6 +172,12 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
     let s = &cell.scenario;
     let joints = match &args.joints {
         Some(v) => {
+            if v.len() != 6 {
+                anyhow::bail!(
+                    "--joints takes 6 comma-separated angles in degrees (got {})",
+                    v.len()
+                );
+            }
             let mut q = [0.0; 6];
             for (i, d) in v.iter().enumerate() {
                 if !d.is_finite() {
@@ -179,9 +185,17 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
                 }
                 q[i] = d.to_radians();
             }
-            cell.arm
-                .check_joints("--joints", &q)
-                .map_err(|e| anyhow::anyhow!("--joints: {e}"))?;
+            for (j, joint) in cell.arm.joints().iter().enumerate() {
+                if q[j] < joint.lower_rad || q[j] > joint.upper_rad {
+                    anyhow::bail!(
+                        "--joints: {} = {} deg is outside its limits {:.1}..{:.1} deg",
+                        joint.name,
+                        v[j],
+                        joint.lower_rad.to_degrees(),
+                        joint.upper_rad.to_degrees()
+                    );
+                }
+            }
             q
         }
         None => {

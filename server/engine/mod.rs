@@ -9,3 +9,4 @@ pub mod geometry;
 pub mod kinematics;
 pub mod planning;
 pub mod range;
+pub mod vision;

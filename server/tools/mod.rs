@@ -6,3 +6,5 @@ pub mod calibration;
 pub mod plan;
 pub mod range;
 pub mod render;
+pub mod vision;
+pub mod vision_sim;

@@ -1,0 +1,88 @@
+//! The running cell: the scenario, the arm model, the hardware behind the driver traits, the
+//! current tubesheet model, and the tasks that publish what the hardware reports to the hub.
+//! The one place that owns these tasks and channels (docking procedures will run here).
+
+use std::sync::{Arc, RwLock};
+
+use serde_json::json;
+
+use crate::drivers::Hardware;
+use crate::engine::geometry::TubesheetModel;
+use crate::hub::Hub;
+use crate::setup::Cell;
+use crate::sim::world::TrueWorld;
+
+/// The cell as the server runs it.
+pub struct Runtime {
+    pub cell: Cell,
+    pub hardware: Hardware,
+    pub hub: Hub,
+    pub model: RwLock<TubesheetModel>,
+    /// The simulator's truth, when the hardware is simulated (for the viewer's overlay).
+    pub truth: Option<Arc<TrueWorld>>,
+}
+
+impl std::fmt::Debug for Runtime {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Runtime")
+            .field("hardware", &self.hardware.kind)
+            .finish()
+    }
+}
+
+impl Runtime {
+    pub fn new(
+        cell: Cell,
+        hardware: Hardware,
+        hub: Hub,
+        truth: Option<Arc<TrueWorld>>,
+    ) -> Arc<Runtime> {
+        let model = cell.scenario.nominal_model();
+        Arc::new(Runtime {
+            cell,
+            hardware,
+            hub,
+            model: RwLock::new(model),
+            truth,
+        })
+    }
+
+    /// The current model (a cheap clone: the hole table is shared).
+    pub fn model(&self) -> TubesheetModel {
+        self.model
+            .read()
+            .map(|m| m.clone())
+            .unwrap_or_else(|p| p.into_inner().clone())
+    }
+
+    /// The viewer's scene document for the current model and joints.
+    pub fn scene(&self) -> serde_json::Value {
+        let joints = self.hardware.arm.state().joints;
+        crate::api::scene::scene_json(
+            &self.cell.scenario,
+            &self.cell.arm,
+            &self.model(),
+            &joints,
+            self.truth.as_deref(),
+        )
+    }
+
+    /// The stream's first message to a new client.
+    pub fn snapshot(&self) -> serde_json::Value {
+        let state = self.hardware.arm.state();
+        json!({"type": "snapshot", "scene": self.scene(), "joints_rad": state.joints, "t_s": state.t_s, "job": null})
+    }
+
+    /// Publishes every joint state the arm reports, until the arm's channel closes.
+    pub fn spawn_joint_publisher(self: &Arc<Self>) -> tokio::task::JoinHandle<()> {
+        let me = self.clone();
+        tokio::spawn(async move {
+            let mut rx = me.hardware.arm.subscribe();
+            while rx.changed().await.is_ok() {
+                let s = *rx.borrow_and_update();
+                me.hub
+                    .publish(json!({"type": "joint_state", "t_s": s.t_s, "joints_rad": s.joints, "moving": s.moving}));
+            }
+        })
+    }
+}

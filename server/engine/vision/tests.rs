@@ -1,0 +1,488 @@
+//! Tests of the edge detector and the whole pipeline on synthetic images with known truth.
+
+use super::synth::{SynthKind, SynthOptions, SynthView, Visibility, render_view};
+use super::*;
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+fn gauss(rng: &mut ChaCha8Rng) -> f64 {
+    let u1: f64 = rng.random::<f64>().max(1e-300);
+    let u2: f64 = rng.random();
+    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
+}
+
+/// Anti-aliased image of `inside(x, y)` (dark 30) on bright 200, by 8×8 supersampling, plus
+/// Gaussian noise of `noise` grey levels.
+fn render(w: usize, h: usize, noise: f64, seed: u64, inside: impl Fn(f64, f64) -> bool) -> Vec<u8> {
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let mut out = vec![0u8; w * h];
+    for y in 0..h {
+        for x in 0..w {
+            let mut cov = 0.0;
+            for sy in 0..8 {
+                for sx in 0..8 {
+                    let px = x as f64 + (sx as f64 + 0.5) / 8.0 - 0.5;
+                    let py = y as f64 + (sy as f64 + 0.5) / 8.0 - 0.5;
+                    if inside(px, py) {
+                        cov += 1.0 / 64.0;
+                    }
+                }
+            }
+            let g = 200.0 - 170.0 * cov + noise * gauss(&mut rng);
+            out[y * w + x] = g.round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
+}
+
+/// Scenario views shared by several tests (rendering is the slow part in debug builds).
+fn scenario_view(seed: u64) -> &'static SynthView {
+    use std::sync::OnceLock;
+    static VIEWS: OnceLock<Vec<(u64, SynthView)>> = OnceLock::new();
+    let views = VIEWS.get_or_init(|| {
+        [1_000_003u64, 1_000_008, 1_000_058]
+            .iter()
+            .map(|&s| (s, render_view(&SynthOptions::default(), s)))
+            .collect()
+    });
+    &views
+        .iter()
+        .find(|(s, _)| *s == seed)
+        .expect("seed not cached")
+        .1
+}
+
+fn p95(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[((v.len() - 1) as f64 * 0.95).round() as usize]
+}
+
+#[test]
+fn straight_steps_located_to_a_fifth_of_a_pixel() {
+    // Lines through (60.3, 50.0) at several angles; dark on the side the normal points away
+    // from. Distance of each edge point to the line, away from the image border.
+    for (k, deg) in [0.0f64, 10.0, 30.0, 45.0, 63.0, 90.0].iter().enumerate() {
+        let a = deg.to_radians();
+        let (nx, ny) = (a.cos(), a.sin());
+        let (x0, y0) = (60.3, 50.0);
+        for noise in [0.0, 3.0] {
+            let img = render(120, 100, noise, k as u64, |x, y| {
+                (x - x0) * nx + (y - y0) * ny < 0.0
+            });
+            let g = GrayImage::new(120, 100, &img).unwrap();
+            let (edges, _) = detect_edges(&g, &CannyParams::default(), false).unwrap();
+            let errs: Vec<f64> = edges
+                .iter()
+                .filter(|e| inside(e.x_px, e.y_px, 120.0, 100.0, 10.0))
+                .map(|e| ((e.x_px - x0) * nx + (e.y_px - y0) * ny).abs())
+                .collect();
+            assert!(
+                errs.len() > 40,
+                "angle {deg} noise {noise}: {} points",
+                errs.len()
+            );
+            let worst = p95(errs.clone());
+            let limit = if noise == 0.0 { 0.05 } else { 0.2 };
+            assert!(
+                worst < limit,
+                "angle {deg} noise {noise}: p95 {worst} px over {} points",
+                errs.len()
+            );
+            // Normals point from dark to bright.
+            for e in &edges {
+                if inside(e.x_px, e.y_px, 120.0, 100.0, 10.0) {
+                    assert!(e.nx * nx + e.ny * ny > 0.95, "normal {e:?}");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn circle_edges_located_to_a_fifth_of_a_pixel() {
+    let (cx, cy, r) = (80.3, 70.6, 40.5);
+    for noise in [0.0, 3.0] {
+        let img = render(160, 140, noise, 11, |x, y| (x - cx).hypot(y - cy) < r);
+        let g = GrayImage::new(160, 140, &img).unwrap();
+        let (edges, _) = detect_edges(&g, &CannyParams::default(), false).unwrap();
+        let errs: Vec<f64> = edges
+            .iter()
+            .map(|e| ((e.x_px - cx).hypot(e.y_px - cy) - r).abs())
+            .collect();
+        assert!(errs.len() > 200, "{} points", errs.len());
+        let worst = errs.iter().cloned().fold(0.0, f64::max);
+        assert!(worst < 0.2, "noise {noise}: worst {worst} px");
+    }
+}
+
+#[test]
+fn noise_alone_gives_no_edges_and_no_holes() {
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let (w, h) = (320, 240);
+    // Plate with a lighting ramp and noise of σ = 4.
+    let img: Vec<u8> = (0..w * h)
+        .map(|i| {
+            let x = (i % w) as f64;
+            (150.0 + 0.1 * x + 4.0 * gauss(&mut rng)).round() as u8
+        })
+        .collect();
+    let g = GrayImage::new(w, h, &img).unwrap();
+    let (edges, stats) = detect_edges(&g, &CannyParams::default(), false).unwrap();
+    assert!(edges.len() < 10, "{} edges, {stats:?}", edges.len());
+    assert!(
+        detect_holes_image(&g, &ImageDetectParams::default())
+            .unwrap()
+            .is_empty()
+    );
+    // A flat image: no edges, no holes, no error.
+    let flat = vec![128u8; w * h];
+    let g = GrayImage::new(w, h, &flat).unwrap();
+    assert!(
+        detect_holes_image(&g, &ImageDetectParams::default())
+            .unwrap()
+            .is_empty()
+    );
+}
+
+#[test]
+fn bad_inputs_are_errors() {
+    let buf = vec![0u8; 100];
+    assert!(matches!(
+        GrayImage::new(0, 10, &buf),
+        Err(VisionError::EmptyImage { .. })
+    ));
+    assert!(matches!(
+        GrayImage::new(10, 11, &buf),
+        Err(VisionError::BufferLength {
+            len: 100,
+            expected: 110,
+            ..
+        })
+    ));
+    let g = GrayImage::new(10, 10, &buf).unwrap();
+    for (a, b) in [
+        (50.0, 40.0),
+        (-1.0, 10.0),
+        (f64::NAN, 10.0),
+        (1.0, f64::INFINITY),
+        (1.0, 1e6),
+    ] {
+        let p = ImageDetectParams {
+            radius_min_px: a,
+            radius_max_px: b,
+            ..Default::default()
+        };
+        assert!(
+            matches!(
+                detect_holes_image(&g, &p),
+                Err(VisionError::RadiusRange { .. })
+            ),
+            "{a} {b}"
+        );
+    }
+    let mut p = ImageDetectParams::default();
+    p.search.canny.sigma_px = f64::NAN;
+    assert!(matches!(
+        detect_holes_image(&g, &p),
+        Err(VisionError::BadParameter {
+            name: "canny.sigma_px",
+            ..
+        })
+    ));
+    let mut p = ImageDetectParams::default();
+    p.search.canny.window_px = Some(12);
+    assert!(detect_holes_image(&g, &p).is_err());
+    let mut p = ImageDetectParams::default();
+    p.search.canny.thresholds = Thresholds::Fixed {
+        low: 10.0,
+        high: 5.0,
+    };
+    assert!(detect_holes_image(&g, &p).is_err());
+    let mut p = ImageDetectParams::default();
+    p.search.min_support = f64::NAN;
+    assert!(detect_holes_image(&g, &p).is_err());
+    // Plane mode: camera size mismatch, NaN camera, plane behind the camera, NaN pose.
+    let cam = crate::engine::camera::TsaiIntrinsics::nominal();
+    let pose = Isometry3::translation(0.0, 0.0, -0.15);
+    let pp = PlaneDetectParams::default();
+    assert!(matches!(
+        detect_holes_plane(&g, &cam, &pose, &pp),
+        Err(VisionError::CameraImageMismatch { .. })
+    ));
+    let big = vec![100u8; 640 * 480];
+    let gb = GrayImage::new(640, 480, &big).unwrap();
+    assert!(
+        detect_holes_plane(&gb, &cam, &pose, &pp)
+            .unwrap()
+            .is_empty()
+    );
+    let mut bad_cam = cam;
+    bad_cam.f_mm = f64::NAN;
+    assert!(detect_holes_plane(&gb, &bad_cam, &pose, &pp).is_err());
+    let behind = Isometry3::translation(0.0, 0.0, 0.15);
+    assert!(matches!(
+        detect_holes_plane(&gb, &cam, &behind, &pp),
+        Err(VisionError::PlaneNotInView { .. })
+    ));
+    let nan_pose = Isometry3::translation(f64::NAN, 0.0, -0.15);
+    assert!(detect_holes_plane(&gb, &cam, &nan_pose, &pp).is_err());
+    let pr = PlaneDetectParams {
+        radius_min_m: 0.01,
+        radius_max_m: 0.005,
+        ..Default::default()
+    };
+    assert!(matches!(
+        detect_holes_plane(&gb, &cam, &pose, &pr),
+        Err(VisionError::RadiusRange { .. })
+    ));
+}
+
+/// Scores one view in both modes; returns (image-mode errors vs the best image circle of the
+/// true rim, px; plane-mode errors, m).
+fn check_view(view: &SynthView) -> (Vec<f64>, Vec<f64>) {
+    let g = GrayImage::new(view.width, view.height, &view.pixels).unwrap();
+    let ih = detect_holes_image(&g, &ImageDetectParams::default()).unwrap();
+    let ph = detect_holes_plane(
+        &g,
+        &view.camera,
+        &view.plane_from_camera,
+        &PlaneDetectParams::default(),
+    )
+    .unwrap();
+    let (mut ie, mut pe) = (Vec::new(), Vec::new());
+    for t in &view.holes {
+        let vis = view.visibility(t);
+        let pc = view.projected_centre_px(t).unwrap();
+        let di = ih.iter().find(|h| (h.centre_px - pc).norm() < 30.0);
+        let dp = ph
+            .iter()
+            .find(|h| (h.centre_in_plane_m - t.centre_in_plane_m).norm() < 0.004);
+        match (t.kind, vis) {
+            (SynthKind::Open, Visibility::Full) => {
+                let di = di.unwrap_or_else(|| panic!("image mode missed {t:?}"));
+                let dp = dp.unwrap_or_else(|| panic!("plane mode missed {t:?}"));
+                assert_eq!(di.status, HoleStatus::Open);
+                assert_eq!(dp.status, HoleStatus::Open);
+                assert!(!di.partial && !dp.partial);
+                ie.push((di.centre_px - view.image_circle_centre_px(t).unwrap()).norm());
+                pe.push((dp.centre_in_plane_m - t.centre_in_plane_m).norm());
+            }
+            (SynthKind::Plugged | SynthKind::Sleeved, _) => {
+                let want = if t.kind == SynthKind::Plugged {
+                    HoleStatus::Plugged
+                } else {
+                    HoleStatus::Sleeved
+                };
+                for s in [di.map(|h| h.status), dp.map(|h| h.status)]
+                    .into_iter()
+                    .flatten()
+                {
+                    assert_ne!(s, HoleStatus::Open, "{t:?}");
+                    if vis == Visibility::Full {
+                        assert_eq!(s, want, "{t:?}");
+                    }
+                }
+            }
+            (SynthKind::Open, _) => {
+                // Cut by the border (or within the fray's reach of it): reported, if at all,
+                // with at least half its rim in view.
+                for arc in [di.map(|h| h.visible_arc_rad), dp.map(|h| h.visible_arc_rad)]
+                    .into_iter()
+                    .flatten()
+                {
+                    assert!(arc >= std::f64::consts::PI - 1e-9, "{t:?}");
+                }
+            }
+        }
+    }
+    // No false positives: every detection is near a true hole.
+    for h in &ih {
+        assert!(
+            view.holes
+                .iter()
+                .any(|t| (view.projected_centre_px(t).unwrap() - h.centre_px).norm() < 30.0),
+            "image false positive {h:?}"
+        );
+    }
+    for h in &ph {
+        assert!(
+            view.holes
+                .iter()
+                .any(|t| (t.centre_in_plane_m - h.centre_in_plane_m).norm() < 0.004),
+            "plane false positive {h:?}"
+        );
+    }
+    (ie, pe)
+}
+
+#[test]
+fn scenario_views_every_open_hole_found_accurately() {
+    let (mut ie, mut pe) = (Vec::new(), Vec::new());
+    for seed in [1_000_003u64, 1_000_008, 1_000_058] {
+        let (a, b) = check_view(scenario_view(seed));
+        ie.extend(a);
+        pe.extend(b);
+    }
+    assert!(ie.len() >= 5, "{} holes", ie.len());
+    // Frayed, notched, noisy rims: image mode against the best image circle of the true rim
+    // (the projection bias is a property of image mode, not of the detector), plane mode
+    // against the true centre.
+    let worst_px = ie.iter().cloned().fold(0.0, f64::max);
+    let worst_mm = pe.iter().cloned().fold(0.0, f64::max) * 1e3;
+    assert!(
+        worst_px < 0.15,
+        "image-mode worst {worst_px} px over {ie:?}"
+    );
+    assert!(
+        worst_mm < 0.02,
+        "plane-mode worst {worst_mm} mm over {pe:?}"
+    );
+}
+
+#[test]
+fn plugged_and_sleeved_holes_are_not_open() {
+    let opt = SynthOptions {
+        p_plugged: 0.5,
+        p_sleeved: 0.5,
+        ..SynthOptions::default()
+    };
+    let mut flagged = [0usize; 2];
+    for seed in [21u64] {
+        let view = render_view(&opt, seed);
+        check_view(&view);
+        let g = GrayImage::new(view.width, view.height, &view.pixels).unwrap();
+        for h in detect_holes_image(&g, &ImageDetectParams::default()).unwrap() {
+            match h.status {
+                HoleStatus::Plugged => flagged[0] += 1,
+                HoleStatus::Sleeved => flagged[1] += 1,
+                HoleStatus::Open => {}
+            }
+        }
+    }
+    assert!(flagged[0] >= 1 && flagged[1] >= 1, "{flagged:?}");
+}
+
+#[test]
+fn partial_holes_flagged_with_enough_arc() {
+    let view = scenario_view(1_000_008);
+    let g = GrayImage::new(view.width, view.height, &view.pixels).unwrap();
+    let holes = detect_holes_image(&g, &ImageDetectParams::default()).unwrap();
+    let partial: Vec<_> = holes.iter().filter(|h| h.partial).collect();
+    assert!(!partial.is_empty());
+    for h in &holes {
+        let cut = h.centre_px.x - h.radius_px < 4.0
+            || h.centre_px.y - h.radius_px < 4.0
+            || h.centre_px.x + h.radius_px > 635.0
+            || h.centre_px.y + h.radius_px > 475.0;
+        assert_eq!(h.partial, cut, "{h:?}");
+        if h.partial {
+            assert!(h.visible_arc_rad >= std::f64::consts::PI - 1e-9);
+            assert!(h.score < 1.0);
+        }
+    }
+}
+
+#[test]
+fn bright_polarity_finds_the_inverted_holes() {
+    let view = scenario_view(1_000_003);
+    let inv: Vec<u8> = view.pixels.iter().map(|v| 255 - v).collect();
+    let g = GrayImage::new(view.width, view.height, &view.pixels).unwrap();
+    let gi = GrayImage::new(view.width, view.height, &inv).unwrap();
+    let dark = detect_holes_image(&g, &ImageDetectParams::default()).unwrap();
+    let mut p = ImageDetectParams::default();
+    p.search.polarity = Polarity::BrightHoles;
+    let bright = detect_holes_image(&gi, &p).unwrap();
+    assert!(!dark.is_empty());
+    assert_eq!(dark.len(), bright.len());
+    for (a, b) in dark.iter().zip(&bright) {
+        assert!((a.centre_px - b.centre_px).norm() < 1e-3, "{a:?} {b:?}");
+    }
+    // Dark-hole search on the inverted image finds no open hole.
+    let none = detect_holes_image(&gi, &ImageDetectParams::default()).unwrap();
+    assert!(
+        none.iter().all(|h| h.status != HoleStatus::Open),
+        "{none:?}"
+    );
+}
+
+#[test]
+fn results_are_deterministic_and_workspace_independent() {
+    let a = scenario_view(1_000_003);
+    let b = render_view(&SynthOptions::default(), 1_000_003);
+    assert_eq!(a.pixels, b.pixels);
+    let other = scenario_view(1_000_058);
+    let g = GrayImage::new(a.width, a.height, &a.pixels).unwrap();
+    let go = GrayImage::new(other.width, other.height, &other.pixels).unwrap();
+    let fresh = detect_holes_image(&g, &ImageDetectParams::default()).unwrap();
+    // A workspace that held another image gives bit-identical results.
+    let mut ws = Workspace::default();
+    detect_holes_image_with(&mut ws, &go, &ImageDetectParams::default()).unwrap();
+    let reused = detect_holes_image_with(&mut ws, &g, &ImageDetectParams::default()).unwrap();
+    assert_eq!(fresh, reused);
+    let p1 = detect_holes_plane(&g, &a.camera, &a.plane_from_camera, &Default::default()).unwrap();
+    let p2 = detect_holes_plane_with(
+        &mut ws,
+        &g,
+        &a.camera,
+        &a.plane_from_camera,
+        &Default::default(),
+    )
+    .unwrap();
+    assert_eq!(p1, p2);
+}
+
+#[test]
+fn plane_matching_of_detections_to_the_grid() {
+    let view = scenario_view(1_000_058);
+    let g = GrayImage::new(view.width, view.height, &view.pixels).unwrap();
+    let holes = detect_holes_plane(
+        &g,
+        &view.camera,
+        &view.plane_from_camera,
+        &Default::default(),
+    )
+    .unwrap();
+    let pitch = 0.031_75;
+    // Predictions: the true grid shifted by 3 mm (a model error well inside half a pitch).
+    let preds: Vec<PredictedHole> = view
+        .holes
+        .iter()
+        .map(|t| PredictedHole {
+            row: t.row,
+            col: t.col,
+            centre: t.centre_in_plane_m + nalgebra::Vector2::new(0.003, -0.001),
+        })
+        .collect();
+    let found: Vec<Point2<f64>> = holes.iter().map(|h| h.centre_in_plane_m).collect();
+    let out = match_holes(&found, &preds, &MatchParams::for_pitch(pitch)).unwrap();
+    assert_eq!(out.matches.len(), holes.len());
+    for m in &out.matches {
+        let t = view
+            .holes
+            .iter()
+            .find(|t| t.row == m.row && t.col == m.col)
+            .unwrap();
+        assert!((m.found - t.centre_in_plane_m).norm() < 2e-5);
+        assert!((m.residual - nalgebra::Vector2::new(-0.003, 0.001)).norm() < 2e-5);
+    }
+}
+
+/// Seeded Monte Carlo of centre accuracy (heavier: run with `--ignored`, preferably in
+/// release). Prints the p95 errors.
+#[test]
+#[ignore]
+fn monte_carlo_centre_error_p95() {
+    let (mut ie, mut pe) = (Vec::new(), Vec::new());
+    for seed in 0..40u64 {
+        let view = render_view(&SynthOptions::default(), 7_000 + seed);
+        let (a, b) = check_view(&view);
+        ie.extend(a);
+        pe.extend(b);
+    }
+    let (pi, pp) = (p95(ie.clone()), p95(pe.clone()) * 1e3);
+    eprintln!(
+        "{} holes: image p95 {pi:.4} px, plane p95 {pp:.5} mm",
+        ie.len()
+    );
+    assert!(pi < 0.1 && pp < 0.02);
+}

@@ -1,0 +1,200 @@
+//! `tubedock bench vision`: the hole detector on simulator images with known truth.
+//!
+//! Each image comes from its own seeded true world (bow, frayed rims, lighting, noise, the
+//! true camera), with the camera put about 150 mm under a random hole near the docking site by
+//! the NOMINAL model (so the real standoff and attitude vary with the world's deviations).
+//! Image mode is judged against the centre of each rim's image (`ellipse_x/y_px`: under lens
+//! distortion and perspective that is not the projection of the hole's centre, by up to
+//! ~0.5 px — which is why the model is updated in plane mode); plane mode is judged against
+//! the true hole centre, in the tangent plane of the true face at the hole under the camera,
+//! using the true intrinsics (the active calibration stands in for them once it lands).
+
+use std::time::Instant;
+
+use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
+use rand::{RngExt, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde_json::{Value, json};
+
+use crate::engine::geometry::HoleId;
+use crate::engine::geometry::poses::flange_for_camera_under;
+use crate::engine::vision::{
+    GrayImage, HoleStatus, ImageDetectParams, PlaneDetectParams, Workspace,
+};
+use crate::engine::vision::{detect_holes_image_with, detect_holes_plane_with};
+use crate::setup::Cell;
+use crate::sim::render::{CameraRenderer, HoleStatus as TrueStatus, Materials};
+use crate::sim::world::TrueWorld;
+
+fn percentile(v: &mut [f64], p: f64) -> f64 {
+    if v.is_empty() {
+        return f64::NAN;
+    }
+    v.sort_by(f64::total_cmp);
+    v[((v.len() - 1) as f64 * p).round() as usize]
+}
+
+/// Runs the benchmark over `images` simulator frames.
+pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, String> {
+    let s = &cell.scenario;
+    let model = s.nominal_model();
+    let mut rng = ChaCha8Rng::seed_from_u64(seed);
+    let (mut holes, mut detected, mut fps, mut not_open_as_open) = (0usize, 0usize, 0usize, 0usize);
+    let (mut err_px, mut err_px_projected, mut err_mm, mut ms) =
+        (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut ws = Workspace::default();
+    let reference = s.placement.reference_hole;
+    for i in 0..images {
+        let world = TrueWorld::draw(
+            cell.scenario.clone(),
+            &cell.arm,
+            seed.wrapping_mul(1_000_003) + i as u64,
+            None,
+        )
+        .map_err(|e| e.to_string())?;
+        let renderer = CameraRenderer::new(
+            world.holes.clone(),
+            world.face,
+            world.lighting,
+            Materials::default(),
+        )
+        .map_err(|e| e.to_string())?;
+        let hole = HoleId::new(
+            (reference.row as i32 + rng.random_range(-3..=3)) as u16,
+            (reference.col as i32 + rng.random_range(-3..=3)) as u16,
+        );
+        let yaw = rng.random_range(-0.3..0.3);
+        let standoff = rng.random_range(0.14..0.16);
+        let Some(target) = flange_for_camera_under(&model, &s.end_effector, hole, standoff, yaw)
+        else {
+            continue;
+        };
+        let Some(q) = cell
+            .arm
+            .inverse_nearest(&target, &s.arm.home_rad)
+            .map_err(|e| e.to_string())?
+        else {
+            continue;
+        };
+        let ts_from_camera = world.tubesheet_from_camera(&q);
+        let frame = renderer
+            .render(&world.camera, &ts_from_camera, rng.random())
+            .map_err(|e| e.to_string())?;
+        let img = GrayImage::new(frame.width as usize, frame.height as usize, &frame.pixels)
+            .map_err(|e| e.to_string())?;
+
+        // The tangent plane of the true face at the hole under the camera.
+        let th = world.hole(hole).ok_or("hole not on the sheet")?;
+        let [hx, hy] = th.center_xy_m;
+        let origin = world.face_point_in_tubesheet(hx, hy).ok_or("face")?;
+        let normal = world.face_normal_in_tubesheet(hx, hy).ok_or("face")?;
+        let rot = UnitQuaternion::rotation_between(&Vector3::z(), &normal).unwrap_or_default();
+        let ts_from_plane = Isometry3::from_parts(origin.coords.into(), rot);
+        let plane_from_camera = ts_from_plane.inverse() * ts_from_camera;
+        let plane_of = |x: f64, y: f64| -> Option<Point3<f64>> {
+            let p = world.face_point_in_tubesheet(x, y)?;
+            Some(ts_from_plane.inverse() * p)
+        };
+
+        let t0 = Instant::now();
+        let found_img = detect_holes_image_with(&mut ws, &img, &ImageDetectParams::default())
+            .map_err(|e| e.to_string())?;
+        ms.push(t0.elapsed().as_secs_f64() * 1e3);
+        let found_plane = detect_holes_plane_with(
+            &mut ws,
+            &img,
+            &world.camera,
+            &plane_from_camera,
+            &PlaneDetectParams::default(),
+        )
+        .map_err(|e| e.to_string())?;
+
+        let gate_px = 0.5
+            * frame
+                .truth
+                .iter()
+                .map(|h| h.r_px)
+                .fold(0.0, f64::max)
+                .max(1.0);
+        // Every fully visible open hole must be found; nothing else may be reported open.
+        for t in &frame.truth {
+            let status = world
+                .hole(HoleId::new(t.row as u16, t.col as u16))
+                .map(|h| h.status);
+            let near = found_img.iter().find(|f| {
+                ((f.centre_px.x - t.ellipse_x_px).powi(2)
+                    + (f.centre_px.y - t.ellipse_y_px).powi(2))
+                .sqrt()
+                    < gate_px
+            });
+            if status != Some(TrueStatus::Open) {
+                if near.is_some_and(|f| f.status == HoleStatus::Open && !f.partial) {
+                    not_open_as_open += 1;
+                }
+                continue;
+            }
+            if t.partial || t.occluded {
+                continue;
+            }
+            holes += 1;
+            if let Some(f) = near.filter(|f| f.status == HoleStatus::Open) {
+                detected += 1;
+                err_px.push(
+                    ((f.centre_px.x - t.ellipse_x_px).powi(2)
+                        + (f.centre_px.y - t.ellipse_y_px).powi(2))
+                    .sqrt(),
+                );
+                err_px_projected.push(
+                    ((f.centre_px.x - t.x_px).powi(2) + (f.centre_px.y - t.y_px).powi(2)).sqrt(),
+                );
+            }
+            if let Some(h) = world.hole(HoleId::new(t.row as u16, t.col as u16))
+                && let Some(tp) = plane_of(h.center_xy_m[0], h.center_xy_m[1])
+            {
+                let best = found_plane
+                    .iter()
+                    .filter(|f| f.status == HoleStatus::Open)
+                    .map(|f| {
+                        ((f.centre_in_plane_m.x - tp.x).powi(2)
+                            + (f.centre_in_plane_m.y - tp.y).powi(2))
+                        .sqrt()
+                    })
+                    .fold(f64::INFINITY, f64::min);
+                if best < s.grid.spec.pitch_m / 2.0 {
+                    err_mm.push(best * 1e3);
+                }
+            }
+        }
+        for f in &found_img {
+            let matched = frame.truth.iter().any(|t| {
+                ((f.centre_px.x - t.ellipse_x_px).powi(2)
+                    + (f.centre_px.y - t.ellipse_y_px).powi(2))
+                .sqrt()
+                    < gate_px
+            });
+            if !matched {
+                fps += 1;
+            }
+        }
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            f64::NAN
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    Ok(json!({
+        "images": images,
+        "holes": holes,
+        "detected": detected,
+        "false_positives": fps,
+        "not_open_reported_open": not_open_as_open,
+        "center_err_px_mean": mean(&err_px),
+        "center_err_px_p95": percentile(&mut err_px.clone(), 0.95),
+        "center_err_vs_projected_centre_px_p95": percentile(&mut err_px_projected, 0.95),
+        "plane_err_mm_mean": mean(&err_mm),
+        "plane_err_mm_p95": percentile(&mut err_mm, 0.95),
+        "ms_median": percentile(&mut ms, 0.5),
+    }))
+}

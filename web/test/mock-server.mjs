@@ -1,0 +1,102 @@
+// A stand-in for `tubedock serve` that speaks web/PROTOCOL.md from fixtures (test/fixtures/,
+// copied from the server's scene and URDF), for developing the viewer and testing the client's
+// side of the stream (joint states, trajectories, sensor messages, reconnection) before or
+// beside the real server. Not a simulator: it replays what a test tells it to send.
+//
+//   node test/mock-server.mjs [--port N] [--no-stream]    prints "tubedock serving on http://127.0.0.1:N/"
+import http from 'node:http';
+import fs from 'node:fs';
+import path from 'node:path';
+import { fileURLToPath } from 'node:url';
+import { WebSocketServer } from 'ws';
+
+const here = path.dirname(fileURLToPath(import.meta.url));
+const STATIC = path.resolve(here, '../../static');
+const TYPES = { html: 'text/html; charset=utf-8', js: 'text/javascript', css: 'text/css', png: 'image/png', json: 'application/json' };
+
+export function startMock({ port = 0, stream = true } = {}) {
+  const scene = JSON.parse(fs.readFileSync(path.join(here, 'fixtures/scene.json'), 'utf8'));
+  const urdf = fs.readFileSync(path.join(here, 'fixtures/arm.urdf'), 'utf8');
+  const state = { joints: [...scene.arm.joints_rad], auth: [], jobs: [], estops: 0 };
+  const json = (res, code, body) => {
+    res.writeHead(code, { 'content-type': 'application/json' });
+    res.end(JSON.stringify(body));
+  };
+  const server = http.createServer((req, res) => {
+    const url = new URL(req.url, 'http://x');
+    const p = url.pathname;
+    if (p === '/api/v1/health') return json(res, 200, { status: 'ok', version: 'mock', db: 'ok', hardware: 'sim', uptime_s: 1 });
+    if (p === '/api/v1/scene') return json(res, 200, { ...scene, arm: { ...scene.arm, joints_rad: state.joints } });
+    if (p === '/api/v1/arm.urdf') {
+      res.writeHead(200, { 'content-type': 'application/xml' });
+      return res.end(urdf);
+    }
+    if (p === '/api/v1/jobs' && req.method === 'POST') {
+      let body = '';
+      req.on('data', (c) => (body += c));
+      req.on('end', () => {
+        const job = { id: state.jobs.length + 1, ...JSON.parse(body || '{}'), state: 'queued', auth: req.headers.authorization ?? null };
+        state.jobs.push(job);
+        json(res, 201, { id: job.id, kind: job.kind, state: job.state });
+      });
+      return;
+    }
+    if (p === '/api/v1/jobs') return json(res, 200, { jobs: state.jobs.map(({ auth, ...j }) => j) });
+    if (p === '/api/v1/estop') {
+      state.estops++;
+      return json(res, 403, { error: { code: 'forbidden', message: 'mock: this token is read-only' } });
+    }
+    if (p.startsWith('/api/')) return json(res, 404, { error: { code: 'not_found', message: `no API route ${p}` } });
+    const file = path.join(STATIC, p === '/' ? 'index.html' : path.normalize(p).replace(/^([/\\])+/, ''));
+    if (!file.startsWith(STATIC) || !fs.existsSync(file) || fs.statSync(file).isDirectory()) {
+      res.writeHead(404);
+      return res.end('not found\n');
+    }
+    res.writeHead(200, { 'content-type': TYPES[path.extname(file).slice(1)] ?? 'application/octet-stream' });
+    fs.createReadStream(file).pipe(res);
+  });
+  const clients = new Set();
+  if (stream) {
+    const wss = new WebSocketServer({ noServer: true });
+    server.on('upgrade', (req, sock, head) => {
+      if (new URL(req.url, 'http://x').pathname !== '/api/v1/stream') return sock.destroy();
+      wss.handleUpgrade(req, sock, head, (ws) => {
+        clients.add(ws);
+        ws.on('message', (d) => {
+          const m = JSON.parse(String(d));
+          if (m.type === 'auth') state.auth.push(m.token);
+        });
+        ws.on('close', () => clients.delete(ws));
+        const snapshot = { type: 'snapshot', scene: { ...scene, arm: { ...scene.arm, joints_rad: state.joints } }, joints_rad: state.joints, job: null };
+        ws.send(JSON.stringify(snapshot));
+      });
+    });
+  }
+  const send = (m) => {
+    if (m.type === 'joint_state') state.joints = m.joints_rad;
+    for (const ws of clients) ws.send(JSON.stringify(m));
+  };
+  return new Promise((resolve) => {
+    server.listen(port, '127.0.0.1', () => {
+      const url = `http://127.0.0.1:${server.address().port}/`;
+      resolve({
+        url,
+        state,
+        send,
+        clients,
+        close: () =>
+          new Promise((r) => {
+            for (const ws of clients) ws.terminate();
+            server.closeAllConnections?.();
+            server.close(() => r());
+          }),
+      });
+    });
+  });
+}
+
+if (process.argv[1] === fileURLToPath(import.meta.url)) {
+  const i = process.argv.indexOf('--port');
+  const m = await startMock({ port: i > 0 ? Number(process.argv[i + 1]) : 0, stream: !process.argv.includes('--no-stream') });
+  console.log(`tubedock serving on ${m.url} (mock)`);
+}
