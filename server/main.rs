@@ -40,6 +40,9 @@ enum Command {
     DetectHoles(cli::compute::DetectArgs),
     /// Calibrate the camera from point correspondences (Tsai's method, refined).
     Calibrate(cli::compute::CalibrateArgs),
+    /// API tokens: create (printed once), list, revoke.
+    #[command(subcommand)]
+    Token(cli::token::TokenCommand),
     /// Benchmarks (release builds): they print their measured figures.
     #[command(subcommand)]
     Bench(cli::compute::BenchCommand),
@@ -87,6 +90,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => cli::compute::calibrate(args),
         Command::DetectHoles(args) => cli::compute::detect_holes(args),
         Command::Bench(cmd) => cli::compute::bench(cmd),
+        Command::Token(cmd) => cli::token::run(cmd),
     }
 }
 
@@ -103,6 +107,10 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
             }
             a => format!("http://{a}/"),
         };
+        if let Some(token) = &server.initial_admin_token {
+            println!("first start: created the admin token (shown once, keep it safe): {token}");
+            println!("open the console signed in: {url}#token={token}");
+        }
         println!(
             "tubedock serving on {url} (database {})",
             config.db.display()

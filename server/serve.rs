@@ -16,13 +16,17 @@ use crate::drivers::sim::{SimCell, SimClock};
 use crate::hub::Hub;
 use crate::setup::load_cell;
 use crate::sim::world::TrueWorld;
-use crate::store::Store;
 use crate::store::audit::{self, Actor, AuditEntry};
+use crate::store::tokens::{self, Role, TokenError};
+use crate::store::{Store, StoreError};
 
 /// A server that has bound its address and is serving.
 pub struct RunningServer {
     pub addr: SocketAddr,
     pub store: Store,
+    /// On the first start with no tokens at all, the admin token created so that the first
+    /// operator can sign in (shown once; only its hash is stored).
+    pub initial_admin_token: Option<String>,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
@@ -81,6 +85,26 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             },
         )
     })?;
+    let initial_admin_token = store.with_conn(|c| {
+        if tokens::count(c)? > 0 {
+            return Ok(None);
+        }
+        let token = tokens::create(c, "admin", Role::Admin).map_err(|e| match e {
+            TokenError::Store(e) => e,
+            other => StoreError::Worker(other.to_string()),
+        })?;
+        audit::record(
+            c,
+            &AuditEntry {
+                actor: &Actor::system(),
+                action: "token.create",
+                target: Some("token/admin"),
+                outcome: "ok",
+                details: serde_json::json!({"role": "admin", "reason": "first start with no tokens"}),
+            },
+        )?;
+        Ok(Some(token))
+    })?;
     let publisher = runtime.spawn_joint_publisher();
     let state = AppState {
         store: store.clone(),
@@ -137,6 +161,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     Ok(RunningServer {
         addr,
         store,
+        initial_admin_token,
         stop: Some(stop_tx),
         task,
     })

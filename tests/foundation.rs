@@ -69,7 +69,10 @@ async fn health_migrations_and_audit_of_start_and_stop() {
             "table {t} missing from {tables:?}"
         );
     }
-    assert_eq!(audit_actions(&server.store), vec!["server.start"]);
+    assert_eq!(
+        audit_actions(&server.store),
+        vec!["server.start", "token.create"]
+    );
 
     // The placeholder page is served from the embedded static/ folder.
     let (status, page) = common::http(server.addr, "GET", "/", None).await;
@@ -78,7 +81,10 @@ async fn health_migrations_and_audit_of_start_and_stop() {
 
     server.shutdown().await.unwrap();
     let store = Store::open(&cfg.db).unwrap();
-    assert_eq!(audit_actions(&store), vec!["server.start", "server.stop"]);
+    assert_eq!(
+        audit_actions(&store),
+        vec!["server.start", "token.create", "server.stop"]
+    );
     let journal: String = store
         .with_conn(|c| Ok(c.query_row("PRAGMA journal_mode", [], |r| r.get(0))?))
         .unwrap();
@@ -100,7 +106,13 @@ async fn restart_keeps_rows_and_applies_nothing_twice() {
     let store = Store::open(&cfg.db).unwrap();
     assert_eq!(
         audit_actions(&store),
-        vec!["server.start", "server.stop", "server.start", "server.stop"]
+        vec![
+            "server.start",
+            "token.create",
+            "server.stop",
+            "server.start",
+            "server.stop"
+        ]
     );
     let version: i64 = store
         .with_conn(|c| Ok(c.query_row("PRAGMA user_version", [], |r| r.get(0))?))
@@ -127,10 +139,31 @@ async fn unknown_api_route_is_json_404() {
 }
 
 #[tokio::test]
-async fn scene_urdf_and_stream_snapshot() {
+async fn scene_urdf_and_stream_need_a_token() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+
     let dir = tempfile::tempdir().unwrap();
     let server = tubedock::serve::start(&config(&dir), false).await.unwrap();
+    let token = server
+        .initial_admin_token
+        .clone()
+        .expect("first start creates an admin token");
+    assert!(
+        audit_actions(&server.store).contains(&"token.create".to_string()),
+        "the initial token is audited"
+    );
+    // Without a token: 401 in the error shape, and the refusal is audited.
     let (status, body) = common::http(server.addr, "GET", "/api/v1/scene", None).await;
+    assert_eq!(status, 401, "{}", &body[..body.len().min(300)]);
+    assert!(body.contains("\"unauthorized\""));
+    assert!(
+        audit_actions(&server.store)
+            .iter()
+            .any(|a| a == "GET /api/v1/scene")
+    );
+
+    let (status, body) = common::http_auth(server.addr, "GET", "/api/v1/scene", None, &token).await;
     assert_eq!(status, 200);
     let scene: serde_json::Value = serde_json::from_str(&body).unwrap();
     let holes = scene["tubesheet"]["holes"]["row"].as_array().unwrap().len();
@@ -140,29 +173,45 @@ async fn scene_urdf_and_stream_snapshot() {
         scene["truth"]["holes"]["x_m"].as_array().unwrap().len() == holes,
         "sim truth overlay"
     );
-    let (status, urdf) = common::http(server.addr, "GET", "/api/v1/arm.urdf", None).await;
+    let (status, urdf) =
+        common::http_auth(server.addr, "GET", "/api/v1/arm.urdf", None, &token).await;
     assert_eq!(status, 200);
     assert!(urdf.contains("<robot"));
 
-    // The stream opens with a snapshot.
-    let mut stream = tokio::net::TcpStream::connect(server.addr).await.unwrap();
-    use tokio::io::{AsyncReadExt, AsyncWriteExt};
-    let req = format!(
-        "GET /api/v1/stream HTTP/1.1\r\nHost: {}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\nSec-WebSocket-Key: dGhlIHNhbXBsZSBub25jZQ==\r\nSec-WebSocket-Version: 13\r\n\r\n",
-        server.addr
+    let url = format!("ws://{}/api/v1/stream", server.addr);
+    // A stream client without a valid token is told why and closed.
+    let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    ws.send(Message::Text(
+        r#"{"type":"auth","token":"tdk_nope"}"#.into(),
+    ))
+    .await
+    .unwrap();
+    let refusal = ws.next().await.unwrap().unwrap();
+    assert!(
+        refusal.to_text().unwrap().contains("unauthorized"),
+        "{refusal:?}"
     );
-    stream.write_all(req.as_bytes()).await.unwrap();
-    let mut buf = vec![0u8; 1 << 20];
-    let mut got = Vec::new();
-    while !String::from_utf8_lossy(&got).contains("\"type\":\"snapshot\"") {
-        let n = tokio::time::timeout(std::time::Duration::from_secs(10), stream.read(&mut buf))
-            .await
-            .expect("snapshot within 10 s")
-            .unwrap();
-        assert!(n > 0, "stream closed early");
-        got.extend_from_slice(&buf[..n]);
-    }
-    assert!(String::from_utf8_lossy(&got).starts_with("HTTP/1.1 101"));
-    drop(stream);
+    // With the token: a snapshot first.
+    let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
+    ws.send(Message::Text(
+        serde_json::json!({"type": "auth", "token": token})
+            .to_string()
+            .into(),
+    ))
+    .await
+    .unwrap();
+    let first = tokio::time::timeout(std::time::Duration::from_secs(10), ws.next())
+        .await
+        .expect("snapshot within 10 s")
+        .unwrap()
+        .unwrap();
+    let snap: serde_json::Value = serde_json::from_str(first.to_text().unwrap()).unwrap();
+    assert_eq!(snap["type"], "snapshot");
+    assert_eq!(snap["joints_rad"].as_array().unwrap().len(), 6);
+    drop(ws);
     server.shutdown().await.unwrap();
+    // A second start on the same database creates no new token.
+    let again = tubedock::serve::start(&config(&dir), false).await.unwrap();
+    assert!(again.initial_admin_token.is_none());
+    again.shutdown().await.unwrap();
 }

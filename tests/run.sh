@@ -17,3 +17,6 @@ RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --locked --quiet
 
 step "tests (cargo test)"
 cargo test --locked
+
+step "viewer: rebuild check and browser tests (web/test.sh)"
+TUBEDOCK_BIN="${CARGO_TARGET_DIR:-$(pwd)/target}/debug/tubedock" bash web/test.sh

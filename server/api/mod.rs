@@ -2,6 +2,7 @@
 //! calls on the store (and later the docking layer) and back; each resource module exposes its
 //! own `router()`.
 
+pub mod auth;
 pub mod error;
 pub mod health;
 pub mod scene;

@@ -25,11 +25,14 @@ pub fn router() -> Router<AppState> {
         .route("/arm.urdf", get(get_urdf))
 }
 
-async fn get_scene(State(state): State<AppState>) -> Json<Value> {
+async fn get_scene(_caller: super::auth::Caller, State(state): State<AppState>) -> Json<Value> {
     Json(state.runtime.scene())
 }
 
-async fn get_urdf(State(state): State<AppState>) -> impl IntoResponse {
+async fn get_urdf(
+    _caller: super::auth::Caller,
+    State(state): State<AppState>,
+) -> impl IntoResponse {
     (
         [(header::CONTENT_TYPE, "application/xml")],
         state.runtime.cell.urdf.clone(),

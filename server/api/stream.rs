@@ -1,4 +1,6 @@
-//! `GET /api/v1/stream`: the WebSocket stream. On connect a `snapshot`; then every hub
+//! `GET /api/v1/stream`: the WebSocket stream. The client's first message is
+//! `{"type":"auth","token":"..."}` (browsers cannot set headers on a WebSocket); a client
+//! without a valid token is told why and closed (code 4401). Then a `snapshot`; then every hub
 //! message as a JSON text frame. A client that falls behind skips what it missed and is sent a
 //! fresh snapshot to resynchronise; it never slows the server or other clients.
 
@@ -19,7 +21,50 @@ async fn upgrade(State(state): State<AppState>, ws: WebSocketUpgrade) -> Respons
     ws.on_upgrade(move |socket| serve_client(socket, state))
 }
 
+/// How long a new stream client has to send its token.
+const AUTH_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
+
+/// Waits for `{"type":"auth","token":"..."}`; refuses (and audits) anything else.
+async fn authenticate(socket: &mut WebSocket, state: &AppState) -> Option<super::auth::Caller> {
+    let first = tokio::time::timeout(AUTH_TIMEOUT, socket.recv())
+        .await
+        .ok()??
+        .ok()?;
+    let token = match first {
+        Message::Text(t) => serde_json::from_str::<serde_json::Value>(&t)
+            .ok()
+            .filter(|v| v["type"] == "auth")
+            .and_then(|v| v["token"].as_str().map(str::to_string)),
+        _ => None,
+    };
+    let caller = match token {
+        Some(t) => super::auth::verify_token(state, t).await.ok().flatten(),
+        None => None,
+    };
+    if caller.is_none() {
+        let anonymous = crate::store::audit::Actor {
+            name: "anonymous".into(),
+            role: None,
+        };
+        super::auth::audit_refusal(state, anonymous, "GET /api/v1/stream", "401 no valid token")
+            .await;
+        let refusal = serde_json::json!({"type": "error", "error": {"code": "unauthorized",
+            "message": "send {\"type\":\"auth\",\"token\":\"...\"} first with a valid token"}});
+        let _ = socket.send(Message::Text(refusal.to_string().into())).await;
+        let _ = socket
+            .send(Message::Close(Some(axum::extract::ws::CloseFrame {
+                code: 4401,
+                reason: "unauthorized".into(),
+            })))
+            .await;
+    }
+    caller
+}
+
 async fn serve_client(mut socket: WebSocket, state: AppState) {
+    if authenticate(&mut socket, &state).await.is_none() {
+        return;
+    }
     let runtime = state.runtime.clone();
     let mut rx = runtime.hub.subscribe();
     if socket

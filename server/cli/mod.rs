@@ -2,3 +2,4 @@
 
 pub mod compute;
 pub mod scenario;
+pub mod token;

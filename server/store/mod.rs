@@ -10,6 +10,7 @@
 
 pub mod audit;
 pub mod models;
+pub mod tokens;
 
 use std::path::{Path, PathBuf};
 use std::sync::{Arc, Mutex};

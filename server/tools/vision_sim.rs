@@ -7,7 +7,10 @@
 //! distortion and perspective that is not the projection of the hole's centre, by up to
 //! ~0.5 px — which is why the model is updated in plane mode); plane mode is judged against
 //! the true hole centre, in the tangent plane of the true face at the hole under the camera,
-//! using the true intrinsics (the active calibration stands in for them once it lands).
+//! using the true intrinsics (the active calibration stands in for them once it lands). For
+//! the neighbouring holes, which lie off that plane on the bowed face, the reference is where
+//! the camera ray through their true centre meets the plane (the detector's own error); the
+//! hole under the camera is also reported alone against its true centre.
 
 use std::time::Instant;
 
@@ -42,6 +45,7 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
     let (mut holes, mut detected, mut fps, mut not_open_as_open) = (0usize, 0usize, 0usize, 0usize);
     let (mut err_px, mut err_px_projected, mut err_mm, mut ms) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut err_center_mm = Vec::new();
     let mut ws = Workspace::default();
     let reference = s.placement.reference_hole;
     for i in 0..images {
@@ -91,9 +95,17 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
         let rot = UnitQuaternion::rotation_between(&Vector3::z(), &normal).unwrap_or_default();
         let ts_from_plane = Isometry3::from_parts(origin.coords.into(), rot);
         let plane_from_camera = ts_from_plane.inverse() * ts_from_camera;
+        // Where the detector should put a hole given its plane: the camera ray through the
+        // hole's true centre (on the bowed face) meets the plane there. The hole under the
+        // camera lies on the plane itself, so for it this is its true centre.
+        let camera_in_plane = plane_from_camera * Point3::origin();
         let plane_of = |x: f64, y: f64| -> Option<Point3<f64>> {
-            let p = world.face_point_in_tubesheet(x, y)?;
-            Some(ts_from_plane.inverse() * p)
+            let p = ts_from_plane.inverse() * world.face_point_in_tubesheet(x, y)?;
+            let d = p - camera_in_plane;
+            if d.z.abs() < 1e-12 {
+                return None;
+            }
+            Some(camera_in_plane + d * (-camera_in_plane.z / d.z))
         };
 
         let t0 = Instant::now();
@@ -162,6 +174,9 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
                     .fold(f64::INFINITY, f64::min);
                 if best < s.grid.spec.pitch_m / 2.0 {
                     err_mm.push(best * 1e3);
+                    if HoleId::new(t.row as u16, t.col as u16) == hole {
+                        err_center_mm.push(best * 1e3);
+                    }
                 }
             }
         }
@@ -195,6 +210,7 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
         "center_err_vs_projected_centre_px_p95": percentile(&mut err_px_projected, 0.95),
         "plane_err_mm_mean": mean(&err_mm),
         "plane_err_mm_p95": percentile(&mut err_mm, 0.95),
+        "plane_err_hole_under_camera_mm_p95": percentile(&mut err_center_mm, 0.95),
         "ms_median": percentile(&mut ms, 0.5),
     }))
 }

@@ -20,14 +20,15 @@ export function buildEnvironment(env: SceneEnvironment, ts: SceneTubesheet): THR
     }
     const bowl = new THREE.Mesh(
       new THREE.SphereGeometry(env.bowl.radius_m, 64, 32),
-      new THREE.MeshStandardMaterial({
+      // Unlit: the shell covers much of the screen, and lit translucent layers are costly on
+      // software GL; the rim and the latitude rings give its shape.
+      new THREE.MeshBasicMaterial({
         color: '#7f8c99',
-        metalness: 0.1,
-        roughness: 0.8,
         transparent: true,
-        opacity: 0.16,
+        opacity: 0.1,
         depthWrite: false,
         side: THREE.DoubleSide,
+        forceSinglePass: true,
         clippingPlanes: planes,
       }),
     );
@@ -43,6 +44,18 @@ export function buildEnvironment(env: SceneEnvironment, ts: SceneTubesheet): THR
     );
     rim.position.set(cx, cy, cz);
     group.add(rim);
+    for (const deg of [30, 60]) {
+      const a = THREE.MathUtils.degToRad(deg);
+      const r = env.bowl.radius_m * Math.cos(a);
+      const ring = new THREE.LineLoop(
+        new THREE.BufferGeometry().setFromPoints(
+          new THREE.EllipseCurve(0, 0, r, r).getPoints(96).map((q) => new THREE.Vector3(q.x, q.y, 0)),
+        ),
+        new THREE.LineBasicMaterial({ color: '#55616e', clippingPlanes: planes.slice(1) }),
+      );
+      ring.position.set(cx, cy, cz - env.bowl.radius_m * Math.sin(a));
+      group.add(ring);
+    }
 
     if (env.divider) {
       // The divider: its plane's half-disc inside the bowl, below the face.
@@ -60,7 +73,7 @@ export function buildEnvironment(env: SceneEnvironment, ts: SceneTubesheet): THR
           const w = new THREE.Vector3().crossVectors(n, u).normalize();
           const divider = new THREE.Mesh(
             new THREE.CircleGeometry(Math.sqrt(r2), 64, Math.PI, Math.PI),
-            new THREE.MeshStandardMaterial({
+            new THREE.MeshBasicMaterial({
               color: '#8b6f4e',
               transparent: true,
               opacity: 0.22,

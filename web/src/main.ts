@@ -433,7 +433,8 @@ $('cmd-move').addEventListener('click', () => {
 $('estop').addEventListener('click', async () => {
   const r = await api('POST', '/api/v1/estop', {});
   if (r.ok) toast('E-STOP sent: the arm is stopping', 'ok');
-  else toast(`E-STOP: ${r.error?.message ?? 'failed'}${r.status ? ` (${r.status})` : ''}`, 'error', 15000);
+  else if (r.status === 403) setReadOnly(true);
+  if (!r.ok) toast(`E-STOP: ${r.error?.message ?? 'failed'}${r.status ? ` (${r.status})` : ''}`, 'error', 15000);
 });
 $<HTMLInputElement>('pick-mode').addEventListener('change', (e) => (ui.picking = (e.target as HTMLInputElement).checked));
 $('pick-site').addEventListener('click', () => viewer.data && usePicks(siteIndices(viewer.data)));
@@ -450,10 +451,11 @@ function renderSignin(): void {
   const t = getToken();
   $('signin').innerHTML = t
     ? `<span class="muted">signed in with token …${esc(t.slice(-4))}</span> <button id="signout" class="small">sign out</button>`
-    : `<input type="password" id="token-input" placeholder="API token" autocomplete="off"> <button id="signin-btn" class="small">sign in</button>`;
+    : `<form id="signin-form" class="row"><input type="password" id="token-input" placeholder="API token" autocomplete="off"> <button class="small">sign in</button></form>`;
   if (t) $('signout').addEventListener('click', () => (setToken(null), setReadOnly(false), renderSignin()));
   else
-    $('signin-btn').addEventListener('click', () => {
+    $('signin-form').addEventListener('submit', (ev) => {
+      ev.preventDefault();
       setToken($<HTMLInputElement>('token-input').value);
       setReadOnly(false);
       renderSignin();
@@ -467,7 +469,13 @@ function onJob(e: JobEvent): void {
   $('job').className = 'job';
   $('job').innerHTML = `<div><b>${esc(e.kind)}</b> job ${esc(e.job_id)} · <span class="st-${esc(e.state)}">${esc(e.state)}</span></div>
     <div>phase: <span id="job-phase">${esc(e.phase)}</span> · <span id="job-progress">${pct}%</span></div>
-    <div class="bar"><div style="width:${pct}%"></div></div><div class="muted">${esc(e.message)}</div>`;
+    <div class="bar"><div style="width:${pct}%"></div></div><div class="muted">${esc(e.message)}</div>
+    ${isFinal(e.state) ? '' : `<button id="job-cancel" class="small"${ui.readOnly ? ' disabled' : ''}>cancel job</button>`}`;
+  $('job-cancel')?.addEventListener('click', async () => {
+    const r = await api('POST', `/api/v1/jobs/${encodeURIComponent(String(e.job_id))}/cancel`, {});
+    if (!r.ok) reportApi('cancel', r);
+    else toast(`cancel sent for job ${e.job_id}`, 'ok');
+  });
   const p = $('prompt');
   if (e.prompt && !isFinal(e.state)) {
     p.hidden = false;

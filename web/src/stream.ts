@@ -138,9 +138,15 @@ export class Link {
   }
 }
 
+/** The bearer header for the server's read routes (every route but health needs a token). */
+function authHeaders(): Record<string, string> {
+  const t = getToken();
+  return t ? { Authorization: `Bearer ${t}` } : {};
+}
+
 async function fetchJson<T = unknown>(path: string): Promise<T | null> {
   try {
-    const r = await fetch(path, { cache: 'no-store' });
+    const r = await fetch(path, { cache: 'no-store', headers: authHeaders() });
     return r.ok ? ((await r.json()) as T) : null;
   } catch {
     return null;
@@ -149,7 +155,7 @@ async function fetchJson<T = unknown>(path: string): Promise<T | null> {
 
 async function fetchText(path: string): Promise<string | null> {
   try {
-    const r = await fetch(path, { cache: 'no-store' });
+    const r = await fetch(path, { cache: 'no-store', headers: authHeaders() });
     return r.ok ? await r.text() : null;
   } catch {
     return null;

@@ -58,10 +58,8 @@ export class TubesheetView {
     const shape = faceShape(ts);
     this.face = new THREE.Mesh(
       new THREE.ShapeGeometry(shape, 96),
-      new THREE.MeshStandardMaterial({
+      new THREE.MeshLambertMaterial({
         color: '#aeb6bf',
-        metalness: 0.35,
-        roughness: 0.55,
         side: THREE.DoubleSide,
         polygonOffset: true,
         polygonOffsetFactor: 1,
@@ -79,12 +77,12 @@ export class TubesheetView {
     edges.name = 'tubesheet outline';
     this.group.add(edges);
 
-    // Every hole: one InstancedMesh of unit discs, scaled to each hole's radius.
+    // Every hole: one InstancedMesh of unit quads cut to discs by an alpha mask (two triangles
+    // a hole keeps thousands cheap even on software GL), scaled to each hole's radius.
     const n = ts.holes.row.length;
-    const disc = new THREE.CircleGeometry(1, 20);
     this.holes = new THREE.InstancedMesh(
-      disc,
-      new THREE.MeshBasicMaterial({ side: THREE.DoubleSide }),
+      new THREE.PlaneGeometry(2, 2),
+      new THREE.MeshBasicMaterial({ side: THREE.DoubleSide, alphaMap: discMask(), alphaTest: 0.5 }),
       Math.max(n, 1),
     );
     this.holes.name = 'holes';
@@ -242,6 +240,25 @@ export class TubesheetView {
     this.truthMarkers = markers;
     this.truthGroup.add(markers);
   }
+}
+
+let mask: THREE.DataTexture | null = null;
+/** A disc as an alpha mask (green channel, as three's alphaMap reads it), made once. */
+function discMask(): THREE.DataTexture {
+  if (mask) return mask;
+  const N = 64;
+  const data = new Uint8Array(N * N * 4);
+  for (let y = 0; y < N; y++)
+    for (let x = 0; x < N; x++) {
+      const d = Math.hypot(x + 0.5 - N / 2, y + 0.5 - N / 2) / (N / 2);
+      const a = Math.round(255 * Math.max(0, Math.min(1, (1 - d) * N * 0.5 + 0.5)));
+      data.set([a, a, a, 255], (y * N + x) * 4);
+    }
+  mask = new THREE.DataTexture(data, N, N);
+  mask.magFilter = THREE.LinearFilter;
+  mask.minFilter = THREE.LinearFilter;
+  mask.needsUpdate = true;
+  return mask;
 }
 
 /** The face outline: the disc of the channel head cut at the divider (tubesheet x, y). */

@@ -27,9 +27,11 @@ export const CHROMIUM_ARGS = [
 /**
  * Starts `BIN serve --addr 127.0.0.1:PORT --db DB` (BIN: TUBEDOCK_BIN, default the debug build;
  * a path ending in .mjs runs under node, e.g. test/mock-server.mjs) and waits for the line
- * "tubedock serving on http://...". Returns { url, port, stop() } (stop sends SIGTERM).
+ * "tubedock serving on http://...". Returns { url (with `#token=` when a token is known),
+ * base, token, port, stop() } (stop sends SIGTERM). A first start prints the admin token;
+ * pass `token` to reuse it when restarting on the same database.
  */
-export async function startServer({ bin = process.env.TUBEDOCK_BIN ?? path.join(REPO, 'target/debug/tubedock'), port = 0, db, args = [] } = {}) {
+export async function startServer({ bin = process.env.TUBEDOCK_BIN ?? path.join(REPO, 'target/debug/tubedock'), port = 0, db, args = [], token } = {}) {
   const dir = db ? path.dirname(db) : fs.mkdtempSync(path.join(os.tmpdir(), 'tubedock-e2e-'));
   db ??= path.join(dir, 't.db');
   const serveArgs = ['serve', '--addr', `127.0.0.1:${port}`, '--db', db, ...args];
@@ -46,6 +48,9 @@ export async function startServer({ bin = process.env.TUBEDOCK_BIN ?? path.join(
       const m = /tubedock serving on (http:\/\/\S+?)\/?(\s|$)/.exec(out);
       if (m) {
         clearTimeout(timer);
+        // A first start on an empty database prints its admin token before the URL.
+        const t = /admin token \(shown once[^:]*: (tdk_[0-9a-f]+)/.exec(out);
+        token = t ? t[1] : token;
         resolve(`${m[1]}/`);
       }
     });
@@ -57,7 +62,10 @@ export async function startServer({ bin = process.env.TUBEDOCK_BIN ?? path.join(
   child.stdout.resume();
   const exited = new Promise((r) => child.on('exit', r));
   return {
-    url,
+    // The console's sign-in link: the token travels in the fragment, never to the server.
+    url: token ? `${url}#token=${token}` : url,
+    base: url,
+    token,
     db,
     port: Number(new URL(url).port),
     stderr: () => stderr,

@@ -3,7 +3,7 @@
 // side of the stream (joint states, trajectories, sensor messages, reconnection) before or
 // beside the real server. Not a simulator: it replays what a test tells it to send.
 //
-//   node test/mock-server.mjs [--port N] [--no-stream]    prints "tubedock serving on http://127.0.0.1:N/"
+//   node test/mock-server.mjs [--port N | serve --addr 127.0.0.1:N --db IGNORED] [--no-stream]    prints "tubedock serving on http://127.0.0.1:N/"
 import http from 'node:http';
 import fs from 'node:fs';
 import path from 'node:path';
@@ -14,10 +14,20 @@ const here = path.dirname(fileURLToPath(import.meta.url));
 const STATIC = path.resolve(here, '../../static');
 const TYPES = { html: 'text/html; charset=utf-8', js: 'text/javascript', css: 'text/css', png: 'image/png', json: 'application/json' };
 
-export function startMock({ port = 0, stream = true } = {}) {
+export function startMock({ port = 0, stream = true, truth = false } = {}) {
   const scene = JSON.parse(fs.readFileSync(path.join(here, 'fixtures/scene.json'), 'utf8'));
   const urdf = fs.readFileSync(path.join(here, 'fixtures/arm.urdf'), 'utf8');
-  const state = { joints: [...scene.arm.joints_rad], auth: [], jobs: [], estops: 0 };
+  if (truth) {
+    // A made-up truth: the sheet 2 mm higher, bowed, each hole 1 mm off along x.
+    const ts = scene.tubesheet;
+    const t = ts.base_from_tubesheet.translation;
+    scene.truth = {
+      base_from_tubesheet: { ...ts.base_from_tubesheet, translation: [t[0], t[1], t[2] + 0.002] },
+      bow: { center_xy_m: [1.46, 0.7], radius_m: 40 },
+      holes: { x_m: ts.holes.x_m.map((x) => x + 0.001), y_m: [...ts.holes.y_m] },
+    };
+  }
+  const state = { joints: [...scene.arm.joints_rad], auth: [], firstMessages: [], jobs: [], answers: [], estops: 0 };
   const json = (res, code, body) => {
     res.writeHead(code, { 'content-type': 'application/json' });
     res.end(JSON.stringify(body));
@@ -42,6 +52,16 @@ export function startMock({ port = 0, stream = true } = {}) {
       return;
     }
     if (p === '/api/v1/jobs') return json(res, 200, { jobs: state.jobs.map(({ auth, ...j }) => j) });
+    const answer = /^\/api\/v1\/jobs\/([^/]+)\/answer$/.exec(p);
+    if (answer && req.method === 'POST') {
+      let body = '';
+      req.on('data', (c) => (body += c));
+      req.on('end', () => {
+        state.answers.push({ job: answer[1], ...JSON.parse(body || '{}') });
+        json(res, 200, { ok: true });
+      });
+      return;
+    }
     if (p === '/api/v1/estop') {
       state.estops++;
       return json(res, 403, { error: { code: 'forbidden', message: 'mock: this token is read-only' } });
@@ -62,8 +82,11 @@ export function startMock({ port = 0, stream = true } = {}) {
       if (new URL(req.url, 'http://x').pathname !== '/api/v1/stream') return sock.destroy();
       wss.handleUpgrade(req, sock, head, (ws) => {
         clients.add(ws);
+        let first = true;
         ws.on('message', (d) => {
           const m = JSON.parse(String(d));
+          if (first) state.firstMessages.push(m);
+          first = false;
           if (m.type === 'auth') state.auth.push(m.token);
         });
         ws.on('close', () => clients.delete(ws));
@@ -96,7 +119,14 @@ export function startMock({ port = 0, stream = true } = {}) {
 }
 
 if (process.argv[1] === fileURLToPath(import.meta.url)) {
+  // Accepts the real server's `serve --addr HOST:PORT --db PATH` too (the tests start either).
+  const a = process.argv.indexOf('--addr');
   const i = process.argv.indexOf('--port');
-  const m = await startMock({ port: i > 0 ? Number(process.argv[i + 1]) : 0, stream: !process.argv.includes('--no-stream') });
+  const port = a > 0 ? Number(process.argv[a + 1].split(':').pop()) : i > 0 ? Number(process.argv[i + 1]) : 0;
+  const m = await startMock({ port, stream: !process.argv.includes('--no-stream') && !process.env.MOCK_NO_STREAM, truth: process.argv.includes('--truth') });
+  process.on('SIGTERM', async () => {
+    await m.close();
+    process.exit(0);
+  });
   console.log(`tubedock serving on ${m.url} (mock)`);
 }

@@ -25,6 +25,7 @@ pub(crate) mod circle;
 pub(crate) mod hough;
 pub mod matching;
 pub mod synth;
+pub mod update;
 
 use nalgebra::{Isometry3, Matrix2, Point2, Point3};
 

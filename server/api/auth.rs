@@ -1,0 +1,140 @@
+//! Authentication: `Authorization: Bearer <token>` on every API route except health; the
+//! WebSocket stream takes the same token as its first message. Refusals (401, 403) are
+//! audited with who tried what.
+
+use axum::extract::{FromRef, FromRequestParts};
+use axum::http::StatusCode;
+use axum::http::request::Parts;
+
+use super::{ApiError, AppState};
+use crate::store::audit::{self, Actor, AuditEntry};
+use crate::store::tokens::{self, Role};
+
+/// The authenticated caller of a request.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Caller {
+    pub name: String,
+    pub role: Role,
+}
+
+impl Caller {
+    pub fn actor(&self) -> Actor {
+        Actor {
+            name: self.name.clone(),
+            role: Some(self.role.as_str().to_string()),
+        }
+    }
+
+    /// Refuses (403, audited) unless the caller's role is at least `needed`.
+    pub async fn require(
+        &self,
+        state: &AppState,
+        needed: Role,
+        action: &str,
+    ) -> Result<(), ApiError> {
+        if self.role >= needed {
+            return Ok(());
+        }
+        let message = format!(
+            "{} (role {}) may not {action}: it needs role {} or above",
+            self.name,
+            self.role.as_str(),
+            needed.as_str()
+        );
+        audit_refusal(state, self.actor(), action, "403 forbidden").await;
+        Err(ApiError::new(StatusCode::FORBIDDEN, "forbidden", message))
+    }
+}
+
+/// Writes a refused call to the audit log (its own failure is logged, not returned).
+pub async fn audit_refusal(state: &AppState, actor: Actor, action: &str, outcome: &str) {
+    let action = action.to_string();
+    let outcome = outcome.to_string();
+    let result = state
+        .store
+        .call(move |c| {
+            audit::record(
+                c,
+                &AuditEntry {
+                    actor: &actor,
+                    action: &action,
+                    target: None,
+                    outcome: &outcome,
+                    details: serde_json::json!({}),
+                },
+            )
+        })
+        .await;
+    if let Err(e) = result {
+        tracing::error!(error = %e, "could not audit a refused call");
+    }
+}
+
+/// Looks a token up; `None` when it is unknown or revoked.
+pub async fn verify_token(state: &AppState, token: String) -> Result<Option<Caller>, ApiError> {
+    let found = state.store.call(move |c| tokens::verify(c, &token)).await?;
+    Ok(found.map(|(name, role)| Caller { name, role }))
+}
+
+impl<S> FromRequestParts<S> for Caller
+where
+    AppState: FromRef<S>,
+    S: Send + Sync,
+{
+    type Rejection = ApiError;
+
+    async fn from_request_parts(parts: &mut Parts, state: &S) -> Result<Self, Self::Rejection> {
+        let state = AppState::from_ref(state);
+        // Inside the nested `/api/v1` router the URI has lost its prefix; the original has it.
+        let path = parts
+            .extensions
+            .get::<axum::extract::OriginalUri>()
+            .map(|u| u.0.path().to_string())
+            .unwrap_or_else(|| parts.uri.path().to_string());
+        let action = format!("{} {path}", parts.method);
+        let header = parts
+            .headers
+            .get(axum::http::header::AUTHORIZATION)
+            .and_then(|v| v.to_str().ok());
+        let Some(token) = header
+            .and_then(|h| h.strip_prefix("Bearer "))
+            .map(str::trim)
+        else {
+            audit_refusal(
+                &state,
+                Actor {
+                    name: "anonymous".into(),
+                    role: None,
+                },
+                &action,
+                "401 no token",
+            )
+            .await;
+            return Err(ApiError::new(
+                StatusCode::UNAUTHORIZED,
+                "unauthorized",
+                "this route needs a token: send `Authorization: Bearer <token>` (create one with `tubedock token create`)",
+            ));
+        };
+        match verify_token(&state, token.to_string()).await? {
+            Some(caller) => Ok(caller),
+            None => {
+                audit_refusal(
+                    &state,
+                    Actor {
+                        name: "anonymous".into(),
+                        role: None,
+                    },
+                    &action,
+                    "401 unknown or revoked token",
+                )
+                .await;
+                Err(ApiError::new(
+                    StatusCode::UNAUTHORIZED,
+                    "unauthorized",
+                    "the token is unknown or revoked",
+                ))
+            }
+        }
+    }
+}

@@ -1,0 +1,193 @@
+// Browser tests of the viewer against the real server: `TUBEDOCK_BIN serve` on a free port
+// (default /work/main/target/debug/tubedock relative to the repo: target/debug/tubedock), driven
+// in Debian's headless Chromium by playwright-core. Run: node --test test/e2e.mjs (web/test.sh).
+// Artifacts: test-artifacts/viewer.png and test-artifacts/frame-times.json at the repo root.
+import { test, before, after } from 'node:test';
+import assert from 'node:assert/strict';
+import fs from 'node:fs';
+import path from 'node:path';
+import {
+  ARTIFACTS, collectErrors, decodePng, hasRoute, launchBrowser, openViewer, pixelStats, sleep, startServer,
+} from './lib.mjs';
+
+const BACKGROUND_RGB = [0x16, 0x1b, 0x22]; // src/viewer.ts BACKGROUND
+let server;
+let browser;
+let scene;
+let streamServed;
+
+before(async () => {
+  fs.mkdirSync(ARTIFACTS, { recursive: true });
+  server = await startServer();
+  const r = await fetch(new URL('api/v1/scene', server.base), { headers: { Authorization: `Bearer ${server.token}` } });
+  assert.equal(r.status, 200, `GET /api/v1/scene answered ${r.status}: the viewer needs it`);
+  scene = await r.json();
+  streamServed = await hasRoute(server.url, 'api/v1/stream');
+  browser = await launchBrowser();
+});
+
+after(async () => {
+  await browser?.close();
+  await server?.stop();
+});
+
+/** Console errors that are not the known absence of routes the server does not serve yet. */
+function unexpected(errors) {
+  return errors.filter((e) => streamServed || !/api\/v1\/stream/.test(`${e.text} ${e.url}`));
+}
+
+test('the page loads with every hole and no console errors', async () => {
+  const page = await browser.context.newPage();
+  const errors = collectErrors(page);
+  await openViewer(page, server.url);
+  await sleep(1500); // let the first frames, the stream attempt and the health watch run
+  const st = await page.evaluate(() => window.tubedock.state());
+  assert.equal(st.holes, scene.tubesheet.holes.row.length, 'one instance per hole');
+  assert.ok(st.holes > 1000, `thousands of holes expected, the scene has ${st.holes}`);
+  assert.match(st.connection, /^(live|scene-only)$/);
+  assert.deepEqual(unexpected(errors), [], 'console errors');
+  assert.equal(await page.locator('#estop').isVisible(), true, 'E-STOP always visible');
+  await page.close();
+});
+
+test('the WebGL canvas is not blank', async () => {
+  const page = await browser.context.newPage();
+  await openViewer(page, server.url);
+  await page.evaluate(() => window.tubedock.setView('overview'));
+  await sleep(800);
+  const shot = await page.locator('#view').screenshot();
+  const stats = pixelStats(decodePng(shot), BACKGROUND_RGB);
+  console.log(`canvas: ${(stats.nonBackground * 100).toFixed(1)}% non-background pixels, ${stats.distinctColours} distinct colours`);
+  assert.ok(stats.nonBackground > 0.2, `only ${(stats.nonBackground * 100).toFixed(1)}% of the canvas is drawn`);
+  assert.ok(stats.distinctColours >= 12, `only ${stats.distinctColours} distinct colours`);
+  await page.screenshot({ path: path.join(ARTIFACTS, 'viewer.png') });
+  await page.close();
+});
+
+test('clicking a hole shows its row and column', async () => {
+  const page = await browser.context.newPage();
+  await openViewer(page, server.url);
+  const h = scene.tubesheet.holes;
+  // Holes away from the docking site (where a docked end effector would hide them from below),
+  // each seen from 0.3 m below; then its neighbour one pitch away in the same view.
+  const mid = Math.floor(h.row.length / 2);
+  const picks = [0, mid, h.row.length - 1].map((i) => ({ row: h.row[i], col: h.col[i] }));
+  for (const { row, col } of picks) {
+    assert.ok(await page.evaluate(([r, c]) => window.tubedock.viewHole(r, c, 0.3), [row, col]));
+    await sleep(300);
+    for (const [r, c] of [[row, col], [row, col + 1], [row, col - 1]]) {
+      const at = await page.evaluate(([r, c]) => window.tubedock.holeScreen(r, c), [r, c]);
+      if (!at) continue; // no such neighbour at the edge of the sheet
+      await page.mouse.click(at.x, at.y);
+      await page.waitForFunction((name) => document.getElementById('hole-name')?.textContent === name, `R${r}C${c}`, { timeout: 3000 });
+    }
+  }
+  await page.close();
+});
+
+test('two clicks measure a distance', async () => {
+  const page = await browser.context.newPage();
+  await openViewer(page, server.url);
+  const h = scene.tubesheet.holes;
+  const i = Math.floor(h.row.length / 2);
+  const [row, col] = [h.row[i], h.col[i]];
+  await page.evaluate(([r, c]) => window.tubedock.viewHole(r, c, 0.4), [row, col]);
+  await page.locator('#measure').check();
+  await sleep(300);
+  for (const c of [col, col + 2]) {
+    const at = await page.evaluate(([r, c]) => window.tubedock.holeScreen(r, c), [row, c]);
+    await page.mouse.click(at.x, at.y);
+  }
+  const expected = Math.hypot(h.x_m[i + 2] - h.x_m[i], h.y_m[i + 2] - h.y_m[i]) * 1000;
+  const text = await page.locator('#measure-distance').textContent();
+  assert.equal(text.split(' ')[0], expected.toFixed(1), `measured "${text}"`);
+  await page.close();
+});
+
+test('frame time with the full tubesheet', async () => {
+  const page = await browser.context.newPage();
+  await openViewer(page, server.url);
+  await page.evaluate(() => window.tubedock.setView('overview'));
+  await sleep(500);
+  const ft = await page.evaluate(() => window.tubedock.measureFrames(2000));
+  const holes = scene.tubesheet.holes.row.length;
+  const line = `frame time (${holes} holes, 1400x850, headless Chromium + SwiftShader): median ${ft.median_ms.toFixed(1)} ms, p95 ${ft.p95_ms.toFixed(1)} ms over ${ft.frames} frames (render() CPU ${ft.mean_render_cpu_ms.toFixed(1)} ms)`;
+  console.log(line);
+  fs.writeFileSync(path.join(ARTIFACTS, 'frame-times.json'), JSON.stringify({ holes, ...ft, note: line }, null, 2) + '\n');
+  assert.ok(ft.frames >= 5, 'the render loop ran');
+  await page.close();
+});
+
+test('the page reconnects and resynchronises after the server restarts', async () => {
+  const page = await browser.context.newPage();
+  await openViewer(page, server.url);
+  const before = await page.evaluate(() => window.tubedock.state());
+  const port = server.port;
+  await server.stop();
+  await page.waitForFunction(() => window.tubedock.state().connection === 'reconnecting', null, { timeout: 15000 });
+  assert.equal(await page.locator('#conn').textContent(), 'reconnecting…');
+  server = await startServer({ port, db: server.db, token: server.token });
+  await page.waitForFunction(
+    (n) => {
+      const s = window.tubedock.state();
+      return s.syncs > n && (s.connection === 'live' || s.connection === 'scene-only');
+    },
+    before.syncs,
+    { timeout: 30000 },
+  );
+  const st = await page.evaluate(() => window.tubedock.state());
+  assert.equal(st.holes, scene.tubesheet.holes.row.length);
+  assert.match(await page.locator('#conn').textContent(), /^live/);
+  await page.close();
+});
+
+// ---- waiting for the server's jobs (docking procedures, REST jobs and e-stop) -----------------
+// Remove `skip` when POST /api/v1/jobs runs autodock in simulation and POST /api/v1/estop stops
+// a move; both need the stream's job_event and joint_state messages (web/PROTOCOL.md).
+
+test('autodock from the console runs to success while the page shows progress', { skip: 'needs the server\'s jobs (POST /api/v1/jobs autodock) and the stream\'s job_event/joint_state' }, async () => {
+  const page = await browser.context.newPage();
+  const errors = collectErrors(page);
+  await openViewer(page, server.url);
+  const start = await page.evaluate(() => window.tubedock.state().joints);
+  await page.locator('#cmd-autodock').click();
+  await page.waitForFunction(() => /^\d+%$/.test(document.getElementById('job-progress')?.textContent ?? ''), null, { timeout: 30000 });
+  const seen = new Set();
+  const deadline = Date.now() + 10 * 60 * 1000;
+  let st;
+  for (;;) {
+    st = await page.evaluate(() => window.tubedock.state());
+    if (st.job?.phase) seen.add(st.job.phase);
+    if (st.job && /^(succeeded|failed|cancelled|aborted)$/.test(st.job.state)) break;
+    if (st.job?.prompt) await page.locator('#prompt button[data-answer="confirm"]').click();
+    assert.ok(Date.now() < deadline, 'autodock did not finish in 10 minutes');
+    await sleep(500);
+  }
+  assert.equal(st.job.state, 'succeeded', `autodock ended ${st.job.state}: ${st.job.message}`);
+  assert.ok(seen.size >= 2, `progress shown through phases: ${[...seen].join(', ')}`);
+  assert.ok(st.joints.some((q, j) => Math.abs(q - start[j]) > 0.01), 'the arm\'s joints changed');
+  await page.evaluate(() => window.tubedock.setView('below'));
+  await sleep(500);
+  await page.screenshot({ path: path.join(ARTIFACTS, 'docked.png') });
+  assert.deepEqual(errors, []);
+  await page.close();
+});
+
+test('e-stop from the page stops a move', { skip: 'needs the server\'s jobs (POST /api/v1/jobs move) and POST /api/v1/estop' }, async () => {
+  const page = await browser.context.newPage();
+  await openViewer(page, server.url);
+  // A long move: joint 1 to the far side.
+  await page.locator('#move-current').click();
+  await page.locator('#move-form input').first().fill('60');
+  await page.locator('#cmd-move').click();
+  await page.waitForFunction(() => window.tubedock.state().job?.state === 'running', null, { timeout: 30000 });
+  await sleep(500);
+  await page.locator('#estop').click();
+  await page.waitForFunction(() => /^(failed|aborted|cancelled)$/.test(window.tubedock.state().job?.state ?? ''), null, { timeout: 10000 });
+  const a = await page.evaluate(() => window.tubedock.state().joints);
+  await sleep(1000);
+  const b = await page.evaluate(() => window.tubedock.state().joints);
+  assert.ok(a.every((q, j) => Math.abs(q - b[j]) < 1e-3), 'the arm stays stopped after e-stop');
+  assert.ok(Math.abs(b[0] - Math.PI / 3) > 0.05, 'the move did not complete');
+  await page.close();
+});
