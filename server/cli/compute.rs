@@ -110,7 +110,7 @@ pub enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
-    /// Monte Carlo trials of a range-sensing phase.
+    /// Monte Carlo trials of the range-sensing phase on the simulator (or the toy truth).
     Range {
         #[arg(long, default_value_t = 1000)]
         trials: usize,
@@ -119,9 +119,16 @@ pub enum BenchCommand {
         /// Bow of the true face, degrees.
         #[arg(long, default_value_t = 0.0)]
         bow_deg: f64,
-        /// Inject gross errors (footprints on holes).
+        /// With --toy: inject gross errors (footprints on holes). The simulator's holes
+        /// make them anyway.
         #[arg(long)]
         gross: bool,
+        /// Use the harness's toy truth instead of the simulator.
+        #[arg(long)]
+        toy: bool,
+        /// Leave the arm's calibration errors out of the reported covariance (diagnostic).
+        #[arg(long)]
+        no_arm_calibration: bool,
         #[arg(long)]
         json: bool,
     },
@@ -256,10 +263,21 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             seed,
             bow_deg,
             gross,
+            toy,
+            no_arm_calibration,
             json,
         } => {
-            let doc = tools::range::try_monte_carlo(trials, seed, bow_deg, gross)
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let doc = if toy {
+                tools::range::try_monte_carlo(trials, seed, bow_deg, gross)
+            } else {
+                let cell = tubedock::setup::load_cell(None)?;
+                let mut config = tubedock::docking::ranging::RangeConfig::default();
+                if no_arm_calibration {
+                    config.arm_calibration = None;
+                }
+                tools::range_sim::bench_range_sim(&cell, trials, seed, bow_deg, &config)
+            }
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
             print(&doc, json)
         }
     }

@@ -1,6 +1,9 @@
 //! The running cell: the scenario, the arm model, the hardware behind the driver traits, the
 //! current tubesheet model, and the tasks that publish what the hardware reports to the hub.
 //! The one place that owns these tasks and channels (docking procedures will run here).
+//! The procedures' sans-I/O cores live in submodules: [`ranging`] (range sensing, report §6.1).
+
+pub mod ranging;
 
 use std::sync::{Arc, RwLock};
 

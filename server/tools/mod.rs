@@ -5,6 +5,7 @@
 pub mod calibration;
 pub mod plan;
 pub mod range;
+pub mod range_sim;
 pub mod render;
 pub mod vision;
 pub mod vision_sim;

@@ -1,4 +1,6 @@
-//! Seeded Monte Carlo benchmark of the range-sensing phase (`tubedock bench range`).
+//! Seeded Monte Carlo benchmark of the range filter on a toy truth (`tubedock bench range
+//! --toy`); the default benchmark runs the docking phase on the simulator
+//! ([`super::range_sim`]).
 //!
 //! Not engine code: it owns a deliberately simple, self-contained truth ([`SimpleTruth`],
 //! behind the [`RangeTruth`] trait so the real simulator can replace it) and scores the

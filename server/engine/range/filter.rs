@@ -246,6 +246,38 @@ impl RangeFilter {
         Ok(Self { x, p, config })
     }
 
+    /// A filter whose `(h, roll, pitch)` prior has a full 3×3 covariance (e.g. the model's
+    /// prior moved to this module's height convention, where height and attitude are
+    /// correlated); the curvatures get `curvature_sigma_per_m` each, uncorrelated. Errors as
+    /// [`RangeFilter::new`], plus `NotPositiveDefinite` for a covariance that is not
+    /// symmetric positive definite.
+    pub fn with_plane_covariance(
+        plane: &PlaneState,
+        covariance: &Matrix3<f64>,
+        curvature_sigma_per_m: f64,
+        config: FilterConfig,
+    ) -> Result<Self, RangeError> {
+        for (k, v) in covariance.iter().enumerate() {
+            super::check_finite(|| format!("prior covariance[{k}]"), *v)?;
+        }
+        let asym = (covariance - covariance.transpose()).amax();
+        if asym > 1e-9 * covariance.amax() || covariance.cholesky().is_none() {
+            return Err(RangeError::NotPositiveDefinite {
+                what: "prior plane covariance".into(),
+            });
+        }
+        let prior = RangePrior {
+            plane: *plane,
+            height_sigma_m: covariance[(0, 0)].sqrt(),
+            roll_sigma_rad: covariance[(1, 1)].sqrt(),
+            pitch_sigma_rad: covariance[(2, 2)].sqrt(),
+            curvature_sigma_per_m,
+        };
+        let mut f = Self::new(&prior, config)?;
+        f.p.fixed_view_mut::<3, 3>(0, 0).copy_from(covariance);
+        Ok(f)
+    }
+
     pub fn config(&self) -> &FilterConfig {
         &self.config
     }
@@ -695,6 +727,21 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert!(rep.beams[0].is_fused() && rep.beams[2].is_fused());
+    }
+
+    #[test]
+    fn full_prior_covariance_is_kept_and_bad_ones_refused() {
+        let c = Matrix3::new(4e-4, 1e-6, -2e-6, 1e-6, 1e-3, 0.0, -2e-6, 0.0, 1e-3);
+        let f = RangeFilter::with_plane_covariance(&truth(), &c, 0.1, FilterConfig::new(site()))
+            .unwrap();
+        assert_eq!(f.plane_covariance(), c);
+        assert!((f.covariance()[(3, 3)] - 0.01).abs() < 1e-15);
+        let mut bad = c;
+        bad[(0, 1)] = 1.0;
+        assert!(
+            RangeFilter::with_plane_covariance(&truth(), &bad, 0.1, FilterConfig::new(site()))
+                .is_err()
+        );
     }
 
     #[test]

@@ -1,0 +1,1474 @@
+//! The range-sensing phase of docking (source report §6.1, §6.1.1 and §7.0), as a sans-I/O
+//! state machine: [`RangePhase::next`] says where to put the arm (or that the phase is over),
+//! [`RangePhase::feed`] takes the joints the arm reports there and the triad's three ranges.
+//! No async, no clock, no I/O: the job runner is a short loop around it, and the simulator
+//! benchmark (`tools::range_sim`) drives it with the true world.
+//!
+//! # What it does
+//! 1. Plate poses around the docking site: the plate parallel to the MODEL's plane at the
+//!    scenario's `docking.ranging_standoff_m`, centres on a sunflower pattern within
+//!    [`RangeConfig::pattern_radius_m`] of the site's centre, yaws spread over
+//!    ±[`RangeConfig::yaw_half_span_rad`] about the docking yaw, so footprints cover the
+//!    site from many directions and the filter can see the bow.
+//! 2. Each pose by [`ArmModel::inverse_nearest`] from the previous joints; each reading's
+//!    beams from the NOMINAL arm's forward kinematics at the reported joints, with
+//!    `jacobian_at_point` at each sensor for the joint repeatability
+//!    (`scenario.arm.joint_repeatability_rad`, Smith & Cheeseman 1986).
+//! 3. The model's hole map (open and unknown holes near the site, placed in the base frame
+//!    by the current estimate) goes to the filter, which rejects footprints on holes a
+//!    priori and gross ranges by innovation χ² ([`crate::engine::range::filter`]).
+//! 4. A candidate whose footprints the hole test rejects, or a configuration whose readings
+//!    were gross, goes to the configuration-space planner
+//!    ([`planning::problem_from_model`] + [`planning::plan`], report §7) for the nearest
+//!    configuration with every footprint clear; the arm moves there instead.
+//! 5. The stop rule ([`decide_stop`], the report's "law of diminishing returns") before each
+//!    move; its numbers go into the log.
+//!
+//! # What it returns
+//! The local plane at the docking holes in the MODEL's convention
+//! ([`PlaneEstimate`]: height where the plane crosses the vertical through the reference
+//! hole's base `(x, y)`, roll, pitch, 3×3 covariance) and a [`ModelChange::Plane`]. The
+//! filter's own height is where the plane crosses the base z axis
+//! ([`crate::engine::range::plane`]); [`model_plane_from_range`] converts exactly, with its
+//! analytic Jacobian. "Local plane at the docking holes" is, as the simulator's truth
+//! defines it, the mean over the four docking holes of the face's tangent planes there; the
+//! filter's surface state (site tangent plane + second-order bow) gives it exactly
+//! ([`site_plane_from_state`]), and its covariance is propagated through that function's
+//! Jacobian (central differences: the function is a smooth closed form).
+//!
+//! # The arm's kinematic errors
+//! The filter models the arm's *repeatability* (random per motion). A real arm also carries
+//! *calibration* errors — joint zero offsets, segment lengths — the same at every reading, so
+//! they do not average out: every sensor pose is off by nearly the same rigid motion `E`
+//! (`true = E · nominal` in the base frame), and the readings are those of the face moved by
+//! `E⁻¹`. Added per reading as extra noise they would shrink as `1/√N` and lie. They are
+//! modelled as what they are, a systematic error: its covariance
+//! `J_E Σ_cal J_Eᵀ` (`Σ_cal` from [`ArmCalibration`], `J_E` the plane's sensitivity to each
+//! calibration parameter at the phase's central configuration, by central differences
+//! through [`ArmModel::with_errors`]) is added to the filter's covariance in the result
+//! ("consider" covariance, Schmidt 1966). The result also gives both parts apart: docking
+//! with the same arm at nearly the same configuration inherits the same `E`, so the random
+//! part is what limits docking, and the stop rule's arm floor is the repeatability.
+//!
+//! Frames and units: base frame (z up), tubesheet frame for plate poses and holes; metres and
+//! radians.
+
+use nalgebra::{Matrix3, Matrix3x6, Point2, Point3, SMatrix, SVector, Vector2, Vector3};
+use serde::Serialize;
+
+use crate::engine::geometry::frames::{rot_z, rpy_from_normal};
+use crate::engine::geometry::poses::{flange_for_plate, plate_for_site};
+use crate::engine::geometry::tubesheet::{
+    HoleId, HoleStatus, ModelChange, PlaneEstimate, TubesheetModel,
+};
+use crate::engine::geometry::{EndEffector, Scenario};
+use crate::engine::kinematics::{ArmModel, JOINT_COUNT, Joints};
+use crate::engine::planning::{self, Configuration, Resolution};
+use crate::engine::range::plane::rotation_and_derivatives;
+use crate::engine::range::{
+    FilterConfig, HoleMap, PlaneState, RangeError, RangeFilter, STATE_DIM, SensorBeam,
+    StopDecision, StopReason, StopRule, TriadPose, TriadReading, TriadReport, decide_stop,
+    repeatability_along_normal_m,
+};
+
+type Vec6 = SVector<f64, STATE_DIM>;
+type Mat6 = SMatrix<f64, STATE_DIM, STATE_DIM>;
+
+/// The arm's stated kinematic calibration accuracy (1 σ), which the filter does not model
+/// per reading (module docs).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct ArmCalibration {
+    /// σ of each joint's zero offset (rad).
+    pub joint_zero_sigma_rad: f64,
+    /// σ of each URDF segment's length (m).
+    pub segment_length_sigma_m: f64,
+}
+
+impl ArmCalibration {
+    /// A calibrated industrial arm: zeros within ±0.03°, segment lengths within ±0.3 mm
+    /// (the tolerances `ArmModel::with_errors` documents), read as uniform bounds, so
+    /// σ = bound/√3.
+    pub fn calibrated_industrial() -> Self {
+        Self {
+            joint_zero_sigma_rad: 0.03f64.to_radians() / 3f64.sqrt(),
+            segment_length_sigma_m: 0.3e-3 / 3f64.sqrt(),
+        }
+    }
+}
+
+/// Tuning of the phase; [`RangeConfig::default`] gives the documented values.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RangeConfig {
+    /// Never stop before this many readings (3).
+    pub min_readings: usize,
+    /// Stop after this many readings whatever the rule says (40).
+    pub max_readings: usize,
+    /// Pattern poses tried at most (120); unreachable ones are skipped.
+    pub max_candidates: usize,
+    /// Plate centres lie within this of the site's centre (0.06 m): footprints then reach
+    /// about 0.15 m out, enough to see the bow.
+    pub pattern_radius_m: f64,
+    /// Yaws spread over ± this about the docking yaw (60°: the triad repeats every 120°).
+    pub yaw_half_span_rad: f64,
+    /// Stop-rule target σ of the plane height at the docking holes (40 µm).
+    pub target_sigma_m: f64,
+    /// Stop-rule least worthwhile gain per reading (1 µm).
+    pub min_gain_m: f64,
+    /// The arm floor is this fraction of the arm's repeatability along the normal at the
+    /// docking pose (1/3: below it the plane's share of the docking error, in quadrature, is
+    /// under 5 %).
+    pub floor_fraction: f64,
+    /// Prior σ of each curvature component (0.1 1/m; the report's 2° bow over 0.5 m is 0.07).
+    pub curvature_sigma_per_m: f64,
+    /// Clearance the planner keeps beyond the hole radius (2 mm ≈ 3σ of the model's hole
+    /// positions).
+    pub planner_margin_m: f64,
+    /// Planner grid cell in x and y (2 mm) …
+    pub planner_xy_step_m: f64,
+    /// … and in yaw (1°).
+    pub planner_yaw_step_rad: f64,
+    /// Planner search bounds: ± this in x and y about its start (0.04 m) …
+    pub planner_xy_half_m: f64,
+    /// … and ± this in yaw (30°).
+    pub planner_yaw_half_rad: f64,
+    /// Planner calls allowed in one phase (60).
+    pub max_planner_calls: usize,
+    /// Holes within this of the site's centre go into the filter's hole map (0.35 m).
+    pub hole_map_radius_m: f64,
+    /// The arm's calibration accuracy; `None` leaves the systematic term out.
+    pub arm_calibration: Option<ArmCalibration>,
+    /// Ask the planner *before* moving when a pattern pose's footprints fail the hole test
+    /// (saves a motion). `false` (default) reads there anyway — the beams on holes are kept
+    /// out a priori, the rest still count — and asks the planner after the gross reading,
+    /// as report §7.0 describes.
+    pub plan_before_moving: bool,
+    /// Where to start instead of the pattern's first pose (e.g. where the arm already is).
+    pub first_plate: Option<PlatePose>,
+}
+
+impl Default for RangeConfig {
+    fn default() -> Self {
+        Self {
+            min_readings: 3,
+            max_readings: 40,
+            max_candidates: 120,
+            pattern_radius_m: 0.06,
+            yaw_half_span_rad: 60f64.to_radians(),
+            target_sigma_m: 40e-6,
+            min_gain_m: 1e-6,
+            floor_fraction: 1.0 / 3.0,
+            curvature_sigma_per_m: 0.1,
+            planner_margin_m: 2e-3,
+            planner_xy_step_m: 2e-3,
+            planner_yaw_step_rad: 1f64.to_radians(),
+            planner_xy_half_m: 0.04,
+            planner_yaw_half_rad: 30f64.to_radians(),
+            max_planner_calls: 60,
+            hole_map_radius_m: 0.35,
+            arm_calibration: Some(ArmCalibration::calibrated_industrial()),
+            plan_before_moving: false,
+            first_plate: None,
+        }
+    }
+}
+
+/// A plate pose in the tubesheet plane (m, rad).
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+pub struct PlatePose {
+    pub x_m: f64,
+    pub y_m: f64,
+    pub yaw_rad: f64,
+}
+
+impl PlatePose {
+    fn configuration(&self) -> Configuration {
+        Configuration {
+            x_m: self.x_m,
+            y_m: self.y_m,
+            yaw_rad: self.yaw_rad,
+        }
+    }
+}
+
+/// What the phase asks of the arm next.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Request {
+    /// Move to these joints (the plate at `plate` = (x, y, yaw) in the tubesheet plane) and
+    /// read the triad there; then call [`RangePhase::feed`].
+    MoveTo {
+        joints: Joints,
+        plate: (f64, f64, f64),
+    },
+    /// The phase is over.
+    Done(Box<RangeResult>),
+    /// The phase could not finish; the reason names the value.
+    Failed(String),
+}
+
+/// Why the planner was asked.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize)]
+#[serde(tag = "kind", rename_all = "snake_case")]
+pub enum PlanReason {
+    /// The candidate pose's footprints fail the hole test before moving (`clear` beams of 3).
+    FootprintOnHole { clear: usize },
+    /// The readings at this configuration were gross (sensor indices).
+    GrossReadings { sensors: [bool; 3] },
+}
+
+/// One entry of the phase's log (every decision, in order).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+#[serde(tag = "event", rename_all = "snake_case")]
+pub enum RangeEvent {
+    Start {
+        site: [HoleId; 4],
+        docking_site_xy_in_base_m: [f64; 2],
+        prior_in_model_convention: PlaneEstimate,
+        rule: StopRule,
+        /// The arm's repeatability along the normal at the docking pose (m), before
+        /// `floor_fraction`.
+        docking_repeatability_m: f64,
+        holes_in_map: usize,
+    },
+    /// A pattern pose with no inverse-kinematics solution within the limits.
+    Unreachable { candidate: usize, plate: PlatePose },
+    Planner {
+        reason: PlanReason,
+        start: PlatePose,
+        goal: Option<PlatePose>,
+        cost_m: Option<f64>,
+        nodes_expanded: usize,
+        error: Option<String>,
+    },
+    StopCheck {
+        readings: usize,
+        decision: StopDecision,
+    },
+    Move {
+        plate: PlatePose,
+        joints: Joints,
+        /// Pattern index, or `None` for a planner goal.
+        candidate: Option<usize>,
+    },
+    Reading {
+        plate: PlatePose,
+        joints_reported: Joints,
+        ranges_m: [Option<f64>; 3],
+        report: TriadReport,
+        /// Filter state after the update, its convention (h at the base z axis).
+        plane_after: PlaneState,
+    },
+    /// A reading the filter refused as a whole (bad value): the estimate is unchanged.
+    ReadingRefused { plate: PlatePose, error: String },
+    Finished {
+        readings: usize,
+        reason: StopReason,
+        plane: PlaneEstimate,
+        covariance_random: Matrix3<f64>,
+        covariance_arm_calibration: Matrix3<f64>,
+    },
+}
+
+/// What the phase produced.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RangeResult {
+    /// The local plane at the docking holes, model convention, total covariance.
+    pub plane: PlaneEstimate,
+    /// The filter's part of the covariance (range noise, repeatability, prior).
+    pub covariance_random: Matrix3<f64>,
+    /// The arm-calibration part (zero when [`RangeConfig::arm_calibration`] is `None`).
+    pub covariance_arm_calibration: Matrix3<f64>,
+    /// Apply to the model.
+    pub change: ModelChange,
+    pub readings: usize,
+    pub stop_reason: StopReason,
+    /// The filter's final state `(h, roll, pitch, k_uu, k_uv, k_vv)` (its convention).
+    pub filter_state: [f64; STATE_DIM],
+    /// Joints of the first fused reading, where the calibration term was evaluated.
+    pub calibration_joints: Option<Joints>,
+}
+
+/// Why a phase could not be set up or fed.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum RangePhaseError {
+    #[error("docking site hole {hole} is not on the model's sheet")]
+    UnknownHole { hole: HoleId },
+    #[error("config.{field} = {value} is not usable")]
+    BadConfig { field: &'static str, value: f64 },
+    #[error("feed() called while no move was requested")]
+    NotAwaitingReading,
+    #[error("{0}")]
+    Kinematics(String),
+    #[error("{0}")]
+    Range(#[from] RangeError),
+}
+
+/// `(h, roll, pitch)` in the model's convention (height at the reference base `(x, y)`) from
+/// the range filter's (height where the plane crosses the base z axis), and its Jacobian
+/// `∂(h_model, roll, pitch)/∂(h, roll, pitch)`. Exact: `h_model = h − x tan p / cos r +
+/// y tan r` at `(x, y) = reference_xy_m` ([`PlaneState::height_at_xy`]); roll and pitch are the
+/// same angles in both (`Rx(roll)·Ry(pitch)`).
+pub fn model_plane_from_range(
+    plane: &PlaneState,
+    reference_xy_m: [f64; 2],
+) -> (Vector3<f64>, Matrix3<f64>) {
+    let (h, grad) = plane.height_at_xy(reference_xy_m[0], reference_xy_m[1]);
+    let mut j = Matrix3::identity();
+    j[(0, 1)] = grad[1];
+    j[(0, 2)] = grad[2];
+    (Vector3::new(h, plane.roll_rad, plane.pitch_rad), j)
+}
+
+/// The inverse of [`model_plane_from_range`], with its Jacobian.
+pub fn range_plane_from_model(
+    height_m: f64,
+    roll_rad: f64,
+    pitch_rad: f64,
+    reference_xy_m: [f64; 2],
+) -> (PlaneState, Matrix3<f64>) {
+    // h_model = h + f(r, p) with f independent of h, so h = h_model − f(r, p).
+    let zero = PlaneState {
+        height_m: 0.0,
+        roll_rad,
+        pitch_rad,
+    };
+    let (f, grad) = zero.height_at_xy(reference_xy_m[0], reference_xy_m[1]);
+    let mut j = Matrix3::identity();
+    j[(0, 1)] = -grad[1];
+    j[(0, 2)] = -grad[2];
+    (
+        PlaneState {
+            height_m: height_m - f,
+            roll_rad,
+            pitch_rad,
+        },
+        j,
+    )
+}
+
+/// The tangent plane of the filter's surface at tangent-plane offset `(a, b)` from the site
+/// point, as `(normal, point)` in the base frame ([`crate::engine::range::surface`]).
+fn tangent_plane_at(
+    x: &Vec6,
+    site_xy: &Point2<f64>,
+    ab: &Vector2<f64>,
+) -> (Vector3<f64>, Point3<f64>) {
+    let [r, _, _] = rotation_and_derivatives(x[1], x[2]);
+    let e_u: Vector3<f64> = r.column(0).into_owned();
+    let e_v: Vector3<f64> = r.column(1).into_owned();
+    let n: Vector3<f64> = r.column(2).into_owned();
+    let s = Point3::new(
+        site_xy.x,
+        site_xy.y,
+        x[0] - (n.x * site_xy.x + n.y * site_xy.y) / n.z,
+    );
+    let (a, b) = (ab.x, ab.y);
+    let (k_uu, k_uv, k_vv) = (x[3], x[4], x[5]);
+    let w = 0.5 * (k_uu * a * a + 2.0 * k_uv * a * b + k_vv * b * b);
+    let w_a = k_uu * a + k_uv * b;
+    let w_b = k_uv * a + k_vv * b;
+    let p = s + e_u * a + e_v * b + n * w;
+    // X_a × X_b = n − w_a e_u − w_b e_v.
+    let m = n - e_u * w_a - e_v * w_b;
+    (m / m.norm(), p)
+}
+
+/// The local plane at the docking holes in the model's convention: the mean over the holes
+/// of the filter surface's tangent planes there (`(h at reference xy, roll, pitch)` each),
+/// for the surface state `x` tangent at `site_xy` (base frame). `hole_offsets_ab` are the
+/// holes' offsets from the site point along the tangent plane's `(e_u, e_v)` axes (m).
+/// `None` if a tangent plane is too steep for the roll/pitch convention.
+pub fn site_plane_from_state(
+    x: &Vec6,
+    site_xy: &Point2<f64>,
+    hole_offsets_ab: &[Vector2<f64>],
+    reference_xy_m: [f64; 2],
+) -> Option<Vector3<f64>> {
+    let mut sum = Vector3::zeros();
+    for ab in hole_offsets_ab {
+        let (m, p) = tangent_plane_at(x, site_xy, ab);
+        let (roll, pitch) = rpy_from_normal(&m)?;
+        let [bx, by] = reference_xy_m;
+        let h = p.z - (m.x * (bx - p.x) + m.y * (by - p.y)) / m.z;
+        sum += Vector3::new(h, roll, pitch);
+    }
+    Some(sum / hole_offsets_ab.len().max(1) as f64)
+}
+
+/// Steps of the central differences on the filter state (m, rad, rad, 1/m ×3): small
+/// against every σ of interest, large against rounding (relative error ~1e-8).
+const STATE_STEPS: [f64; STATE_DIM] = [1e-6, 1e-7, 1e-7, 1e-5, 1e-5, 1e-5];
+
+/// [`site_plane_from_state`] and its 3×6 Jacobian (central differences).
+pub fn site_plane_and_jacobian(
+    x: &Vec6,
+    site_xy: &Point2<f64>,
+    hole_offsets_ab: &[Vector2<f64>],
+    reference_xy_m: [f64; 2],
+) -> Option<(Vector3<f64>, SMatrix<f64, 3, STATE_DIM>)> {
+    let g = site_plane_from_state(x, site_xy, hole_offsets_ab, reference_xy_m)?;
+    let mut j = SMatrix::<f64, 3, STATE_DIM>::zeros();
+    for k in 0..STATE_DIM {
+        let mut xp = *x;
+        let mut xm = *x;
+        xp[k] += STATE_STEPS[k];
+        xm[k] -= STATE_STEPS[k];
+        let gp = site_plane_from_state(&xp, site_xy, hole_offsets_ab, reference_xy_m)?;
+        let gm = site_plane_from_state(&xm, site_xy, hole_offsets_ab, reference_xy_m)?;
+        j.set_column(k, &((gp - gm) / (2.0 * STATE_STEPS[k])));
+    }
+    Some((g, j))
+}
+
+/// The model-convention plane `(h, roll, pitch)` seen through a rigid error `E` of every
+/// sensor pose (`true = E·nominal`): the readings are those of the plane moved by `E⁻¹`.
+pub fn plane_through_error(
+    plane_model: &Vector3<f64>,
+    base_from_base_error: &nalgebra::Isometry3<f64>,
+    reference_xy_m: [f64; 2],
+) -> Option<Vector3<f64>> {
+    let [bx, by] = reference_xy_m;
+    let n = crate::engine::geometry::frames::normal_from_rpy(plane_model[1], plane_model[2]);
+    let p = Point3::new(bx, by, plane_model[0]);
+    let inv = base_from_base_error.inverse();
+    let n2 = inv * n;
+    let p2 = inv * p;
+    let (roll, pitch) = rpy_from_normal(&n2)?;
+    let h = p2.z - (n2.x * (bx - p2.x) + n2.y * (by - p2.y)) / n2.z;
+    Some(Vector3::new(h, roll, pitch))
+}
+
+/// Covariance (model convention) of the plane error due to the arm's calibration errors at
+/// configuration `q` (module docs): `Σ_k σ_k² j_k j_kᵀ`, `j_k` by central differences of
+/// [`plane_through_error`] over each zero offset and each segment length.
+pub fn arm_calibration_covariance(
+    arm: &ArmModel,
+    q: &Joints,
+    plane_model: &Vector3<f64>,
+    reference_xy_m: [f64; 2],
+    calibration: &ArmCalibration,
+) -> Result<Matrix3<f64>, RangePhaseError> {
+    let nominal = arm.forward(q);
+    let segments = arm.links().len();
+    let mut cov = Matrix3::zeros();
+    let params = JOINT_COUNT + segments;
+    for k in 0..params {
+        let (step, sigma) = if k < JOINT_COUNT {
+            (1e-6, calibration.joint_zero_sigma_rad)
+        } else {
+            (1e-6, calibration.segment_length_sigma_m)
+        };
+        if sigma == 0.0 {
+            continue;
+        }
+        let mut side = [Vector3::zeros(); 2];
+        for (s, sign) in [1.0, -1.0].into_iter().enumerate() {
+            let mut zeros = [0.0; JOINT_COUNT];
+            let mut lengths = vec![0.0; segments];
+            if k < JOINT_COUNT {
+                zeros[k] = sign * step;
+            } else {
+                lengths[k - JOINT_COUNT] = sign * step;
+            }
+            let perturbed = arm
+                .with_errors(&zeros, &lengths)
+                .map_err(|e| RangePhaseError::Kinematics(e.to_string()))?;
+            let e = perturbed.forward(q) * nominal.inverse();
+            side[s] = plane_through_error(plane_model, &e, reference_xy_m).ok_or_else(|| {
+                RangePhaseError::Kinematics("plane too steep under calibration errors".into())
+            })?;
+        }
+        let j = (side[0] - side[1]) / (2.0 * step);
+        cov += j * j.transpose() * (sigma * sigma);
+    }
+    Ok(cov)
+}
+
+/// The beams of the triad at joints `q` by the NOMINAL arm, with the repeatability σ.
+pub fn triad_pose(
+    arm: &ArmModel,
+    ee: &EndEffector,
+    q: &Joints,
+    range_sigma_m: f64,
+    joint_sigma_rad: f64,
+) -> TriadPose {
+    let base_from_flange = arm.forward(q);
+    let beams = [0usize, 1, 2].map(|i| {
+        let flange_from_range = ee.flange_from_range(i);
+        let base_from_range = base_from_flange * flange_from_range;
+        let origin = base_from_range * Point3::origin();
+        let dir = (base_from_range * Vector3::z()).normalize();
+        let j = arm.jacobian_at_point(q, &Point3::from(flange_from_range.translation.vector));
+        let jo: Matrix3x6<f64> = j.fixed_view::<3, 6>(0, 0).into_owned();
+        let mut ju = Matrix3x6::zeros();
+        for k in 0..JOINT_COUNT {
+            let w: Vector3<f64> = j.fixed_view::<3, 1>(3, k).into_owned();
+            ju.set_column(k, &w.cross(&dir));
+        }
+        SensorBeam {
+            origin_in_base: origin,
+            direction_in_base: dir,
+            origin_jacobian: jo,
+            direction_jacobian: ju,
+            range_sigma_m,
+        }
+    });
+    TriadPose {
+        beams,
+        joint_sigma_rad: [joint_sigma_rad; JOINT_COUNT],
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Pending {
+    joints: Joints,
+    plate: PlatePose,
+}
+
+/// The range-sensing phase (module docs).
+#[derive(Debug, Clone)]
+pub struct RangePhase {
+    ee: EndEffector,
+    arm: ArmModel,
+    model: TubesheetModel,
+    site: [HoleId; 4],
+    config: RangeConfig,
+    standoff_m: f64,
+    range_sigma_m: f64,
+    joint_sigma_rad: f64,
+    filter: RangeFilter,
+    site_xy_in_base: Point2<f64>,
+    site_centre_in_tubesheet: Vector2<f64>,
+    docking_yaw_rad: f64,
+    hole_offsets_ab: Vec<Vector2<f64>>,
+    docking_holes_xy: Vec<Point2<f64>>,
+    reference_xy_m: [f64; 2],
+    /// Open or unknown holes near the site, tubesheet frame.
+    map_holes_in_tubesheet: Vec<Point3<f64>>,
+    hole_radius_m: f64,
+    hole_sigma_m: f64,
+    rule: StopRule,
+    q_last: Joints,
+    /// Joints of the first reading: where the calibration error is evaluated.
+    q_central: Option<Joints>,
+    next_candidate: usize,
+    readings: usize,
+    planner_calls: usize,
+    pending: Option<Pending>,
+    replan_from: Option<(PlatePose, [bool; 3])>,
+    last_decision: Option<StopDecision>,
+    outcome: Option<Request>,
+    events: Vec<RangeEvent>,
+}
+
+/// Golden angle (rad): successive sunflower points never line up.
+const GOLDEN_ANGLE_RAD: f64 = 2.399_963_229_728_653;
+/// Fractional part of the golden ratio, for the yaw sequence.
+const GOLDEN_FRACTION: f64 = 0.618_033_988_749_895;
+
+impl RangePhase {
+    /// A phase at the model's prior. `site` are the four docking holes (peg 1..4); the arm
+    /// starts from `scenario.arm.home_rad`.
+    pub fn new(
+        scenario: &Scenario,
+        arm: &ArmModel,
+        model: &TubesheetModel,
+        site: [HoleId; 4],
+        config: RangeConfig,
+    ) -> Result<Self, RangePhaseError> {
+        for (field, v) in [
+            ("pattern_radius_m", config.pattern_radius_m),
+            ("target_sigma_m", config.target_sigma_m),
+            ("min_gain_m", config.min_gain_m),
+            ("floor_fraction", config.floor_fraction),
+            ("curvature_sigma_per_m", config.curvature_sigma_per_m),
+            ("planner_margin_m", config.planner_margin_m),
+            ("planner_xy_half_m", config.planner_xy_half_m),
+            ("planner_xy_step_m", config.planner_xy_step_m),
+            ("planner_yaw_step_rad", config.planner_yaw_step_rad),
+            ("planner_yaw_half_rad", config.planner_yaw_half_rad),
+            ("hole_map_radius_m", config.hole_map_radius_m),
+            ("yaw_half_span_rad", config.yaw_half_span_rad),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return Err(RangePhaseError::BadConfig { field, value: v });
+            }
+        }
+        if config.max_readings < config.min_readings.max(1) {
+            return Err(RangePhaseError::BadConfig {
+                field: "max_readings",
+                value: config.max_readings as f64,
+            });
+        }
+        let ee = scenario.end_effector.clone();
+        let mut centre = Vector2::zeros();
+        let mut holes_ts = Vec::with_capacity(4);
+        for h in site {
+            let c = model
+                .hole_center_in_tubesheet(h)
+                .ok_or(RangePhaseError::UnknownHole { hole: h })?;
+            centre += Vector2::new(c.x, c.y) / 4.0;
+            holes_ts.push(c);
+        }
+        let yaw = model.placement.yaw_rad;
+        let hole_offsets_ab: Vec<Vector2<f64>> = holes_ts
+            .iter()
+            .map(|c| {
+                let d = rot_z(yaw) * Vector3::new(c.x - centre.x, c.y - centre.y, 0.0);
+                Vector2::new(d.x, d.y)
+            })
+            .collect();
+        let base_from_ts = model.base_from_tubesheet();
+        let site_base = base_from_ts * Point3::new(centre.x, centre.y, 0.0);
+        let site_xy_in_base = Point2::new(site_base.x, site_base.y);
+        let docking_holes_xy = holes_ts
+            .iter()
+            .map(|c| {
+                let p = base_from_ts * c;
+                Point2::new(p.x, p.y)
+            })
+            .collect();
+        let reference_xy_m = model.placement.reference_base_xy_m;
+
+        // The prior: the model's plane, moved to the filter's height convention.
+        let prior = &model.plane;
+        let (plane_f, j_inv) = range_plane_from_model(
+            prior.height_m,
+            prior.roll_rad,
+            prior.pitch_rad,
+            reference_xy_m,
+        );
+        let cov_f = j_inv * prior.covariance * j_inv.transpose();
+        let cov_f = (cov_f + cov_f.transpose()) * 0.5;
+        let mut fconfig = FilterConfig::new(site_xy_in_base);
+        fconfig.beam_half_angle_rad = scenario.range.beam_rad / 2.0;
+        fconfig.footprint_overlap_limit = scenario.range.gross_overlap;
+        let filter = RangeFilter::with_plane_covariance(
+            &plane_f,
+            &cov_f,
+            config.curvature_sigma_per_m,
+            fconfig,
+        )?;
+
+        let grid = &model.grid;
+        let mut hole_radius_m: f64 = grid.spec.hole_diameter_m / 2.0;
+        let mut hole_sigma_m: f64 = 0.0;
+        let mut map_holes = Vec::new();
+        for id in grid.holes_near(centre, config.hole_map_radius_m) {
+            let Some(e) = model.hole(id) else { continue };
+            if matches!(e.status, HoleStatus::Plugged | HoleStatus::Sleeved) {
+                continue;
+            }
+            if let Some(c) = model.hole_center_in_tubesheet(id) {
+                map_holes.push(c);
+                hole_radius_m = hole_radius_m.max(grid.diameter(id) / 2.0);
+                hole_sigma_m = hole_sigma_m.max(e.covariance.symmetric_eigenvalues().max().sqrt());
+            }
+        }
+
+        let joint_sigma_rad = scenario.arm.joint_repeatability_rad;
+        let home = scenario.arm.home_rad;
+        let (dock_x, dock_y, docking_yaw_rad) =
+            plate_for_site(model, &ee, &site).unwrap_or((centre.x, centre.y, 0.0));
+        // The docked plate: pegs in to the insertion depth.
+        let docked_standoff = (ee.peg.length_m - scenario.docking.insertion_depth_m).max(0.0);
+        let docking_target =
+            flange_for_plate(model, &ee, dock_x, dock_y, docked_standoff, docking_yaw_rad);
+        let docking_repeatability_m = match arm
+            .inverse_nearest(&docking_target, &home)
+            .map_err(|e| RangePhaseError::Kinematics(e.to_string()))?
+        {
+            Some(q) => {
+                let j = arm
+                    .jacobian_at_point(&q, &Point3::from(ee.flange_from_plate.translation.vector));
+                let jp: Matrix3x6<f64> = j.fixed_view::<3, 6>(0, 0).into_owned();
+                repeatability_along_normal_m(&jp, &[joint_sigma_rad; 6], &model.normal_in_base())
+            }
+            None => 0.0,
+        };
+        let rule = StopRule {
+            target_sigma_m: config.target_sigma_m,
+            arm_floor_sigma_m: docking_repeatability_m * config.floor_fraction,
+            min_gain_m: config.min_gain_m,
+        };
+        let start = RangeEvent::Start {
+            site,
+            docking_site_xy_in_base_m: [site_xy_in_base.x, site_xy_in_base.y],
+            prior_in_model_convention: *prior,
+            rule,
+            docking_repeatability_m,
+            holes_in_map: map_holes.len(),
+        };
+        Ok(Self {
+            ee,
+            arm: arm.clone(),
+            model: model.clone(),
+            site,
+            standoff_m: scenario.docking.ranging_standoff_m,
+            range_sigma_m: scenario.range.sigma_m,
+            joint_sigma_rad,
+            filter,
+            site_xy_in_base,
+            site_centre_in_tubesheet: centre,
+            docking_yaw_rad,
+            hole_offsets_ab,
+            docking_holes_xy,
+            reference_xy_m,
+            map_holes_in_tubesheet: map_holes,
+            hole_radius_m,
+            hole_sigma_m,
+            rule,
+            q_last: home,
+            q_central: None,
+            next_candidate: 0,
+            readings: 0,
+            planner_calls: 0,
+            pending: None,
+            replan_from: None,
+            last_decision: None,
+            outcome: None,
+            events: vec![start],
+            config,
+        })
+    }
+
+    /// Every decision so far, in order.
+    pub fn events(&self) -> &[RangeEvent] {
+        &self.events
+    }
+
+    /// The filter (for inspection).
+    pub fn filter(&self) -> &RangeFilter {
+        &self.filter
+    }
+
+    /// Readings fused or refused so far.
+    pub fn readings(&self) -> usize {
+        self.readings
+    }
+
+    /// The plate pose of pattern candidate `k` ([`RangeConfig::first_plate`] for 0 if set).
+    pub fn candidate_pose(&self, k: usize) -> PlatePose {
+        if k == 0
+            && let Some(p) = self.config.first_plate
+        {
+            return p;
+        }
+        let n = self.config.max_readings.max(1) as f64;
+        let r = self.config.pattern_radius_m * (((k as f64) + 0.5) / n).min(1.0).sqrt();
+        let a = k as f64 * GOLDEN_ANGLE_RAD;
+        let f = (k as f64 * GOLDEN_FRACTION).fract();
+        PlatePose {
+            x_m: self.site_centre_in_tubesheet.x + r * a.cos(),
+            y_m: self.site_centre_in_tubesheet.y + r * a.sin(),
+            yaw_rad: self.docking_yaw_rad + (2.0 * f - 1.0) * self.config.yaw_half_span_rad,
+        }
+    }
+
+    /// The model's holes in the base frame, placed by the current estimate.
+    fn hole_map(&self) -> HoleMap {
+        let (m, _) = model_plane_from_range(&self.filter.plane(), self.reference_xy_m);
+        let mut plane = self.model.plane;
+        plane.height_m = m[0];
+        plane.roll_rad = m[1];
+        plane.pitch_rad = m[2];
+        let base_from_ts = self.model.base_from_tubesheet_for(&plane);
+        HoleMap {
+            centres_xy_in_base_m: self
+                .map_holes_in_tubesheet
+                .iter()
+                .map(|c| {
+                    let p = base_from_ts * c;
+                    Point2::new(p.x, p.y)
+                })
+                .collect(),
+            radius_m: self.hole_radius_m,
+            centre_sigma_m: self.hole_sigma_m,
+        }
+    }
+
+    fn solve(&self, plate: &PlatePose) -> Result<Option<Joints>, RangePhaseError> {
+        let target = flange_for_plate(
+            &self.model,
+            &self.ee,
+            plate.x_m,
+            plate.y_m,
+            self.standoff_m,
+            plate.yaw_rad,
+        );
+        self.arm
+            .inverse_nearest(&target, &self.q_last)
+            .map_err(|e| RangePhaseError::Kinematics(e.to_string()))
+    }
+
+    fn pose_at(&self, q: &Joints) -> TriadPose {
+        triad_pose(
+            &self.arm,
+            &self.ee,
+            q,
+            self.range_sigma_m,
+            self.joint_sigma_rad,
+        )
+    }
+
+    /// Beams whose footprints pass the filter's a-priori hole test at joints `q`.
+    fn clear_beams(&self, q: &Joints, holes: &HoleMap) -> Result<usize, RangePhaseError> {
+        Ok(self
+            .filter
+            .predicted_covariance(&self.pose_at(q), Some(holes))?
+            .1)
+    }
+
+    /// Asks the planner for the nearest configuration with every footprint clear.
+    fn plan_from(&mut self, start: PlatePose, reason: PlanReason) -> Option<PlatePose> {
+        if self.planner_calls >= self.config.max_planner_calls {
+            return None;
+        }
+        self.planner_calls += 1;
+        let problem = planning::problem_from_model(
+            &self.model,
+            &self.ee,
+            start.configuration(),
+            self.config.planner_margin_m,
+            Resolution {
+                xy_m: self.config.planner_xy_step_m,
+                yaw_rad: self.config.planner_yaw_step_rad,
+            },
+            self.config.planner_xy_half_m,
+            self.config.planner_yaw_half_rad,
+        );
+        let (goal, cost_m, nodes_expanded, error) = match planning::plan(&problem) {
+            Ok(report) => {
+                let goal = report.plan.as_ref().map(|p| PlatePose {
+                    x_m: p.goal.x_m,
+                    y_m: p.goal.y_m,
+                    yaw_rad: p.goal.yaw_rad,
+                });
+                (
+                    goal,
+                    report.plan.as_ref().map(|p| p.cost_m),
+                    report.stats.nodes_expanded,
+                    None,
+                )
+            }
+            Err(e) => (None, None, 0, Some(e.to_string())),
+        };
+        self.events.push(RangeEvent::Planner {
+            reason,
+            start,
+            goal,
+            cost_m,
+            nodes_expanded,
+            error,
+        });
+        goal
+    }
+
+    fn finish(&mut self, reason: StopReason) -> Request {
+        let req = match self.result(reason) {
+            Ok(r) => {
+                self.events.push(RangeEvent::Finished {
+                    readings: r.readings,
+                    reason,
+                    plane: r.plane,
+                    covariance_random: r.covariance_random,
+                    covariance_arm_calibration: r.covariance_arm_calibration,
+                });
+                Request::Done(Box::new(r))
+            }
+            Err(e) => Request::Failed(e.to_string()),
+        };
+        self.outcome = Some(req.clone());
+        req
+    }
+
+    fn fail(&mut self, reason: String) -> Request {
+        let req = Request::Failed(reason);
+        self.outcome = Some(req.clone());
+        req
+    }
+
+    /// The estimate now (module docs), as the phase would return it.
+    pub fn result(&self, stop_reason: StopReason) -> Result<RangeResult, RangePhaseError> {
+        let x = self.filter.state();
+        let p: Mat6 = self.filter.covariance();
+        let (g, j) = site_plane_and_jacobian(
+            &x,
+            &self.site_xy_in_base,
+            &self.hole_offsets_ab,
+            self.reference_xy_m,
+        )
+        .ok_or(RangeError::AttitudeOutOfRange {
+            normal_z: f64::NAN,
+            min: crate::engine::range::plane::MIN_NORMAL_Z,
+        })?;
+        let cov_random = j * p * j.transpose();
+        let cov_random = (cov_random + cov_random.transpose()) * 0.5;
+        let cov_cal = match (&self.config.arm_calibration, &self.q_central) {
+            (Some(cal), Some(q)) => {
+                arm_calibration_covariance(&self.arm, q, &g, self.reference_xy_m, cal)?
+            }
+            _ => Matrix3::zeros(),
+        };
+        let plane = PlaneEstimate {
+            height_m: g[0],
+            roll_rad: g[1],
+            pitch_rad: g[2],
+            covariance: cov_random + cov_cal,
+        };
+        let mut filter_state = [0.0; STATE_DIM];
+        filter_state.copy_from_slice(x.as_slice());
+        Ok(RangeResult {
+            plane,
+            covariance_random: cov_random,
+            covariance_arm_calibration: cov_cal,
+            change: ModelChange::Plane {
+                plane,
+                source: format!(
+                    "range sensing at {}..{}: {} readings, stop {:?}",
+                    self.site[0], self.site[3], self.readings, stop_reason
+                ),
+            },
+            readings: self.readings,
+            stop_reason,
+            filter_state,
+            calibration_joints: self.q_central,
+        })
+    }
+
+    fn request_move(
+        &mut self,
+        plate: PlatePose,
+        joints: Joints,
+        candidate: Option<usize>,
+    ) -> Request {
+        self.events.push(RangeEvent::Move {
+            plate,
+            joints,
+            candidate,
+        });
+        self.pending = Some(Pending { joints, plate });
+        Request::MoveTo {
+            joints,
+            plate: (plate.x_m, plate.y_m, plate.yaw_rad),
+        }
+    }
+
+    /// The stop rule on a candidate; `Some(request)` when the phase ends here.
+    fn check_stop(
+        &mut self,
+        q: &Joints,
+        holes: &HoleMap,
+    ) -> Result<Option<Request>, RangePhaseError> {
+        let pose = self.pose_at(q);
+        let d = decide_stop(
+            &self.filter,
+            Some(&pose),
+            Some(holes),
+            &self.docking_holes_xy,
+            &self.rule,
+        )?;
+        let stop = d.stop && self.readings >= self.config.min_readings;
+        let reason = d.reason;
+        self.events.push(RangeEvent::StopCheck {
+            readings: self.readings,
+            decision: d.clone(),
+        });
+        self.last_decision = Some(d);
+        Ok(stop.then(|| self.finish(reason)))
+    }
+
+    /// What to do next (module docs). Repeats the pending move until [`RangePhase::feed`],
+    /// and the final `Done`/`Failed` for ever after.
+    // Not an `Iterator`: it never runs out (the end repeats) and each call may depend on a
+    // `feed` in between; `next` is the sans-I/O protocol's name for "poll".
+    #[allow(clippy::should_implement_trait)]
+    pub fn next(&mut self) -> Request {
+        if let Some(r) = &self.outcome {
+            return r.clone();
+        }
+        if let Some(p) = self.pending {
+            return Request::MoveTo {
+                joints: p.joints,
+                plate: (p.plate.x_m, p.plate.y_m, p.plate.yaw_rad),
+            };
+        }
+        match self.choose() {
+            Ok(r) => r,
+            Err(e) => self.fail(e.to_string()),
+        }
+    }
+
+    fn choose(&mut self) -> Result<Request, RangePhaseError> {
+        if self.readings >= self.config.max_readings {
+            let reason = self
+                .last_decision
+                .as_ref()
+                .map_or(StopReason::Continue, |d| d.reason);
+            return Ok(self.finish(reason));
+        }
+        let holes = self.hole_map();
+        // Gross readings at the last configuration: the nearest valid one instead.
+        if let Some((from, sensors)) = self.replan_from.take()
+            && let Some(goal) = self.plan_from(from, PlanReason::GrossReadings { sensors })
+            && goal != from
+            && let Some(q) = self.solve(&goal)?
+            && self.clear_beams(&q, &holes)? == 3
+        {
+            if let Some(done) = self.check_stop(&q, &holes)? {
+                return Ok(done);
+            }
+            return Ok(self.request_move(goal, q, None));
+        }
+        while self.next_candidate < self.config.max_candidates {
+            let k = self.next_candidate;
+            self.next_candidate += 1;
+            let mut plate = self.candidate_pose(k);
+            let Some(mut q) = self.solve(&plate)? else {
+                self.events.push(RangeEvent::Unreachable {
+                    candidate: k,
+                    plate,
+                });
+                continue;
+            };
+            let clear = self.clear_beams(&q, &holes)?;
+            let mut candidate = Some(k);
+            if clear < 3 && self.config.plan_before_moving {
+                let Some(goal) = self.plan_from(plate, PlanReason::FootprintOnHole { clear })
+                else {
+                    continue;
+                };
+                let Some(q_goal) = self.solve(&goal)? else {
+                    self.events.push(RangeEvent::Unreachable {
+                        candidate: k,
+                        plate: goal,
+                    });
+                    continue;
+                };
+                if self.clear_beams(&q_goal, &holes)? < 3 {
+                    continue;
+                }
+                plate = goal;
+                q = q_goal;
+                candidate = None;
+            }
+            if let Some(done) = self.check_stop(&q, &holes)? {
+                return Ok(done);
+            }
+            return Ok(self.request_move(plate, q, candidate));
+        }
+        if self.readings >= self.config.min_readings {
+            let reason = self
+                .last_decision
+                .as_ref()
+                .map_or(StopReason::Continue, |d| d.reason);
+            Ok(self.finish(reason))
+        } else {
+            Ok(self.fail(format!(
+                "only {} readings after {} candidate poses (need {})",
+                self.readings, self.config.max_candidates, self.config.min_readings
+            )))
+        }
+    }
+
+    /// The arm's reported joints at the requested pose and the triad's ranges there (`None`
+    /// = no echo). A reading the filter refuses (bad value) is logged and leaves the
+    /// estimate unchanged. Errors: no move pending, or joints that are not finite.
+    pub fn feed(
+        &mut self,
+        joints_reported: &Joints,
+        ranges_m: [Option<f64>; 3],
+    ) -> Result<(), RangePhaseError> {
+        let Some(p) = self.pending else {
+            return Err(RangePhaseError::NotAwaitingReading);
+        };
+        self.arm
+            .check_joints("joints_reported", joints_reported)
+            .map_err(|e| RangePhaseError::Kinematics(e.to_string()))?;
+        self.pending = None;
+        self.q_last = *joints_reported;
+        let holes = self.hole_map();
+        let reading = TriadReading {
+            pose: self.pose_at(joints_reported),
+            ranges_m,
+        };
+        self.readings += 1;
+        match self.filter.update(&reading, Some(&holes)) {
+            Ok(report) => {
+                if self.q_central.is_none() {
+                    self.q_central = Some(*joints_reported);
+                }
+                if report.needs_new_configuration {
+                    let sensors = report
+                        .beams
+                        .map(|b| matches!(b, crate::engine::range::BeamOutcome::Gross { .. }));
+                    self.replan_from = Some((p.plate, sensors));
+                }
+                self.events.push(RangeEvent::Reading {
+                    plate: p.plate,
+                    joints_reported: *joints_reported,
+                    ranges_m,
+                    report,
+                    plane_after: self.filter.plane(),
+                });
+            }
+            Err(e) => self.events.push(RangeEvent::ReadingRefused {
+                plate: p.plate,
+                error: e.to_string(),
+            }),
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::engine::range::BeamOutcome;
+    use crate::setup::{Cell, load_cell};
+    use crate::sim::triad::{BeamTruth, read_triad};
+    use crate::sim::world::TrueWorld;
+    use approx::assert_relative_eq;
+
+    fn cell() -> Cell {
+        load_cell(None).unwrap()
+    }
+
+    fn flat_world(cell: &Cell, seed: u64) -> TrueWorld {
+        TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, Some(0.0)).unwrap()
+    }
+
+    fn phase(cell: &Cell, config: RangeConfig) -> RangePhase {
+        let s = &cell.scenario;
+        RangePhase::new(s, &cell.arm, &s.nominal_model(), s.docking.site, config).unwrap()
+    }
+
+    /// Answers one request from the true world (exact true arm, no repeatability noise);
+    /// returns the simulator's beam truths, or `None` when the phase is over.
+    fn answer(phase: &mut RangePhase, world: &TrueWorld, seed: u64) -> Option<[BeamTruth; 3]> {
+        match phase.next() {
+            Request::MoveTo { joints, .. } => {
+                let r = read_triad(world, &world.base_from_flange(&joints), seed);
+                phase.feed(&joints, r.ranges_m).unwrap();
+                Some(r.truth)
+            }
+            _ => None,
+        }
+    }
+
+    #[test]
+    fn conversion_between_conventions_is_exact_and_its_jacobian_matches_finite_differences() {
+        for (plane, reference) in [
+            ((1.2, 0.0, 0.0), [0.6, 0.0]),
+            ((1.23, 0.04, -0.03), [0.6, 0.0]),
+            ((1.18, -0.05, 0.052), [0.45, -0.21]),
+        ] {
+            let p = PlaneState {
+                height_m: plane.0,
+                roll_rad: plane.1,
+                pitch_rad: plane.2,
+            };
+            let (m, j) = model_plane_from_range(&p, reference);
+            // Exact: the model's point (bx, by, h_model) lies on the plane n·X = h n_z.
+            let n = p.normal_in_base();
+            let on_plane =
+                n.dot(&Vector3::new(reference[0], reference[1], m[0])) - p.height_m * n.z;
+            assert!(on_plane.abs() < 1e-15, "{on_plane}");
+            // … and the model places its reference hole exactly there with this attitude.
+            let s = crate::engine::geometry::Scenario::mockup();
+            let mut model = s.nominal_model();
+            model.placement.reference_base_xy_m = reference;
+            model.plane.height_m = m[0];
+            model.plane.roll_rad = m[1];
+            model.plane.pitch_rad = m[2];
+            assert_relative_eq!(model.normal_in_base(), n, epsilon = 1e-14);
+            let origin_on_model_plane = model.normal_in_base().dot(
+                &(Vector3::new(0.0, 0.0, p.height_m)
+                    - model.base_from_tubesheet().translation.vector),
+            );
+            assert!(origin_on_model_plane.abs() < 1e-14);
+            // Round trip.
+            let (back, j_inv) = range_plane_from_model(m[0], m[1], m[2], reference);
+            assert_relative_eq!(back.as_vector(), p.as_vector(), epsilon = 1e-14);
+            assert_relative_eq!(j_inv * j, Matrix3::identity(), epsilon = 1e-12);
+            // Jacobians against central differences.
+            let step = [1e-6, 1e-7, 1e-7];
+            for k in 0..3 {
+                let mut vp = p.as_vector();
+                let mut vm = p.as_vector();
+                vp[k] += step[k];
+                vm[k] -= step[k];
+                let at = |v: SVector<f64, 3>| {
+                    model_plane_from_range(
+                        &PlaneState {
+                            height_m: v[0],
+                            roll_rad: v[1],
+                            pitch_rad: v[2],
+                        },
+                        reference,
+                    )
+                    .0
+                };
+                let fd = (at(vp) - at(vm)) / (2.0 * step[k]);
+                assert_relative_eq!(fd, j.column(k).into_owned(), epsilon = 1e-7);
+                let mut mp = m;
+                let mut mm = m;
+                mp[k] += step[k];
+                mm[k] -= step[k];
+                let inv = |v: Vector3<f64>| {
+                    range_plane_from_model(v[0], v[1], v[2], reference)
+                        .0
+                        .as_vector()
+                };
+                let fd = (inv(mp) - inv(mm)) / (2.0 * step[k]);
+                assert_relative_eq!(fd, j_inv.column(k).into_owned(), epsilon = 1e-7);
+            }
+        }
+    }
+
+    #[test]
+    fn site_plane_of_a_flat_state_is_the_converted_plane() {
+        let x = Vec6::from_column_slice(&[1.21, 0.03, -0.02, 0.0, 0.0, 0.0]);
+        let site = Point2::new(0.6, 0.0);
+        let offsets = [
+            Vector2::new(-0.0635, -0.0635),
+            Vector2::new(0.0635, -0.0635),
+            Vector2::new(-0.0635, 0.0635),
+            Vector2::new(0.0635, 0.0635),
+        ];
+        let (g, j) = site_plane_and_jacobian(&x, &site, &offsets, [0.6, 0.0]).unwrap();
+        let p = PlaneState {
+            height_m: x[0],
+            roll_rad: x[1],
+            pitch_rad: x[2],
+        };
+        let (m, jm) = model_plane_from_range(&p, [0.6, 0.0]);
+        assert_relative_eq!(g, m, epsilon = 1e-13);
+        assert_relative_eq!(j.fixed_view::<3, 3>(0, 0).into_owned(), jm, epsilon = 1e-7);
+        // A bow lowers the mean tangent plane by ½ κ d² (d² = 2·63.5² mm²) on a level face.
+        let bowed = Vec6::from_column_slice(&[1.2, 0.0, 0.0, 0.07, 0.0, 0.07]);
+        let g = site_plane_from_state(&bowed, &site, &offsets, [0.6, 0.0]).unwrap();
+        let expected = 1.2 - 0.5 * 0.07 * 2.0 * 0.0635f64.powi(2);
+        assert!((g[0] - expected).abs() < 1e-7, "{} vs {expected}", g[0]);
+        assert!(g[1].abs() < 1e-12 && g[2].abs() < 1e-12);
+    }
+
+    #[test]
+    fn phase_on_flat_worlds_converges() {
+        let cell = cell();
+        let world = flat_world(&cell, 3);
+        let mut p = phase(&cell, RangeConfig::default());
+        let mut k = 0;
+        while answer(&mut p, &world, 100 + k).is_some() {
+            k += 1;
+            assert!(k < 200, "the phase does not end");
+        }
+        let Request::Done(r) = p.next() else {
+            panic!("{:?}", p.next())
+        };
+        assert!(r.readings >= 3 && r.readings <= 40);
+        let (th, tr, tp) = world
+            .local_plane_at_site(&cell.scenario.docking.site)
+            .unwrap();
+        let e = Vector3::new(
+            r.plane.height_m - th,
+            r.plane.roll_rad - tr,
+            r.plane.pitch_rad - tp,
+        );
+        for i in 0..3 {
+            assert!(
+                e[i].abs() < 5.0 * r.plane.covariance[(i, i)].sqrt(),
+                "{e} {r:?}"
+            );
+        }
+        // Applying the change gives the model the estimate.
+        let next = cell.scenario.nominal_model().apply(&r.change);
+        assert_eq!(next.plane, r.plane);
+        // The log is serialisable and ends with the stop rule's numbers.
+        let json = serde_json::to_value(p.events()).unwrap();
+        assert!(
+            json.as_array()
+                .unwrap()
+                .iter()
+                .any(|e| e["event"] == "stop_check"
+                    && e["decision"]["worst_sigma_now_m"].is_number())
+        );
+        assert_eq!(
+            json.as_array().unwrap().last().unwrap()["event"],
+            "finished"
+        );
+    }
+
+    #[test]
+    fn gross_beam_is_never_fused() {
+        let cell = cell();
+        let world = flat_world(&cell, 5);
+        let mut p = phase(&cell, RangeConfig::default());
+        for k in 0..3 {
+            answer(&mut p, &world, 7 + k).unwrap();
+        }
+        let Request::MoveTo { joints, .. } = p.next() else {
+            panic!("phase ended early")
+        };
+        let r = read_triad(&world, &world.base_from_flange(&joints), 99);
+        let bad = (0..3)
+            .find(|&i| r.truth[i] == BeamTruth::Valid)
+            .expect("a valid beam");
+        let mut ranges = r.ranges_m;
+        // An echo from 50 mm up the tube.
+        ranges[bad] = ranges[bad].map(|v| v + 0.05);
+        let before = p.filter().clone();
+        p.feed(&joints, ranges).unwrap();
+        let Some(RangeEvent::Reading { report, .. }) = p.events().last() else {
+            panic!("no reading logged")
+        };
+        assert!(
+            matches!(report.beams[bad], BeamOutcome::Gross { .. }),
+            "{report:?}"
+        );
+        assert!(report.needs_new_configuration);
+        // Nothing of the gross range reached the estimate: same as the triad without it.
+        let mut reference = before;
+        let mut without = ranges;
+        without[bad] = None;
+        let holes = p.hole_map();
+        reference
+            .update(
+                &TriadReading {
+                    pose: p.pose_at(&joints),
+                    ranges_m: without,
+                },
+                Some(&holes),
+            )
+            .unwrap();
+        assert!((p.filter().state() - reference.state()).amax() < 1e-12);
+        // … and the planner is asked next.
+        let _ = p.next();
+        assert!(p.events().iter().any(|e| matches!(
+            e,
+            RangeEvent::Planner {
+                reason: PlanReason::GrossReadings { .. },
+                ..
+            }
+        )));
+    }
+
+    fn sensor_over_hole(cell: &Cell) -> PlatePose {
+        let s = &cell.scenario;
+        let hole = s.grid.nominal(s.placement.reference_hole).unwrap();
+        let sensor = s.end_effector.range_sensors[0];
+        PlatePose {
+            x_m: hole.x - sensor.x,
+            y_m: hole.y - sensor.y,
+            yaw_rad: 0.0,
+        }
+    }
+
+    #[test]
+    fn planner_is_called_when_the_start_pose_puts_a_sensor_over_a_hole() {
+        let cell = cell();
+        let start = sensor_over_hole(&cell);
+        // Before moving: the first move already goes to the planner's goal.
+        let mut p = phase(
+            &cell,
+            RangeConfig {
+                first_plate: Some(start),
+                plan_before_moving: true,
+                ..RangeConfig::default()
+            },
+        );
+        let Request::MoveTo { plate, .. } = p.next() else {
+            panic!("{:?}", p.next())
+        };
+        let planned = p.events().iter().find_map(|e| match e {
+            RangeEvent::Planner {
+                reason: PlanReason::FootprintOnHole { clear },
+                start: from,
+                goal,
+                ..
+            } => Some((*clear, *from, *goal)),
+            _ => None,
+        });
+        let (clear, from, goal) = planned.expect("planner not called");
+        assert!(clear < 3);
+        assert_eq!(from, start);
+        let goal = goal.expect("no valid configuration found");
+        assert_eq!(plate, (goal.x_m, goal.y_m, goal.yaw_rad));
+        assert_ne!(goal, start);
+        // Reactive (default): read there, beam 0 kept out a priori, then the planner.
+        let world = flat_world(&cell, 11);
+        let mut p = phase(
+            &cell,
+            RangeConfig {
+                first_plate: Some(start),
+                ..RangeConfig::default()
+            },
+        );
+        answer(&mut p, &world, 1).unwrap();
+        let Some(RangeEvent::Reading { report, plate, .. }) = p.events().last() else {
+            panic!("no reading")
+        };
+        assert_eq!(*plate, start);
+        assert!(
+            matches!(
+                report.beams[0],
+                BeamOutcome::Gross {
+                    reason: crate::engine::range::GrossReason::FootprintOnHole { .. },
+                    ..
+                }
+            ),
+            "{report:?}"
+        );
+        let Request::MoveTo { plate, .. } = p.next() else {
+            panic!("phase ended")
+        };
+        assert_ne!(plate, (start.x_m, start.y_m, start.yaw_rad));
+        assert!(matches!(
+            p.events()
+                .iter()
+                .rev()
+                .find(|e| matches!(e, RangeEvent::Planner { .. })),
+            Some(RangeEvent::Planner {
+                reason: PlanReason::GrossReadings {
+                    sensors: [true, _, _]
+                },
+                goal: Some(_),
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn misuse_and_bad_values_are_errors() {
+        let cell = cell();
+        let mut p = phase(&cell, RangeConfig::default());
+        assert_eq!(
+            p.feed(&[0.0; 6], [None; 3]),
+            Err(RangePhaseError::NotAwaitingReading)
+        );
+        let Request::MoveTo { joints, .. } = p.next() else {
+            panic!()
+        };
+        let mut bad = joints;
+        bad[2] = f64::NAN;
+        assert!(p.feed(&bad, [None; 3]).is_err());
+        // A range outside 4–24 in: refused, logged, the estimate unchanged.
+        let before = p.filter().clone();
+        p.feed(&joints, [Some(0.05), Some(0.15), Some(0.15)])
+            .unwrap();
+        assert_eq!(p.filter(), &before);
+        assert!(matches!(
+            p.events().last(),
+            Some(RangeEvent::ReadingRefused { error, .. }) if error.contains("outside")
+        ));
+        let s = &cell.scenario;
+        let e = RangePhase::new(
+            s,
+            &cell.arm,
+            &s.nominal_model(),
+            [HoleId::new(900, 900); 4],
+            RangeConfig::default(),
+        )
+        .unwrap_err();
+        assert!(e.to_string().contains("R900C900"), "{e}");
+    }
+}
