@@ -105,6 +105,8 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         )?;
         Ok(Some(token))
     })?;
+    let model_version = runtime.restore_or_persist_model(&store)?;
+    tracing::debug!(model_version, "tubesheet model ready");
     let publisher = runtime.spawn_joint_publisher();
     let state = AppState {
         store: store.clone(),

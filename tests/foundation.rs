@@ -210,8 +210,15 @@ async fn scene_urdf_and_stream_need_a_token() {
     assert_eq!(snap["joints_rad"].as_array().unwrap().len(), 6);
     drop(ws);
     server.shutdown().await.unwrap();
-    // A second start on the same database creates no new token.
+    // A second start on the same database creates no new token, and the model's versions
+    // persist: version 1 (nominal) was stored on the first start and is not stored twice.
     let again = tubedock::serve::start(&config(&dir), false).await.unwrap();
     assert!(again.initial_admin_token.is_none());
+    let versions = again
+        .store
+        .with_conn(|c| tubedock::store::models::list(c, None, 10))
+        .unwrap();
+    assert_eq!(versions.len(), 1);
+    assert_eq!(versions[0].change, "nominal");
     again.shutdown().await.unwrap();
 }

@@ -171,6 +171,26 @@ async fn the_sim_arm_follows_and_stops() {
     assert!((hw.arm.state().joints[0] - goal[0]).abs() < 1e-12);
     // Simulated time advanced by the trajectory's duration (to a control step).
     assert!((sim.now_s() - traj.duration_s()).abs() <= 1.0 / sim.rate_hz + 1e-9);
+    // A trajectory faster than the real arm can follow is refused before it moves.
+    let too_fast =
+        TimedTrajectory::new(&[goal, home], &v.map(|x| 3.0 * x), &accel.map(|x| 3.0 * x)).unwrap();
+    let err = hw.arm.follow(too_fast).await.unwrap_err().to_string();
+    assert!(err.contains("joint1") && err.contains("deg/s"), "{err}");
+    assert!(
+        (hw.arm.state().joints[0] - goal[0]).abs() < 1e-12,
+        "the arm did not move"
+    );
+    let mut past = goal;
+    past[2] = 3.0;
+    let beyond = TimedTrajectory::new(&[goal, past], &v, &accel).unwrap();
+    assert!(
+        hw.arm
+            .follow(beyond)
+            .await
+            .unwrap_err()
+            .to_string()
+            .contains("past its limits")
+    );
     // A stopped arm refuses to move until reset; a trajectory not starting at the arm is refused.
     hw.arm.stop();
     let back = TimedTrajectory::new(&[goal, home], &v, &accel).unwrap();

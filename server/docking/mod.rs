@@ -50,6 +50,37 @@ impl Runtime {
         })
     }
 
+    /// Loads the newest stored model version, or stores the nominal model as version 1 on a
+    /// new database, so that every version the server works with is in `model_versions`.
+    pub fn restore_or_persist_model(
+        &self,
+        store: &crate::store::Store,
+    ) -> Result<u64, crate::store::StoreError> {
+        use crate::engine::geometry::TubesheetModel;
+        use crate::engine::geometry::tubesheet::ModelChange;
+        use crate::store::models;
+        let scenario = &self.cell.scenario;
+        let sigma = scenario.prior_hole_sigma_m;
+        let restored = store.with_conn(|c| match models::latest(c)? {
+            Some(v) => models::load(c, v),
+            None => {
+                let nominal = scenario.nominal_model();
+                models::insert(c, &nominal, &ModelChange::Nominal, sigma)?;
+                Ok(None)
+            }
+        })?;
+        let mut model = self.model.write().unwrap_or_else(|p| p.into_inner());
+        if let Some(snapshot) = restored {
+            *model = TubesheetModel::from_snapshot(
+                scenario.grid.clone(),
+                scenario.placement.clone(),
+                &snapshot,
+            );
+            tracing::info!(version = model.version, "restored the tubesheet model");
+        }
+        Ok(model.version)
+    }
+
     /// The current model (a cheap clone: the hole table is shared).
     pub fn model(&self) -> TubesheetModel {
         self.model

@@ -29,6 +29,10 @@ pub enum SimClock {
     AsFastAsPossible,
 }
 
+/// The simulated arm reaches full speed in half a second: its acceleration limit is this many
+/// times its speed limit, per second.
+pub const ACCEL_PER_SPEED_PER_S: f64 = 2.0;
+
 /// Simulated seconds a triad reading and a camera frame take.
 pub const TRIAD_READ_S: f64 = 0.05;
 pub const CAMERA_CAPTURE_S: f64 = 0.1;
@@ -113,6 +117,65 @@ impl SimCell {
         self.state.lock().map(|s| s.physical).unwrap_or([0.0; 6])
     }
 
+    /// The real arm's speed limits (URDF) and acceleration limits, rad/s and rad/s².
+    pub fn limits(&self) -> (Joints, Joints) {
+        let v = self.world.arm.velocity_limits_rad_s();
+        (v, v.map(|x| ACCEL_PER_SPEED_PER_S * x))
+    }
+
+    /// Refuses a trajectory the real arm cannot follow: a waypoint past a joint limit, or a
+    /// speed or acceleration above the arm's (checked at the control rate, 1 % slack for the
+    /// difference quotients).
+    fn check_limits(&self, trajectory: &TimedTrajectory) -> Result<(), String> {
+        let joints = self.world.arm.joints();
+        for (i, q) in trajectory.waypoints.iter().enumerate() {
+            for (j, joint) in joints.iter().enumerate() {
+                if q[j] < joint.lower_rad - 1e-9 || q[j] > joint.upper_rad + 1e-9 {
+                    return Err(format!(
+                        "waypoint {i}: {} at {:.2} deg is past its limits {:.1}..{:.1} deg",
+                        joint.name,
+                        q[j].to_degrees(),
+                        joint.lower_rad.to_degrees(),
+                        joint.upper_rad.to_degrees()
+                    ));
+                }
+            }
+        }
+        let (v_max, a_max) = self.limits();
+        let dt = 1.0 / self.rate_hz;
+        let n = (trajectory.duration_s() / dt).ceil() as usize;
+        let mut prev_v: Option<Joints> = None;
+        for k in 1..=n {
+            let (t0, t1) = ((k - 1) as f64 * dt, k as f64 * dt);
+            let (q0, q1) = (trajectory.sample(t0), trajectory.sample(t1));
+            let mut v = [0.0; 6];
+            for j in 0..6 {
+                v[j] = (q1[j] - q0[j]) / dt;
+                if v[j].abs() > v_max[j] * 1.01 {
+                    return Err(format!(
+                        "{} would move at {:.1} deg/s, above its {:.1} deg/s",
+                        joints[j].name,
+                        v[j].abs().to_degrees(),
+                        v_max[j].to_degrees()
+                    ));
+                }
+                if let Some(p) = prev_v {
+                    let a = (v[j] - p[j]) / dt;
+                    if a.abs() > a_max[j] * 1.01 {
+                        return Err(format!(
+                            "{} would accelerate at {:.1} deg/s², above its {:.1} deg/s²",
+                            joints[j].name,
+                            a.abs().to_degrees(),
+                            a_max[j].to_degrees()
+                        ));
+                    }
+                }
+            }
+            prev_v = Some(v);
+        }
+        Ok(())
+    }
+
     async fn wait(&self, sim_s: f64) {
         if let SimClock::RealTime { speed } = self.clock
             && speed > 0.0
@@ -167,6 +230,8 @@ impl Arm for SimArm {
                     "trajectory starts {off:.2e} rad away from the arm's joints"
                 )));
             }
+            cell.check_limits(&trajectory)
+                .map_err(DriverError::Refused)?;
             // The repeatability error of this motion, reached progressively as it runs.
             let sigma = cell.world.scenario.arm.joint_repeatability_rad;
             let (old_error, new_error) = {

@@ -46,6 +46,7 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
     let (mut err_px, mut err_px_projected, mut err_mm, mut ms) =
         (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut err_center_mm = Vec::new();
+    let mut missed = Vec::new();
     let mut ws = Workspace::default();
     let reference = s.placement.reference_hole;
     for i in 0..images {
@@ -149,6 +150,11 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
                 continue;
             }
             holes += 1;
+            if near.filter(|f| f.status == HoleStatus::Open).is_none() && missed.len() < 20 {
+                missed.push(json!({"image": i, "row": t.row, "col": t.col, "x": t.ellipse_x_px, "y": t.ellipse_y_px,
+                    "r": t.r_px, "found": near.map(|f| json!({"status": format!("{:?}", f.status), "partial": f.partial,
+                    "score": f.score}))}));
+            }
             if let Some(f) = near.filter(|f| f.status == HoleStatus::Open) {
                 detected += 1;
                 err_px.push(
@@ -212,5 +218,6 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
         "plane_err_mm_p95": percentile(&mut err_mm, 0.95),
         "plane_err_hole_under_camera_mm_p95": percentile(&mut err_center_mm, 0.95),
         "ms_median": percentile(&mut ms, 0.5),
+        "missed": missed,
     }))
 }
