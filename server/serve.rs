@@ -17,6 +17,7 @@ use crate::hub::Hub;
 use crate::setup::load_cell;
 use crate::sim::world::TrueWorld;
 use crate::store::audit::{self, Actor, AuditEntry};
+use crate::store::jobs;
 use crate::store::tokens::{self, Role, TokenError};
 use crate::store::{Store, StoreError};
 
@@ -107,13 +108,34 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     })?;
     let model_version = runtime.restore_or_persist_model(&store)?;
     tracing::debug!(model_version, "tubesheet model ready");
+    let interrupted = store.with_conn(|c| {
+        let ids = jobs::interrupt_unfinished(c)?;
+        for id in &ids {
+            audit::record(
+                c,
+                &AuditEntry {
+                    actor: &Actor::system(),
+                    action: "job.interrupted",
+                    target: Some(&format!("job/{id}")),
+                    outcome: "ok",
+                    details: serde_json::json!({"reason": "the server stopped before the job finished"}),
+                },
+            )?;
+        }
+        Ok(ids)
+    })?;
+    if !interrupted.is_empty() {
+        tracing::warn!(jobs = ?interrupted, "marked jobs left unfinished by the last run as interrupted");
+    }
     let publisher = runtime.spawn_joint_publisher();
+    let runner = runtime.spawn_job_runner(store.clone());
     let state = AppState {
         store: store.clone(),
         started: Instant::now(),
         hardware: runtime.hardware.kind,
         runtime,
     };
+    let shutdown_runtime = state.runtime.clone();
     let app = api::app(state);
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let task_store = store.clone();
@@ -137,8 +159,32 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             .with_graceful_shutdown(shutdown)
             .await;
         publisher.abort();
+        runner.abort();
+        // A job still running is interrupted: the arm stops where it is and the job says why.
+        let running = shutdown_runtime.current_job();
+        if running.is_some() {
+            shutdown_runtime.hardware.arm.stop();
+        }
         let served_ok = served.is_ok();
         let stopped = tokio::task::spawn_blocking(move || {
+            if let Some(id) = running {
+                task_store.with_conn(|c| {
+                    jobs::finish(
+                        c,
+                        id,
+                        "interrupted",
+                        Some("the server shut down while the job ran; the arm was stopped"),
+                        None,
+                    )?;
+                    jobs::add_event(
+                        c,
+                        id,
+                        "interrupted",
+                        "the server shut down while the job ran",
+                        &serde_json::json!({}),
+                    )
+                })?;
+            }
             task_store.with_conn(|c| {
                 audit::record(
                     c,

@@ -5,6 +5,7 @@
 pub mod auth;
 pub mod error;
 pub mod health;
+pub mod jobs;
 pub mod scene;
 pub mod static_files;
 pub mod stream;
@@ -37,6 +38,7 @@ pub struct AppState {
 pub fn app(state: AppState) -> Router {
     let api = Router::new()
         .merge(health::router())
+        .merge(jobs::router())
         .merge(scene::router())
         .merge(stream::router())
         .fallback(api_not_found);

@@ -3,6 +3,7 @@
 //! The one place that owns these tasks and channels (docking procedures will run here).
 //! The procedures' sans-I/O cores live in submodules: [`ranging`] (range sensing, report §6.1).
 
+pub mod jobs;
 pub mod ranging;
 
 use std::sync::{Arc, RwLock};
@@ -23,6 +24,8 @@ pub struct Runtime {
     pub model: RwLock<TubesheetModel>,
     /// The simulator's truth, when the hardware is simulated (for the viewer's overlay).
     pub truth: Option<Arc<TrueWorld>>,
+    /// The job queue, the job running now, the e-stop latch, the collision scene cache.
+    pub jobs: jobs::JobState,
 }
 
 impl std::fmt::Debug for Runtime {
@@ -47,6 +50,7 @@ impl Runtime {
             hub,
             model: RwLock::new(model),
             truth,
+            jobs: jobs::JobState::new(),
         })
     }
 

@@ -72,6 +72,8 @@ pub trait Arm: Send + Sync {
     fn stop(&self);
     /// Clears a stop so that motions are accepted again.
     fn reset_stop(&self);
+    /// Speed and acceleration limits per joint (rad/s, rad/s²) that `follow` accepts.
+    fn limits(&self) -> (Joints, Joints);
 }
 
 /// One reading of the three range sensors: metres, `None` = no echo.

@@ -289,6 +289,10 @@ impl Arm for SimArm {
     fn reset_stop(&self) {
         self.0.stop.store(false, Ordering::SeqCst);
     }
+
+    fn limits(&self) -> (Joints, Joints) {
+        self.0.limits()
+    }
 }
 
 impl RangeTriad for SimTriad {

@@ -173,16 +173,19 @@ test('autodock from the console runs to success while the page shows progress', 
   await page.close();
 });
 
-test('e-stop from the page stops a move', { skip: 'needs the server\'s jobs (POST /api/v1/jobs move) and POST /api/v1/estop' }, async () => {
+test('e-stop from the page stops a move', async () => {
   const page = await browser.context.newPage();
   await openViewer(page, server.url);
   // A long move: joint 1 to the far side.
   await page.locator('#move-current').click();
   await page.locator('#move-form input').first().fill('60');
   await page.locator('#cmd-move').click();
-  await page.waitForFunction(() => window.tubedock.state().job?.state === 'running', null, { timeout: 30000 });
-  await sleep(500);
-  await page.locator('#estop').click();
+  // Press e-stop once the arm is moving (after the collision check), well before the end.
+  await page.waitForFunction(() => window.tubedock.state().job?.phase === 'motion', null, { timeout: 30000 });
+  await sleep(200);
+  // force: Playwright's actionability wait (a stable element) takes over a second while
+  // software WebGL keeps the page busy; an operator's click is not delayed like that.
+  await page.locator('#estop').click({ force: true });
   await page.waitForFunction(() => /^(failed|aborted|cancelled)$/.test(window.tubedock.state().job?.state ?? ''), null, { timeout: 10000 });
   const a = await page.evaluate(() => window.tubedock.state().joints);
   await sleep(1000);

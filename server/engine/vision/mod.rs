@@ -493,11 +493,10 @@ pub fn detect_holes_image_with(
     validate_radius(params.radius_min_px, params.radius_max_px, 1.0)?;
     let invert = params.search.polarity == Polarity::BrightHoles;
     let (edges, _) = detect_edges_with(ws, img, &params.search.canny, invert)?;
-    let margin = border_margin(&params.search.canny);
     let (w, h) = (img.width() as f64, img.height() as f64);
     let points: Vec<hough::WorkPoint> = edges
         .iter()
-        .filter(|e| inside(e.x_px, e.y_px, w, h, margin))
+        .filter(|e| inside(e.x_px, e.y_px, w, h, EDGE_BORDER_PX))
         .map(|e| hough::WorkPoint {
             x: e.x_px,
             y: e.y_px,
@@ -659,12 +658,11 @@ pub fn detect_holes_plane_with(
     validate_radius(params.radius_min_m, params.radius_max_m, unit_per_px)?;
     let invert = params.search.polarity == Polarity::BrightHoles;
     let (edges, _) = detect_edges_with(ws, img, &params.search.canny, invert)?;
-    let margin = border_margin(&params.search.canny);
     let (w, h) = (img.width() as f64, img.height() as f64);
     let mut points = Vec::with_capacity(edges.len());
     for e in edges
         .iter()
-        .filter(|e| inside(e.x_px, e.y_px, w, h, margin))
+        .filter(|e| inside(e.x_px, e.y_px, w, h, EDGE_BORDER_PX))
     {
         const H: f64 = 0.5;
         let (Some(p), Some(pu), Some(pv)) = (
@@ -722,10 +720,19 @@ pub fn detect_holes_plane_with(
         .collect())
 }
 
-/// Pixels next to the border whose edges the smoothing's replicated border distorts.
-fn border_margin(canny: &CannyParams) -> f64 {
-    (2.0 * canny.sigma_px).ceil().max(3.0)
-}
+/// Distance from the border (pixel-centre coordinates) inside which the edge detector reports
+/// no edge point: non-maximum suppression needs the gradient magnitude on both sides, which
+/// the Sobel stencil leaves undefined in the outermost pixel row and column, so its points
+/// start at pixel 2 less the half-pixel sub-pixel step. Edge points are used up to here: the
+/// replicated border of the smoothing does not move the edge of a rim that stays inside the
+/// image (a rim 1–3 px from the border is located as well as one far from it), and a rim
+/// the border cuts loses nothing measurable (checked by `rim_within_3_px_of_border_found_and_not_partial`;
+/// dropping the points within 2σ of the border, as before, discarded a near-border rim's
+/// best-placed arc and let its RMS residual exceed the gate, so the hole was lost).
+const EDGE_BORDER_PX: f64 = 1.5;
+
+/// The image's extent in pixel-centre coordinates: the outer edges of the border pixels.
+const IMAGE_EXTENT_PX: f64 = -0.5;
 
 fn inside(x: f64, y: f64, w: f64, h: f64, margin: f64) -> bool {
     x >= margin && y >= margin && x <= w - 1.0 - margin && y <= h - 1.0 - margin
@@ -936,16 +943,23 @@ fn verify_peak(
         return None;
     }
 
-    // Support and visibility over 4° bins.
+    // Support and visibility over 4° bins. A bin is visible when its rim point is in the
+    // image (that decides `partial` and the visible arc), and measurable when it is where the
+    // edge detector reports points (the support is a fraction of those): a rim passing
+    // between the two is whole but has a few bins no edge point can support. The fitted
+    // circle stands for the rim only to within its residual scale (a frayed rim, or in image
+    // mode the ellipse a tilted hole images to, strays from it by about that much), so a
+    // circle point counts as in the image up to twice the scale beyond the image's extent.
     let (w, h) = (img.width() as f64, img.height() as f64);
-    let margin = border_margin(&search.canny);
+    let slack_px = -IMAGE_EXTENT_PX + 2.0 * fit.scale / u;
     let mut visible = [false; ARC_BINS];
+    let mut measurable = [false; ARC_BINS];
     let mut supported = [false; ARC_BINS];
-    for (b, vis) in visible.iter_mut().enumerate() {
+    for (b, (vis, mea)) in visible.iter_mut().zip(measurable.iter_mut()).enumerate() {
         let a = (b as f64 + 0.5) / ARC_BINS as f64 * std::f64::consts::TAU;
-        *vis = space
-            .to_pixel(fit.cx + fit.r * a.cos(), fit.cy + fit.r * a.sin())
-            .is_some_and(|(x, y)| inside(x, y, w, h, margin));
+        let q = space.to_pixel(fit.cx + fit.r * a.cos(), fit.cy + fit.r * a.sin());
+        *vis = q.is_some_and(|(x, y)| inside(x, y, w, h, -slack_px));
+        *mea = q.is_some_and(|(x, y)| inside(x, y, w, h, EDGE_BORDER_PX));
     }
     for p in &inl {
         // atan2 only on the inliers that survive; a few hundred per hole.
@@ -957,12 +971,13 @@ fn verify_peak(
     }
     let n_vis = visible.iter().filter(|v| **v).count();
     let n_sup = supported.iter().filter(|v| **v).count();
-    let n_sup_vis = visible
+    let n_mea = measurable.iter().filter(|v| **v).count();
+    let n_sup_mea = measurable
         .iter()
         .zip(&supported)
         .filter(|(v, s)| **v && **s)
         .count();
-    if n_vis == 0 {
+    if n_mea == 0 {
         return None;
     }
     let visible_arc_rad = n_vis as f64 / ARC_BINS as f64 * std::f64::consts::TAU;
@@ -970,7 +985,7 @@ fn verify_peak(
     if partial && visible_arc_rad + 1e-9 < search.min_partial_arc_rad {
         return None;
     }
-    if (n_sup_vis as f64) < search.min_support * n_vis as f64 {
+    if (n_sup_mea as f64) < search.min_support * n_mea as f64 {
         return None;
     }
     let status = classify(img, space, &fit, search, invert)?;

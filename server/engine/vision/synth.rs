@@ -194,8 +194,6 @@ enum Shade {
 /// Renders one view from a seed (same seed, same image, bit for bit).
 pub fn render_view(opt: &SynthOptions, seed: u64) -> SynthView {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
-    let cam = opt.camera;
-    let (w, h) = (cam.image_size[0] as usize, cam.image_size[1] as usize);
     let standoff = opt.standoff_m.0 + (opt.standoff_m.1 - opt.standoff_m.0) * rng.random::<f64>();
     let yaw = rng.random::<f64>() * std::f64::consts::TAU;
     // Tilt magnitude uniform in [0, max]; axis direction uniform.
@@ -210,6 +208,41 @@ pub fn render_view(opt: &SynthOptions, seed: u64) -> SynthView {
     let axis = rot * Vector3::z();
     let origin = Point3::new(cx, cy, 0.0) - axis * (standoff / axis.z);
     let plane_from_camera = Isometry3::from_parts(Translation3::from(origin.coords), rot);
+    render_with(opt, rng, plane_from_camera, tilt)
+}
+
+/// Renders one view with a caller-given camera pose in the plane frame (metres; the camera
+/// must look at the face, z of the camera towards +z of the plane), e.g. to put a hole at a
+/// chosen place in the image. The holes' fray, the lighting and the noise come from the seed
+/// (same seed and pose, same image, bit for bit).
+pub fn render_view_at(
+    opt: &SynthOptions,
+    seed: u64,
+    plane_from_camera: Isometry3<f64>,
+) -> SynthView {
+    let tilt = (plane_from_camera.rotation * Vector3::z())
+        .z
+        .clamp(-1.0, 1.0)
+        .acos();
+    render_with(
+        opt,
+        ChaCha8Rng::seed_from_u64(seed),
+        plane_from_camera,
+        tilt,
+    )
+}
+
+/// The scene and image of one view from its pose; `rng` draws the rest.
+fn render_with(
+    opt: &SynthOptions,
+    mut rng: ChaCha8Rng,
+    plane_from_camera: Isometry3<f64>,
+    tilt: f64,
+) -> SynthView {
+    let cam = opt.camera;
+    let (w, h) = (cam.image_size[0] as usize, cam.image_size[1] as usize);
+    let rot = plane_from_camera.rotation;
+    let origin = Point3::from(plane_from_camera.translation.vector);
 
     let to_plane = |u: f64, v: f64| -> Option<Point2<f64>> {
         let d = rot * cam.pixel_ray(Point2::new(u, v));

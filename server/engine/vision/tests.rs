@@ -2,6 +2,7 @@
 
 use super::synth::{SynthKind, SynthOptions, SynthView, Visibility, render_view};
 use super::*;
+use nalgebra::Isometry3;
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
@@ -485,4 +486,166 @@ fn monte_carlo_centre_error_p95() {
         ie.len()
     );
     assert!(pi < 0.1 && pp < 0.02);
+}
+
+/// Which image border a placed hole's rim is brought close to.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Border {
+    Left,
+    Right,
+    Top,
+    Bottom,
+}
+
+/// Renders a 224×224 view (the nominal camera's lens and pixels, principal point at the image
+/// centre; small, so that the test stays quick in debug builds), with the hole at row 3,
+/// column 3 placed by Newton's method so that its nominal rim's extreme point towards
+/// `border` lies `gap_px` pixels inside it (pixel-centre coordinates; negative: the border
+/// cuts the rim) and its centre halfway along the border. The camera is yawed by 0.4 rad and
+/// tilted by 2°, so the rim is an ellipse in the image. Returns the view and that hole's
+/// index.
+fn view_with_rim_near_border(
+    opt: &SynthOptions,
+    seed: u64,
+    border: Border,
+    gap_px: f64,
+) -> (SynthView, usize) {
+    use nalgebra::{Matrix2, Point3, Translation3, UnitQuaternion, Vector2, Vector3};
+    const SIDE: u32 = 224;
+    let mut cam = opt.camera;
+    cam.center_px = [0.5 * (SIDE as f64 - 1.0); 2];
+    cam.image_size = [SIDE, SIDE];
+    let opt = SynthOptions {
+        camera: cam,
+        ..*opt
+    };
+    let side = SIDE as f64;
+    let rot = UnitQuaternion::from_scaled_axis(Vector3::new(0.6, 0.8, 0.0) * 2f64.to_radians())
+        * UnitQuaternion::from_scaled_axis(Vector3::z() * 0.4);
+    let centre = Point2::new(3.0 * opt.pitch_m, 3.0 * opt.pitch_m);
+    let standoff = 0.5 * (opt.standoff_m.0 + opt.standoff_m.1);
+    let pose = |o: Vector2<f64>| {
+        let axis = rot * Vector3::z();
+        let origin = Point3::new(o.x, o.y, 0.0) - axis * (standoff / axis.z);
+        Isometry3::from_parts(Translation3::from(origin.coords), rot)
+    };
+    // (extreme rim coordinate across the border, centre coordinate along it), pixels.
+    let measure = |o: Vector2<f64>| -> Vector2<f64> {
+        let inv = pose(o).inverse();
+        let px = |p: Point2<f64>| {
+            cam.project(&(inv * Point3::new(p.x, p.y, 0.0)))
+                .expect("in front of the camera")
+        };
+        let c = px(centre);
+        let rim = (0..1440).map(|i| {
+            let a = i as f64 / 1440.0 * std::f64::consts::TAU;
+            px(centre + Vector2::new(a.cos(), a.sin()) * opt.hole_radius_m)
+        });
+        match border {
+            Border::Left => Vector2::new(rim.map(|q| q.x).fold(f64::MAX, f64::min), c.y),
+            Border::Right => Vector2::new(rim.map(|q| q.x).fold(f64::MIN, f64::max), c.y),
+            Border::Top => Vector2::new(rim.map(|q| q.y).fold(f64::MAX, f64::min), c.x),
+            Border::Bottom => Vector2::new(rim.map(|q| q.y).fold(f64::MIN, f64::max), c.x),
+        }
+    };
+    let mid = 0.5 * (side - 1.0);
+    let target = match border {
+        Border::Left | Border::Top => Vector2::new(gap_px, mid),
+        Border::Right | Border::Bottom => Vector2::new(side - 1.0 - gap_px, mid),
+    };
+    let mut o = centre.coords;
+    for _ in 0..8 {
+        let m = measure(o);
+        let e = 1e-5;
+        let jx = (measure(o + Vector2::new(e, 0.0)) - m) / e;
+        let jy = (measure(o + Vector2::new(0.0, e)) - m) / e;
+        let j = Matrix2::from_columns(&[jx, jy]).try_inverse().unwrap();
+        o += j * (target - m);
+    }
+    assert!(
+        (measure(o) - target).norm() < 1e-6,
+        "placement did not converge"
+    );
+    let view = super::synth::render_view_at(&opt, seed, pose(o));
+    let k = view
+        .holes
+        .iter()
+        .position(|t| t.row == 3 && t.col == 3)
+        .expect("placed hole in the scene");
+    (view, k)
+}
+
+/// Regression: a hole whose rim came within 0–3 px of the image border, the whole rim still
+/// inside the image, was not reported at all (3 of 1476 holes on the simulator's images;
+/// the edge points within 2σ = 4 px of the border were dropped, taking the rim's arc there
+/// with them, which pushed a frayed rim's RMS residual over the gate and flagged a clean one
+/// as partial). Each border, rims 0, 1, 2, 3 and 5 px inside it and, as a control, 4 px
+/// cut by it: every hole found in both modes, centre within the module's tolerance
+/// (0.1 px against the best image circle of the true rim, 0.02 mm in the plane), `partial`
+/// exactly when the border cuts the rim, no false positive.
+#[test]
+fn rim_within_3_px_of_border_found_and_not_partial() {
+    let opt = SynthOptions {
+        fray_amplitude_m: 0.0,
+        notch_max_m: 0.0,
+        p_plugged: 0.0,
+        p_sleeved: 0.0,
+        ..SynthOptions::default()
+    };
+    let borders = [Border::Left, Border::Right, Border::Top, Border::Bottom];
+    for (bi, border) in borders.into_iter().enumerate() {
+        for (gi, gap) in [0.0, 1.0, 2.0, 3.0, 5.0, -4.0].into_iter().enumerate() {
+            let case = format!("{border:?} border, rim {gap} px inside");
+            let seed = 40 + 10 * bi as u64 + gi as u64;
+            let (view, k) = view_with_rim_near_border(&opt, seed, border, gap);
+            let t = &view.holes[k];
+            let truth_px = view.image_circle_centre_px(t).unwrap();
+            let g = GrayImage::new(view.width, view.height, &view.pixels).unwrap();
+            let ih = detect_holes_image(&g, &ImageDetectParams::default()).unwrap();
+            let ph = detect_holes_plane(
+                &g,
+                &view.camera,
+                &view.plane_from_camera,
+                &PlaneDetectParams::default(),
+            )
+            .unwrap();
+            let di = ih
+                .iter()
+                .find(|h| (h.centre_px - truth_px).norm() < 30.0)
+                .unwrap_or_else(|| panic!("{case}: image mode missed it; found {ih:?}"));
+            let dp = ph
+                .iter()
+                .find(|h| (h.centre_in_plane_m - t.centre_in_plane_m).norm() < 0.004)
+                .unwrap_or_else(|| panic!("{case}: plane mode missed it; found {ph:?}"));
+            let cut = gap < 0.0;
+            assert_eq!(di.partial, cut, "{case}: image mode {di:?}");
+            assert_eq!(dp.partial, cut, "{case}: plane mode {dp:?}");
+            assert_eq!(di.status, HoleStatus::Open, "{case}");
+            assert_eq!(dp.status, HoleStatus::Open, "{case}");
+            let err_px = (di.centre_px - truth_px).norm();
+            let err_mm = (dp.centre_in_plane_m - t.centre_in_plane_m).norm() * 1e3;
+            assert!(err_mm < 0.02, "{case}: plane error {err_mm} mm");
+            if !cut {
+                // Against the best circle of the whole image rim, which is what a whole rim
+                // gives; a cut ellipse's best circle is another one (the perspective bias).
+                assert!(err_px < 0.1, "{case}: image error {err_px} px");
+            }
+            for h in &ih {
+                assert!(
+                    view.holes.iter().any(|t| {
+                        (view.projected_centre_px(t).unwrap() - h.centre_px).norm() < 30.0
+                    }),
+                    "{case}: image false positive {h:?}"
+                );
+            }
+            for h in &ph {
+                assert!(
+                    view.holes
+                        .iter()
+                        .any(|t| (t.centre_in_plane_m - h.centre_in_plane_m).norm() < 0.004),
+                    "{case}: plane false positive {h:?}"
+                );
+            }
+        }
+    }
 }

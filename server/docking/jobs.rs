@@ -1,0 +1,403 @@
+//! The job runner: jobs are persisted (`jobs`, `job_events`), queued, and run one at a time
+//! (every job kind here moves the arm). Each step is an event, written to the store and
+//! published on the hub at once. Cancel stops the arm at the next control step (the moves
+//! here have no pegs in holes, so anywhere on the path is a safe point); e-stop stops it now,
+//! fails the running job, and latches until an operator resets it.
+//!
+//! Job kinds (params are validated at submission, so nothing half-applied is ever queued):
+//! - `move`: a guarded move to joint angles — `{"joints_deg":[6]}` or `{"joints_rad":[6]}`.
+//!   The path is timed within the arm's limits, checked for collision in the model
+//!   (continuous check, the report's "run the proposed motion in kinematic simulation"), the
+//!   verdict is published as a `trajectory` message, and only a free path is executed.
+
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+
+use serde::Deserialize;
+use serde_json::{Value, json};
+use tokio::sync::mpsc;
+
+use super::Runtime;
+use crate::drivers::MotionOutcome;
+use crate::engine::collision::{CollisionScene, DEFAULT_TOLERANCE_M, TrajectoryCheck};
+use crate::engine::kinematics::Joints;
+use crate::engine::planning::trajectory::TimedTrajectory;
+use crate::store::{Store, jobs};
+
+/// The kinds this runner knows.
+pub const KINDS: &[&str] = &["move"];
+
+/// A validated job.
+#[derive(Debug, Clone, PartialEq)]
+pub enum JobSpec {
+    Move { joints_rad: Joints },
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct MoveParams {
+    joints_deg: Option<Vec<f64>>,
+    joints_rad: Option<Vec<f64>>,
+}
+
+/// Checks a submission: the kind is known and its params are complete and in range. The error
+/// names the field.
+pub fn validate(runtime: &Runtime, kind: &str, params: &Value) -> Result<JobSpec, String> {
+    match kind {
+        "move" => {
+            let p: MoveParams =
+                serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?;
+            let (values, field, to_rad) = match (&p.joints_deg, &p.joints_rad) {
+                (Some(v), None) => (v, "params.joints_deg", true),
+                (None, Some(v)) => (v, "params.joints_rad", false),
+                _ => {
+                    return Err(
+                        "params: give exactly one of joints_deg or joints_rad (6 values)".into(),
+                    );
+                }
+            };
+            if values.len() != 6 {
+                return Err(format!("{field}: needs 6 values, got {}", values.len()));
+            }
+            let mut q = [0.0; 6];
+            for (j, joint) in runtime.cell.arm.joints().iter().enumerate() {
+                let v = values[j];
+                if !v.is_finite() {
+                    return Err(format!("{field}[{j}] ({}) is not a number", joint.name));
+                }
+                q[j] = if to_rad { v.to_radians() } else { v };
+                if q[j] < joint.lower_rad || q[j] > joint.upper_rad {
+                    return Err(format!(
+                        "{field}[{j}]: {} = {v} is past its limits {:.1}..{:.1} deg",
+                        joint.name,
+                        joint.lower_rad.to_degrees(),
+                        joint.upper_rad.to_degrees()
+                    ));
+                }
+            }
+            Ok(JobSpec::Move { joints_rad: q })
+        }
+        other => Err(format!(
+            "kind: unknown job kind {other:?} (known: {})",
+            KINDS.join(", ")
+        )),
+    }
+}
+
+/// What the runner keeps between jobs.
+pub struct JobState {
+    tx: mpsc::UnboundedSender<i64>,
+    rx: Mutex<Option<mpsc::UnboundedReceiver<i64>>>,
+    current: Mutex<Option<(i64, Arc<AtomicBool>)>>,
+    /// Who pressed e-stop, while it is latched.
+    estop: Mutex<Option<String>>,
+    scene: Mutex<Option<(u64, Arc<CollisionScene>)>>,
+}
+
+impl JobState {
+    pub fn new() -> JobState {
+        let (tx, rx) = mpsc::unbounded_channel();
+        JobState {
+            tx,
+            rx: Mutex::new(Some(rx)),
+            current: Mutex::new(None),
+            estop: Mutex::new(None),
+            scene: Mutex::new(None),
+        }
+    }
+}
+
+impl Default for JobState {
+    fn default() -> Self {
+        JobState::new()
+    }
+}
+
+fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
+    m.lock().unwrap_or_else(|p| p.into_inner())
+}
+
+impl Runtime {
+    /// Queues a stored job.
+    pub fn enqueue(&self, id: i64) {
+        let _ = self.jobs.tx.send(id);
+    }
+
+    /// The id of the job running now.
+    pub fn current_job(&self) -> Option<i64> {
+        lock(&self.jobs.current).as_ref().map(|(id, _)| *id)
+    }
+
+    /// Who latched the e-stop, if it is latched.
+    pub fn estopped_by(&self) -> Option<String> {
+        lock(&self.jobs.estop).clone()
+    }
+
+    /// E-stop: the arm stops now, the running job fails with the reason, and the latch holds
+    /// until [`Runtime::reset_estop`].
+    pub fn estop(&self, who: &str) {
+        *lock(&self.jobs.estop) = Some(who.to_string());
+        self.hardware.arm.stop();
+        self.hub
+            .publish(json!({"type": "estop", "latched": true, "by": who}));
+    }
+
+    /// Clears the e-stop latch so that motion is accepted again.
+    pub fn reset_estop(&self, who: &str) -> bool {
+        let was = lock(&self.jobs.estop).take().is_some();
+        self.hardware.arm.reset_stop();
+        self.hub
+            .publish(json!({"type": "estop", "latched": false, "by": who}));
+        was
+    }
+
+    /// Asks a job to stop: a queued job is cancelled when its turn comes, a running one stops
+    /// the arm at the next control step. Returns whether the job was running.
+    pub fn cancel(&self, id: i64) -> bool {
+        if let Some((running, flag)) = lock(&self.jobs.current).as_ref()
+            && *running == id
+        {
+            flag.store(true, Ordering::SeqCst);
+            self.hardware.arm.stop();
+            return true;
+        }
+        false
+    }
+
+    /// The collision scene of the current model version (built once per version).
+    pub fn collision_scene(&self) -> Arc<CollisionScene> {
+        let model = self.model();
+        let mut cache = lock(&self.jobs.scene);
+        if let Some((v, scene)) = cache.as_ref()
+            && *v == model.version
+        {
+            return scene.clone();
+        }
+        let s = &self.cell.scenario;
+        let scene = Arc::new(CollisionScene::new(
+            &self.cell.arm,
+            &s.end_effector,
+            &s.environment,
+            &model,
+        ));
+        *cache = Some((model.version, scene.clone()));
+        scene
+    }
+
+    /// Runs queued jobs one at a time, for as long as the server runs.
+    pub fn spawn_job_runner(self: &Arc<Self>, store: Store) -> tokio::task::JoinHandle<()> {
+        let me = self.clone();
+        let rx = lock(&self.jobs.rx).take();
+        tokio::spawn(async move {
+            let Some(mut rx) = rx else { return };
+            while let Some(id) = rx.recv().await {
+                if let Err(e) = me.run_job(&store, id).await {
+                    tracing::error!(job = id, error = %e, "job runner could not record a job");
+                }
+            }
+        })
+    }
+
+    async fn event(
+        &self,
+        store: &Store,
+        (id, kind): (i64, &str),
+        state: &str,
+        phase: &str,
+        message: String,
+        data: Value,
+    ) -> Result<(), crate::store::StoreError> {
+        let (p, m, d) = (phase.to_string(), message.clone(), data.clone());
+        store
+            .call(move |c| jobs::add_event(c, id, &p, &m, &d))
+            .await?;
+        self.hub.publish(json!({"type": "job_event", "job_id": id, "kind": kind, "state": state,
+            "phase": phase, "message": message, "data": data, "progress": data.get("progress").cloned().unwrap_or(Value::Null)}));
+        Ok(())
+    }
+
+    async fn finish(
+        &self,
+        store: &Store,
+        id: i64,
+        kind: &str,
+        state: &str,
+        reason: Option<String>,
+        result: Option<Value>,
+    ) -> Result<(), crate::store::StoreError> {
+        let (s, r, res) = (state.to_string(), reason.clone(), result.clone());
+        store
+            .call(move |c| jobs::finish(c, id, &s, r.as_deref(), res.as_ref()))
+            .await?;
+        let message = reason.clone().unwrap_or_else(|| "done".into());
+        self.event(
+            store,
+            (id, kind),
+            state,
+            "finished",
+            message,
+            json!({"progress": 1.0, "result": result}),
+        )
+        .await
+    }
+
+    async fn run_job(&self, store: &Store, id: i64) -> Result<(), crate::store::StoreError> {
+        let Some(job) = store.call(move |c| jobs::get(c, id)).await? else {
+            return Ok(());
+        };
+        if job.state != "queued" {
+            return Ok(());
+        }
+        let kind = job.kind.clone();
+        let spec = match validate(self, &job.kind, &job.params) {
+            Ok(s) => s,
+            Err(reason) => {
+                return self
+                    .finish(store, id, &kind, "failed", Some(reason), None)
+                    .await;
+            }
+        };
+        if let Some(who) = self.estopped_by() {
+            let reason = format!(
+                "refused before any motion: the e-stop is latched (by {who}); reset it first"
+            );
+            return self
+                .finish(store, id, &kind, "failed", Some(reason), None)
+                .await;
+        }
+        let version = self.model().version;
+        store.call(move |c| jobs::start(c, id, version)).await?;
+        let cancel = Arc::new(AtomicBool::new(false));
+        *lock(&self.jobs.current) = Some((id, cancel.clone()));
+        self.event(
+            store,
+            (id, &kind),
+            "running",
+            "start",
+            format!("{kind} started on model version {version}"),
+            json!({"progress": 0.0, "model_version": version}),
+        )
+        .await?;
+        let outcome = match spec {
+            JobSpec::Move { joints_rad } => self.run_move(store, id, joints_rad, &cancel).await,
+        };
+        *lock(&self.jobs.current) = None;
+        match outcome {
+            Ok(Ok(result)) => {
+                self.finish(store, id, &kind, "succeeded", None, Some(result))
+                    .await
+            }
+            Ok(Err((state, reason))) => {
+                self.finish(store, id, &kind, state, Some(reason), None)
+                    .await
+            }
+            Err(e) => {
+                let reason = format!("internal error: {e}");
+                self.finish(store, id, &kind, "failed", Some(reason), None)
+                    .await
+            }
+        }
+    }
+
+    /// A guarded move. `Ok(Err((state, reason)))` is a job that ended without success.
+    async fn run_move(
+        &self,
+        store: &Store,
+        id: i64,
+        target: Joints,
+        cancel: &AtomicBool,
+    ) -> Result<Result<Value, (&'static str, String)>, crate::store::StoreError> {
+        let start = self.hardware.arm.state().joints;
+        let (v, a) = self.hardware.arm.limits();
+        let trajectory = match TimedTrajectory::new(&[start, target], &v, &a) {
+            Ok(t) => t,
+            Err(e) => return Ok(Err(("failed", format!("cannot time the move: {e}")))),
+        };
+        let scene = self.collision_scene();
+        let path = trajectory.waypoints.clone();
+        let times = trajectory.times_s.clone();
+        let check = tokio::task::spawn_blocking(move || {
+            scene.check_trajectory(&path, Some(&times), DEFAULT_TOLERANCE_M)
+        })
+        .await
+        .map_err(|e| crate::store::StoreError::Worker(e.to_string()))?;
+        let check = match check {
+            Ok(c) => c,
+            Err(e) => {
+                return Ok(Err((
+                    "failed",
+                    format!("the collision check could not be computed: {e}"),
+                )));
+            }
+        };
+        self.hub.publish(
+            json!({"type": "trajectory", "job_id": id, "joints_rad": trajectory.waypoints,
+            "times_s": trajectory.times_s, "check": check}),
+        );
+        if let TrajectoryCheck::Collision { collision, t, .. } = &check {
+            let reason = format!(
+                "collision check failed: {} would touch {} at t = {:.2} s (depth {:.1} mm); the arm did not move",
+                collision.link,
+                collision.obstacle,
+                t,
+                collision.depth_m * 1e3
+            );
+            self.event(
+                store,
+                (id, "move"),
+                "running",
+                "check",
+                reason.clone(),
+                json!({"check": check, "progress": 0.1}),
+            )
+            .await?;
+            return Ok(Err(("failed", reason)));
+        }
+        self.event(
+            store,
+            (id, "move"),
+            "running",
+            "check",
+            "collision check passed".into(),
+            json!({"check": check, "progress": 0.1}),
+        )
+        .await?;
+        self.event(
+            store,
+            (id, "move"),
+            "running",
+            "motion",
+            format!("moving for {:.2} s", trajectory.duration_s()),
+            json!({"duration_s": trajectory.duration_s(), "progress": 0.2}),
+        )
+        .await?;
+        let outcome = self.hardware.arm.follow(trajectory).await;
+        match outcome {
+            Ok(MotionOutcome::Completed { joints }) => Ok(Ok(json!({"joints_rad": joints}))),
+            Ok(MotionOutcome::Stopped { joints, t_s }) => {
+                if let Some(who) = self.estopped_by() {
+                    Ok(Err((
+                        "failed",
+                        format!(
+                            "stopped by e-stop ({who}) at {:.2} s; the arm is stopped at {:?}",
+                            t_s,
+                            joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
+                        ),
+                    )))
+                } else if cancel.load(Ordering::SeqCst) {
+                    self.hardware.arm.reset_stop();
+                    Ok(Err((
+                        "cancelled",
+                        "cancelled; the arm stopped where it was".to_string(),
+                    )))
+                } else {
+                    Ok(Err((
+                        "failed",
+                        "the arm stopped before the end of the move".to_string(),
+                    )))
+                }
+            }
+            Err(e) => Ok(Err(("failed", format!("the arm refused the move: {e}")))),
+        }
+    }
+}

@@ -1,0 +1,226 @@
+//! `jobs` and `job_events`: every job with its state, reason and the model version, calibration
+//! and seed it used; every step as an event. A job that was running (or waiting to run) when
+//! the server stopped is marked `interrupted` on the next start and never resumed by itself.
+
+use rusqlite::{Connection, OptionalExtension, params};
+use serde::Serialize;
+
+use super::{StoreError, iso_sql, now_ms};
+
+/// A job as read back.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct JobRow {
+    pub id: i64,
+    pub kind: String,
+    pub state: String,
+    pub params: serde_json::Value,
+    pub reason: Option<String>,
+    pub result: Option<serde_json::Value>,
+    pub submitted_by: String,
+    pub model_version: Option<i64>,
+    pub calibration_id: Option<i64>,
+    pub scenario_seed: Option<i64>,
+    pub created: String,
+    pub started: Option<String>,
+    pub finished: Option<String>,
+}
+
+/// One step of a job.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct EventRow {
+    pub id: i64,
+    pub time: String,
+    pub phase: String,
+    pub message: String,
+    pub data: serde_json::Value,
+}
+
+fn columns() -> String {
+    format!(
+        "id, kind, state, params, reason, result, submitted_by, model_version, calibration_id, scenario_seed, {}, \
+         CASE WHEN started_ms IS NULL THEN NULL ELSE {} END, CASE WHEN finished_ms IS NULL THEN NULL ELSE {} END",
+        iso_sql("created_ms"),
+        iso_sql("started_ms"),
+        iso_sql("finished_ms")
+    )
+}
+
+fn json_or_text(s: String) -> serde_json::Value {
+    serde_json::from_str(&s).unwrap_or(serde_json::Value::String(s))
+}
+
+fn row(r: &rusqlite::Row<'_>) -> rusqlite::Result<JobRow> {
+    Ok(JobRow {
+        id: r.get(0)?,
+        kind: r.get(1)?,
+        state: r.get(2)?,
+        params: json_or_text(r.get(3)?),
+        reason: r.get(4)?,
+        result: r.get::<_, Option<String>>(5)?.map(json_or_text),
+        submitted_by: r.get(6)?,
+        model_version: r.get(7)?,
+        calibration_id: r.get(8)?,
+        scenario_seed: r.get(9)?,
+        created: r.get(10)?,
+        started: r.get(11)?,
+        finished: r.get(12)?,
+    })
+}
+
+/// Inserts a queued job, or returns the existing one with the same idempotency key (and
+/// `false`).
+pub fn insert(
+    conn: &Connection,
+    kind: &str,
+    params: &serde_json::Value,
+    submitted_by: &str,
+    idempotency_key: Option<&str>,
+    scenario_seed: Option<i64>,
+) -> Result<(JobRow, bool), StoreError> {
+    if let Some(key) = idempotency_key
+        && let Some(id) = conn
+            .query_row(
+                "SELECT id FROM jobs WHERE idempotency_key = ?1",
+                [key],
+                |r| r.get::<_, i64>(0),
+            )
+            .optional()?
+    {
+        return Ok((
+            get(conn, id)?.ok_or_else(|| StoreError::Worker("job vanished".into()))?,
+            false,
+        ));
+    }
+    conn.execute(
+        "INSERT INTO jobs (kind, state, params, submitted_by, idempotency_key, scenario_seed, created_ms)
+         VALUES (?1, 'queued', ?2, ?3, ?4, ?5, ?6)",
+        params![kind, params.to_string(), submitted_by, idempotency_key, scenario_seed, now_ms()],
+    )?;
+    let id = conn.last_insert_rowid();
+    Ok((
+        get(conn, id)?.ok_or_else(|| StoreError::Worker("job vanished".into()))?,
+        true,
+    ))
+}
+
+pub fn get(conn: &Connection, id: i64) -> Result<Option<JobRow>, StoreError> {
+    let sql = format!("SELECT {} FROM jobs WHERE id = ?1", columns());
+    Ok(conn.query_row(&sql, [id], row).optional()?)
+}
+
+/// Moves a job to `running`, recording the model version it works with.
+pub fn start(conn: &Connection, id: i64, model_version: u64) -> Result<(), StoreError> {
+    conn.execute(
+        "UPDATE jobs SET state = 'running', started_ms = ?2, model_version = ?3 WHERE id = ?1",
+        params![id, now_ms(), model_version as i64],
+    )?;
+    Ok(())
+}
+
+/// Ends a job: `succeeded` with a result, or `failed` / `cancelled` with the reason.
+pub fn finish(
+    conn: &Connection,
+    id: i64,
+    state: &str,
+    reason: Option<&str>,
+    result: Option<&serde_json::Value>,
+) -> Result<(), StoreError> {
+    conn.execute(
+        "UPDATE jobs SET state = ?2, reason = ?3, result = ?4, finished_ms = ?5 WHERE id = ?1",
+        params![id, state, reason, result.map(|r| r.to_string()), now_ms()],
+    )?;
+    Ok(())
+}
+
+/// Appends an event.
+pub fn add_event(
+    conn: &Connection,
+    id: i64,
+    phase: &str,
+    message: &str,
+    data: &serde_json::Value,
+) -> Result<(), StoreError> {
+    conn.execute(
+        "INSERT INTO job_events (job_id, t_ms, phase, message, data) VALUES (?1, ?2, ?3, ?4, ?5)",
+        params![id, now_ms(), phase, message, data.to_string()],
+    )?;
+    Ok(())
+}
+
+pub fn events(conn: &Connection, id: i64) -> Result<Vec<EventRow>, StoreError> {
+    let sql = format!(
+        "SELECT id, {}, phase, message, data FROM job_events WHERE job_id = ?1 ORDER BY id",
+        iso_sql("t_ms")
+    );
+    let mut stmt = conn.prepare(&sql)?;
+    let rows = stmt.query_map([id], |r| {
+        Ok(EventRow {
+            id: r.get(0)?,
+            time: r.get(1)?,
+            phase: r.get(2)?,
+            message: r.get(3)?,
+            data: json_or_text(r.get(4)?),
+        })
+    })?;
+    Ok(rows.collect::<Result<Vec<_>, _>>()?)
+}
+
+/// Filters for listing. `None` means any.
+#[derive(Debug, Clone, Default)]
+pub struct JobQuery {
+    pub state: Option<String>,
+    pub kind: Option<String>,
+    pub since_ms: Option<i64>,
+    pub until_ms: Option<i64>,
+    /// Cursor: only jobs with a smaller id (newest first).
+    pub before_id: Option<i64>,
+    pub limit: usize,
+}
+
+/// Jobs newest first.
+pub fn list(conn: &Connection, q: &JobQuery) -> Result<Vec<JobRow>, StoreError> {
+    let sql = format!(
+        "SELECT {} FROM jobs WHERE (?1 IS NULL OR state = ?1) AND (?2 IS NULL OR kind = ?2)
+           AND (?3 IS NULL OR created_ms >= ?3) AND (?4 IS NULL OR created_ms < ?4) AND (?5 IS NULL OR id < ?5)
+         ORDER BY id DESC LIMIT ?6",
+        columns()
+    );
+    let mut stmt = conn.prepare(&sql)?;
+    let rows = stmt.query_map(
+        params![
+            q.state,
+            q.kind,
+            q.since_ms,
+            q.until_ms,
+            q.before_id,
+            q.limit as i64
+        ],
+        row,
+    )?;
+    Ok(rows.collect::<Result<Vec<_>, _>>()?)
+}
+
+/// On start: jobs left running, waiting or queued by a server that stopped are `interrupted`.
+/// Returns their ids.
+pub fn interrupt_unfinished(conn: &Connection) -> Result<Vec<i64>, StoreError> {
+    let mut stmt = conn.prepare(
+        "SELECT id FROM jobs WHERE state IN ('queued', 'running', 'waiting_for_operator')",
+    )?;
+    let ids = stmt
+        .query_map([], |r| r.get::<_, i64>(0))?
+        .collect::<Result<Vec<_>, _>>()?;
+    for id in &ids {
+        conn.execute(
+            "UPDATE jobs SET state = 'interrupted', reason = 'the server stopped before the job finished; it is not resumed by itself', finished_ms = ?2 WHERE id = ?1",
+            params![id, now_ms()],
+        )?;
+        add_event(
+            conn,
+            *id,
+            "interrupted",
+            "the server stopped before the job finished",
+            &serde_json::json!({}),
+        )?;
+    }
+    Ok(ids)
+}
