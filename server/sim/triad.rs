@@ -13,6 +13,7 @@ use rand_chacha::ChaCha8Rng;
 
 use super::render::HoleStatus as TrueStatus;
 use super::world::TrueWorld;
+use crate::engine::range::disc_overlap_area_m2;
 
 /// What the simulator did to one beam (kept for judging, never shown to the engine).
 #[derive(Debug, Clone, Copy, PartialEq, serde::Serialize)]
@@ -41,25 +42,6 @@ pub struct SimTriadReading {
     pub overlap: [f64; 3],
     /// The true distance along each beam to the face, m (NaN when it does not hit).
     pub true_ranges_m: [f64; 3],
-}
-
-/// Area of the intersection of two discs (radii `r1`, `r2`, centres `d` apart).
-pub fn disc_overlap_area(r1: f64, r2: f64, d: f64) -> f64 {
-    if d >= r1 + r2 {
-        return 0.0;
-    }
-    let (small, large) = if r1 < r2 { (r1, r2) } else { (r2, r1) };
-    if d <= large - small {
-        return std::f64::consts::PI * small * small;
-    }
-    let a1 = ((d * d + r1 * r1 - r2 * r2) / (2.0 * d * r1))
-        .clamp(-1.0, 1.0)
-        .acos();
-    let a2 = ((d * d + r2 * r2 - r1 * r1) / (2.0 * d * r2))
-        .clamp(-1.0, 1.0)
-        .acos();
-    let k = (-d + r1 + r2) * (d + r1 - r2) * (d - r1 + r2) * (d + r1 + r2);
-    r1 * r1 * a1 + r2 * r2 * a2 - 0.5 * k.max(0.0).sqrt()
 }
 
 /// Where a ray (tubesheet frame) meets the true face: Newton's method on the sag from the flat
@@ -140,7 +122,7 @@ pub fn read_triad(
             {
                 let d = ((h.center_xy_m[0] - hit.x).powi(2) + (h.center_xy_m[1] - hit.y).powi(2))
                     .sqrt();
-                area += disc_overlap_area(footprint_r, h.radius_m, d);
+                area += disc_overlap_area_m2(footprint_r, h.radius_m, d);
             }
         }
         let overlap = area / (std::f64::consts::PI * footprint_r * footprint_r);
@@ -166,21 +148,4 @@ pub fn read_triad(
         }
     }
     out
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn disc_overlap_limits() {
-        let pi = std::f64::consts::PI;
-        assert_eq!(disc_overlap_area(1.0, 1.0, 2.5), 0.0);
-        assert!((disc_overlap_area(1.0, 3.0, 0.5) - pi).abs() < 1e-12);
-        // Two unit discs at distance 1: 2π/3 − √3/2.
-        let lens = 2.0 * pi / 3.0 - 3f64.sqrt() / 2.0;
-        assert!((disc_overlap_area(1.0, 1.0, 1.0) - lens).abs() < 1e-12);
-        // Continuous at tangency.
-        assert!(disc_overlap_area(1.0, 1.0, 2.0 - 1e-9) < 1e-6);
-    }
 }

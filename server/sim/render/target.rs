@@ -45,41 +45,38 @@ pub struct TwoPlaneTarget {
 }
 
 impl TwoPlaneTarget {
-    /// The target the simulator uses by default: plate A (z = 0) spans x ∈ [−45, 0] mm and
-    /// plate B (z = +20 mm) x ∈ [0, 45] mm, both y ∈ [−20, 20] mm (90 × 40 mm together).
-    /// Dots of 4 mm at x ∈ {−35, −25, −15, −5} mm on A and {5, 15, 25, 35} mm on B,
-    /// y ∈ {−10, 0, 10} mm; listed plate A first, then by x, then by y.
+    /// The target the simulator uses by default — the calibration's own target
+    /// ([`crate::engine::calibration::TwoPlaneTarget::report_default`], the one source of its
+    /// geometry): plate A (z = 0) spans x ∈ [−45, 0] mm and plate B (z = +20 mm) x ∈ [0, 45] mm,
+    /// both y ∈ [−20, 20] mm (90 × 40 mm together), with 4 mm dots at the calibration's 24
+    /// points, listed in the calibration's order (plate A first, then by y, then by x), so dot
+    /// `i` here is world point `i` there.
     pub fn report_default() -> Self {
         let mm = 1e-3;
-        let mut dots = Vec::with_capacity(24);
-        for (plate, xs) in [
-            (0usize, [-35.0, -25.0, -15.0, -5.0]),
-            (1, [5.0, 15.0, 25.0, 35.0]),
-        ] {
-            for x in xs {
-                for y in [-10.0, 0.0, 10.0] {
-                    dots.push(TargetDot {
-                        plate,
-                        xy_m: [x * mm, y * mm],
-                    });
-                }
-            }
-        }
+        let spec = crate::engine::calibration::TwoPlaneTarget::report_default();
+        let dots = spec
+            .points_mm()
+            .iter()
+            .map(|p| TargetDot {
+                plate: usize::from(p.z != spec.plane_a_z_mm),
+                xy_m: [p.x * mm, p.y * mm],
+            })
+            .collect();
         Self {
             plates: [
                 TargetPlate {
-                    z_m: 0.0,
+                    z_m: spec.plane_a_z_mm * mm,
                     x_range_m: [-45.0 * mm, 0.0],
                     y_range_m: [-20.0 * mm, 20.0 * mm],
                 },
                 TargetPlate {
-                    z_m: 20.0 * mm,
+                    z_m: spec.plane_b_z_mm * mm,
                     x_range_m: [0.0, 45.0 * mm],
                     y_range_m: [-20.0 * mm, 20.0 * mm],
                 },
             ],
             dots,
-            dot_diameter_m: 4.0 * mm,
+            dot_diameter_m: spec.dot_diameter_mm * mm,
             plate_albedo: 0.9,
             dot_albedo: 0.08,
         }
