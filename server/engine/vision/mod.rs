@@ -229,8 +229,10 @@ pub struct HoleSearchParams {
     /// Most Hough peaks examined.
     pub max_candidates: usize,
     /// Largest RMS radial residual of a hole's inlier edge points, in pixels (plane mode
-    /// converts it at the image-centre scale). A frayed rim of the scenario stays below
-    /// ~0.8 px; a fit dragged off by a scratch or a neighbour exceeds it.
+    /// converts it at the image-centre scale). A frayed rim in full view stays below ~0.8 px;
+    /// on the simulator's notched rims next to the image border (fewer points, notches
+    /// weighing more) it reached 1.31 px, so the gate is 1.5 px (1.2 px lost those holes); a
+    /// fit dragged off by a scratch or a neighbour exceeds it.
     pub max_rms_residual_px: f64,
     /// Edge points per independent error for the covariance (the smoothing correlates
     /// neighbours); `None` gives `σ` of the edge detector (in pixels; with it the normalised
@@ -249,7 +251,7 @@ impl Default for HoleSearchParams {
             min_contrast_grey: 12.0,
             not_open_level: 0.2,
             max_candidates: 32,
-            max_rms_residual_px: 1.2,
+            max_rms_residual_px: 1.5,
             correlated_points: None,
         }
     }
