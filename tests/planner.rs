@@ -49,11 +49,16 @@ fn scenario_mode_moves_the_sensors_off_the_holes() {
             );
         }
     }
-    // The plate stays on the arm's side of the divider.
-    let half = ee.plate_size_m[0].hypot(ee.plate_size_m[1]) / 2.0;
-    assert!(
-        g.y_m - half > -s.grid.spec.divider_to_row1_m || found.path.iter().all(|c| c.y_m > -0.05)
-    );
+    // The plate stays on the arm's side of the divider (every corner, at every step).
+    let (w, h) = (ee.plate_size_m[0] / 2.0, ee.plate_size_m[1] / 2.0);
+    let y_divider = -s.grid.spec.divider_to_row1_m;
+    for c in &found.path {
+        let rot = Rotation2::new(c.yaw_rad);
+        for corner in [[-w, -h], [w, -h], [w, h], [-w, h]] {
+            let p = Point2::new(c.x_m, c.y_m) + rot * nalgebra::Vector2::new(corner[0], corner[1]);
+            assert!(p.y > y_divider, "plate corner beyond the divider at {c:?}");
+        }
+    }
 }
 
 #[test]
@@ -113,4 +118,53 @@ fn plan_cli_reproduces_the_report_figures() {
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("bad.json"), "{err}");
+}
+
+#[test]
+fn scenario_mode_keeps_the_plate_off_the_divider() {
+    // The plate's lower edge starts 2 mm above the divider wall: any valid configuration the
+    // planner returns must keep every corner on the arm's side along the whole path.
+    let s = Scenario::mockup();
+    let model = s.nominal_model();
+    let ee = &s.end_effector;
+    let (w, h) = (ee.plate_size_m[0] / 2.0, ee.plate_size_m[1] / 2.0);
+    let y_divider = -s.grid.spec.divider_to_row1_m;
+    let r = s.grid.nominal(s.placement.reference_hole).unwrap();
+    let res = Resolution {
+        xy_m: 0.5e-3,
+        yaw_rad: 1f64.to_radians(),
+    };
+    let mut checked = 0;
+    // Starts across a pitch in x and a few gaps above the wall: some of them have their
+    // nearest valid configuration below, through the wall, when the wall is left out.
+    let starts =
+        (0..32).flat_map(|i| [0.5e-3, 1.5e-3, 3e-3].map(move |gap| (i as f64 * 1e-3, gap)));
+    for (dx, gap) in starts {
+        let dx_mm = dx * 1e3;
+        let start = Configuration {
+            x_m: r.x + dx,
+            y_m: y_divider + h + gap,
+            yaw_rad: 0.0,
+        };
+        let problem = problem_from_model(&model, ee, start, 1e-3, res, 0.03, 20f64.to_radians());
+        let Some(found) = plan(&problem).unwrap().plan else {
+            continue;
+        };
+        checked += 1;
+        for c in &found.path {
+            let rot = Rotation2::new(c.yaw_rad);
+            for corner in [[-w, -h], [w, -h], [w, h], [-w, h]] {
+                let p =
+                    Point2::new(c.x_m, c.y_m) + rot * nalgebra::Vector2::new(corner[0], corner[1]);
+                assert!(
+                    p.y > y_divider,
+                    "plate corner {p:?} beyond the divider at {c:?} (start dx {dx_mm} mm)"
+                );
+            }
+        }
+    }
+    assert!(
+        checked > 0,
+        "at least one start near the divider has a valid configuration"
+    );
 }
