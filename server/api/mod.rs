@@ -6,6 +6,7 @@ pub mod auth;
 pub mod error;
 pub mod health;
 pub mod jobs;
+pub mod model;
 pub mod scene;
 pub mod static_files;
 pub mod stream;
@@ -39,6 +40,7 @@ pub fn app(state: AppState) -> Router {
     let api = Router::new()
         .merge(health::router())
         .merge(jobs::router())
+        .merge(model::router())
         .merge(scene::router())
         .merge(stream::router())
         .fallback(api_not_found);
