@@ -127,6 +127,20 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     if !interrupted.is_empty() {
         tracing::warn!(jobs = ?interrupted, "marked jobs left unfinished by the last run as interrupted");
     }
+    // Every run is recorded, in a folder beside the database.
+    let recordings_dir = config
+        .db
+        .parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(|p| p.join("recordings"))
+        .unwrap_or_else(|| std::path::PathBuf::from("recordings"));
+    let (recorder_stop, recorder_stop_rx) = oneshot::channel::<()>();
+    let recorder = crate::record::spawn_recorder(
+        &runtime.hub,
+        store.clone(),
+        recordings_dir,
+        recorder_stop_rx,
+    )?;
     let publisher = runtime.spawn_joint_publisher();
     let runner = runtime.spawn_job_runner(store.clone());
     let state = AppState {
@@ -160,6 +174,10 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             .await;
         publisher.abort();
         runner.abort();
+        let _ = recorder_stop.send(());
+        if recorder.await.is_err() {
+            tracing::error!("the recorder task failed; its file may lack a summary");
+        }
         // A job still running is interrupted: the arm stops where it is and the job says why.
         let running = shutdown_runtime.current_job();
         if running.is_some() {

@@ -311,3 +311,71 @@ async fn a_job_left_running_is_marked_interrupted_on_the_next_start() {
     assert!(job.reason.unwrap().contains("not resumed"));
     again.shutdown().await.unwrap();
 }
+
+#[tokio::test]
+async fn every_run_is_recorded_as_mcap_and_listed() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir, None, 50.0), false)
+        .await
+        .unwrap();
+    let token = server.initial_admin_token.clone().unwrap();
+    let body = r#"{"kind":"move","params":{"joints_deg":[10,-30,60,0,60,0]}}"#;
+    let (_, resp) =
+        common::http_auth(server.addr, "POST", "/api/v1/jobs", Some(body), &token).await;
+    let id = serde_json::from_str::<serde_json::Value>(&resp).unwrap()["id"]
+        .as_i64()
+        .unwrap();
+    assert_eq!(
+        wait_for_end(server.addr, &token, id).await["state"],
+        "succeeded"
+    );
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    let store = tubedock::store::Store::open(store.path()).unwrap();
+    let (path, size, sha, status): (String, i64, String, String) = store
+        .with_conn(|c| {
+            Ok(c.query_row(
+                "SELECT path, size_bytes, sha256, status FROM recordings",
+                [],
+                |r| Ok((r.get(0)?, r.get(1)?, r.get(2)?, r.get(3)?)),
+            )?)
+        })
+        .unwrap();
+    assert_eq!(status, "closed");
+    let bytes = std::fs::read(dir.path().join("recordings").join(&path)).unwrap();
+    assert_eq!(bytes.len() as i64, size);
+    use sha2::Digest;
+    let hex: String = sha2::Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    assert_eq!(hex, sha);
+    // Read it back: the job's events and the arm's joint states are there, per topic.
+    let mut per_topic = std::collections::BTreeMap::<String, usize>::new();
+    for m in mcap::MessageStream::new(&bytes).unwrap() {
+        let m = m.unwrap();
+        *per_topic.entry(m.channel.topic.clone()).or_default() += 1;
+        let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
+        assert_eq!(
+            format!("/tubedock/{}", v["type"].as_str().unwrap()),
+            m.channel.topic
+        );
+    }
+    assert!(
+        per_topic.get("/tubedock/job_event").copied().unwrap_or(0) >= 4,
+        "{per_topic:?}"
+    );
+    assert!(
+        per_topic.get("/tubedock/joint_state").copied().unwrap_or(0) >= 5,
+        "{per_topic:?}"
+    );
+    assert_eq!(
+        per_topic.get("/tubedock/trajectory").copied(),
+        Some(1),
+        "{per_topic:?}"
+    );
+    let summary = mcap::Summary::read(&bytes)
+        .unwrap()
+        .expect("a closed file has a summary");
+    assert!(!summary.chunk_indexes.is_empty(), "chunked, with indexes");
+}
