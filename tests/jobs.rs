@@ -22,6 +22,15 @@ fn config(
     }
 }
 
+/// Submits a job (expecting 202) and returns its id.
+async fn submit(addr: std::net::SocketAddr, token: &str, body: &str) -> i64 {
+    let (status, resp) = common::http_auth(addr, "POST", "/api/v1/jobs", Some(body), token).await;
+    assert_eq!(status, 202, "{resp}");
+    serde_json::from_str::<serde_json::Value>(&resp).unwrap()["id"]
+        .as_i64()
+        .unwrap()
+}
+
 async fn wait_for_end(addr: std::net::SocketAddr, token: &str, id: i64) -> serde_json::Value {
     for _ in 0..600 {
         let (status, body) =
@@ -161,12 +170,7 @@ async fn a_move_across_an_obstacle_is_refused_before_motion() {
     let token = server.initial_admin_token.clone().unwrap();
     let before = joints(server.addr, &token).await;
     let body = r#"{"kind":"move","params":{"joints_deg":[90,-30,60,0,60,0]}}"#;
-    let (status, resp) =
-        common::http_auth(server.addr, "POST", "/api/v1/jobs", Some(body), &token).await;
-    assert_eq!(status, 202, "{resp}");
-    let id = serde_json::from_str::<serde_json::Value>(&resp).unwrap()["id"]
-        .as_i64()
-        .unwrap();
+    let id = submit(server.addr, &token, body).await;
     let done = wait_for_end(server.addr, &token, id).await;
     assert_eq!(done["state"], "failed");
     let reason = done["reason"].as_str().unwrap();
@@ -191,11 +195,7 @@ async fn e_stop_mid_move_stops_the_arm_and_fails_the_job() {
         .unwrap();
     let token = server.initial_admin_token.clone().unwrap();
     let body = r#"{"kind":"move","params":{"joints_deg":[60,-30,60,0,60,0]}}"#;
-    let (_, resp) =
-        common::http_auth(server.addr, "POST", "/api/v1/jobs", Some(body), &token).await;
-    let id = serde_json::from_str::<serde_json::Value>(&resp).unwrap()["id"]
-        .as_i64()
-        .unwrap();
+    let id = submit(server.addr, &token, body).await;
     // Wait until it moves, then e-stop.
     for _ in 0..200 {
         if joints(server.addr, &token).await[0] > 0.05 {
@@ -224,11 +224,7 @@ async fn e_stop_mid_move_stops_the_arm_and_fails_the_job() {
         "and stays stopped"
     );
     // While latched, motion is refused before it starts; after a reset it runs again.
-    let (_, resp) =
-        common::http_auth(server.addr, "POST", "/api/v1/jobs", Some(body), &token).await;
-    let id2 = serde_json::from_str::<serde_json::Value>(&resp).unwrap()["id"]
-        .as_i64()
-        .unwrap();
+    let id2 = submit(server.addr, &token, body).await;
     let refused = wait_for_end(server.addr, &token, id2).await;
     assert!(
         refused["reason"].as_str().unwrap().contains("latched"),
@@ -320,11 +316,7 @@ async fn every_run_is_recorded_as_mcap_and_listed() {
         .unwrap();
     let token = server.initial_admin_token.clone().unwrap();
     let body = r#"{"kind":"move","params":{"joints_deg":[10,-30,60,0,60,0]}}"#;
-    let (_, resp) =
-        common::http_auth(server.addr, "POST", "/api/v1/jobs", Some(body), &token).await;
-    let id = serde_json::from_str::<serde_json::Value>(&resp).unwrap()["id"]
-        .as_i64()
-        .unwrap();
+    let id = submit(server.addr, &token, body).await;
     assert_eq!(
         wait_for_end(server.addr, &token, id).await["state"],
         "succeeded"
