@@ -40,6 +40,9 @@ enum Command {
     DetectHoles(cli::compute::DetectArgs),
     /// Calibrate the camera from point correspondences (Tsai's method, refined).
     Calibrate(cli::compute::CalibrateArgs),
+    /// Full autodocks (calibrate, range, vision, insertion) on randomised simulated worlds,
+    /// judged against the truth; prints one JSON summary.
+    Trial(cli::compute::TrialArgs),
     /// API tokens: create (printed once), list, revoke.
     #[command(subcommand)]
     Token(cli::token::TokenCommand),
@@ -90,6 +93,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Calibrate(args) => cli::compute::calibrate(args),
         Command::DetectHoles(args) => cli::compute::detect_holes(args),
         Command::Bench(cmd) => cli::compute::bench(cmd),
+        Command::Trial(args) => cli::compute::trial(args),
         Command::Token(cmd) => cli::token::run(cmd),
     }
 }

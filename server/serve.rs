@@ -107,6 +107,9 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         Ok(Some(token))
     })?;
     let model_version = runtime.restore_or_persist_model(&store)?;
+    if let Some(id) = runtime.restore_camera(&store)? {
+        tracing::info!(calibration = id, "restored the active camera calibration");
+    }
     tracing::debug!(model_version, "tubesheet model ready");
     let interrupted = store.with_conn(|c| {
         let ids = jobs::interrupt_unfinished(c)?;

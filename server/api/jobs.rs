@@ -22,6 +22,7 @@ pub fn router() -> Router<AppState> {
         .route("/jobs", post(submit).get(list))
         .route("/jobs/{id}", get(show))
         .route("/jobs/{id}/cancel", post(cancel))
+        .route("/jobs/{id}/answer", post(answer))
         .route("/estop", post(estop).delete(reset_estop))
 }
 
@@ -289,4 +290,41 @@ async fn reset_estop(
     )
     .await?;
     Ok(Json(json!({"estop": "clear", "was_latched": was})))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Answer {
+    /// `true` accepts the prompt, `false` rejects it.
+    accept: bool,
+}
+
+/// `POST /jobs/{id}/answer`: replies to the job's open operator prompt (operator role).
+async fn answer(
+    caller: Caller,
+    State(state): State<AppState>,
+    id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
+    body: ApiJson<Answer>,
+) -> Result<Json<Value>, ApiError> {
+    let Path(id) = id?;
+    let ApiJson(a) = body;
+    caller
+        .require(&state, Role::Operator, "answer a job's prompt")
+        .await?;
+    if !state.runtime.answer_prompt(id, a.accept) {
+        return Err(ApiError::new(
+            StatusCode::CONFLICT,
+            "conflict",
+            format!("job {id} has no open prompt"),
+        ));
+    }
+    audit_ok(
+        &state,
+        &caller,
+        "job.answer",
+        format!("job/{id}"),
+        json!({"accept": a.accept}),
+    )
+    .await?;
+    Ok(Json(json!({"id": id, "accepted": a.accept})))
 }

@@ -3,6 +3,7 @@
 //! own `router()`.
 
 pub mod auth;
+pub mod calibrations;
 pub mod error;
 pub mod health;
 pub mod jobs;
@@ -38,6 +39,7 @@ pub struct AppState {
 /// The whole HTTP application.
 pub fn app(state: AppState) -> Router {
     let api = Router::new()
+        .merge(calibrations::router())
         .merge(health::router())
         .merge(jobs::router())
         .merge(model::router())

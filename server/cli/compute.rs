@@ -52,6 +52,59 @@ pub struct DetectArgs {
     pub images: Vec<PathBuf>,
 }
 
+#[derive(Debug, clap::Args)]
+pub struct TrialArgs {
+    /// Number of autodocks, each on its own true world.
+    #[arg(long, default_value_t = 100)]
+    pub runs: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    /// Scenario file (TOML, laid over the built-in mock-up).
+    #[arg(long, value_name = "FILE")]
+    pub scenario: Option<PathBuf>,
+    /// Bow of the true face, degrees [default: the scenario's].
+    #[arg(long)]
+    pub bow_deg: Option<f64>,
+    /// Worker threads [default: every core].
+    #[arg(long)]
+    pub threads: Option<usize>,
+    /// Print one JSON line (the default pretty-prints it).
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// `trial`: progress on stderr every 5 %, the summary on stdout.
+pub fn trial(args: TrialArgs) -> anyhow::Result<()> {
+    let cell = tubedock::setup::load_cell(args.scenario.as_deref())?;
+    let threads = args
+        .threads
+        .unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    if threads == 0 {
+        anyhow::bail!("--threads must be at least 1");
+    }
+    let started = std::time::Instant::now();
+    let step = (args.runs / 20).max(1);
+    let progress = |done: usize, total: usize| {
+        if done.is_multiple_of(step) || done == total {
+            eprintln!(
+                "trial: {done}/{total} runs ({:.0} s)",
+                started.elapsed().as_secs_f64()
+            );
+        }
+    };
+    let doc = tools::trial::bench_trial(
+        &cell,
+        args.runs,
+        args.seed,
+        args.bow_deg,
+        threads,
+        &progress,
+    )
+    .map_err(|e| anyhow::anyhow!("{e}"))?;
+    print(&doc, args.json);
+    Ok(())
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum Polarity {
     Dark,

@@ -20,17 +20,97 @@ use tokio::sync::mpsc;
 use super::Runtime;
 use crate::drivers::MotionOutcome;
 use crate::engine::collision::{CollisionScene, DEFAULT_TOLERANCE_M, TrajectoryCheck};
+use crate::engine::geometry::HoleId;
+use crate::engine::geometry::frames::rot_z;
+use crate::engine::geometry::poses::plate_for_site;
 use crate::engine::kinematics::Joints;
 use crate::engine::planning::trajectory::TimedTrajectory;
-use crate::store::{Store, jobs};
+use crate::store::{Store, calibrations, jobs};
+
+use super::job_io::JobIo;
+use super::procedure::{CalibrationReport, CameraCalibration, Failure, Procedure, Stop};
+use std::collections::HashMap;
 
 /// The kinds this runner knows.
-pub const KINDS: &[&str] = &["move"];
+pub const KINDS: &[&str] = &["move", "autodock", "dock", "undock", "calibrate"];
 
 /// A validated job.
 #[derive(Debug, Clone, PartialEq)]
 pub enum JobSpec {
     Move { joints_rad: Joints },
+    Autodock { site: [HoleId; 4] },
+    Dock { site: [HoleId; 4] },
+    Undock,
+    Calibrate { auto_accept: bool },
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct SiteParams {
+    /// Four holes `[row, col]`, peg 1..4.
+    site: Option<Vec<[u16; 2]>>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CalibrateParams {
+    #[serde(default)]
+    auto_accept: bool,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct NoParams {}
+
+/// A docking site from the params, or the scenario's default: four holes on the sheet whose
+/// nominal centres the plate's pegs fit within 1 mm.
+fn site_from(runtime: &Runtime, params: &Value) -> Result<[HoleId; 4], String> {
+    let p: SiteParams = if params.is_null() {
+        SiteParams { site: None }
+    } else {
+        serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?
+    };
+    let s = &runtime.cell.scenario;
+    let Some(v) = p.site else {
+        return Ok(s.docking.site);
+    };
+    if v.len() != 4 {
+        return Err(format!(
+            "params.site: needs 4 holes [row, col], got {}",
+            v.len()
+        ));
+    }
+    let site = [
+        HoleId::new(v[0][0], v[0][1]),
+        HoleId::new(v[1][0], v[1][1]),
+        HoleId::new(v[2][0], v[2][1]),
+        HoleId::new(v[3][0], v[3][1]),
+    ];
+    for (i, h) in site.iter().enumerate() {
+        if !s.grid.contains(*h) {
+            return Err(format!("params.site[{i}]: {h} is not on the sheet"));
+        }
+    }
+    let nominal = s.nominal_model();
+    let ee = &s.end_effector;
+    let (x, y, yaw) =
+        plate_for_site(&nominal, ee, &site).ok_or("params.site: a hole is not on the sheet")?;
+    for (i, h) in site.iter().enumerate() {
+        let peg = ee.pegs[i];
+        let r = rot_z(yaw) * nalgebra::Vector3::new(peg.x, peg.y, 0.0);
+        let c = nominal
+            .hole_center_in_tubesheet(*h)
+            .ok_or("params.site: hole")?;
+        let miss = ((x + r.x - c.x).powi(2) + (y + r.y - c.y).powi(2)).sqrt();
+        if miss > 1e-3 {
+            return Err(format!(
+                "params.site: the holes do not match the pegs' pattern (peg {} misses {h} by {:.1} mm)",
+                i + 1,
+                miss * 1e3
+            ));
+        }
+    }
+    Ok(site)
 }
 
 #[derive(Debug, Deserialize)]
@@ -77,6 +157,29 @@ pub fn validate(runtime: &Runtime, kind: &str, params: &Value) -> Result<JobSpec
             }
             Ok(JobSpec::Move { joints_rad: q })
         }
+        "autodock" => Ok(JobSpec::Autodock {
+            site: site_from(runtime, params)?,
+        }),
+        "dock" => Ok(JobSpec::Dock {
+            site: site_from(runtime, params)?,
+        }),
+        "undock" => {
+            if !params.is_null() {
+                serde_json::from_value::<NoParams>(params.clone())
+                    .map_err(|e| format!("params: {e}"))?;
+            }
+            Ok(JobSpec::Undock)
+        }
+        "calibrate" => {
+            let p: CalibrateParams = if params.is_null() {
+                CalibrateParams { auto_accept: false }
+            } else {
+                serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?
+            };
+            Ok(JobSpec::Calibrate {
+                auto_accept: p.auto_accept,
+            })
+        }
         other => Err(format!(
             "kind: unknown job kind {other:?} (known: {})",
             KINDS.join(", ")
@@ -92,6 +195,8 @@ pub struct JobState {
     /// Who pressed e-stop, while it is latched.
     estop: Mutex<Option<String>>,
     scene: Mutex<Option<(u64, Arc<CollisionScene>)>>,
+    /// Open operator prompts: job id → where the answer goes.
+    prompts: Mutex<HashMap<i64, std::sync::mpsc::Sender<bool>>>,
 }
 
 impl JobState {
@@ -103,6 +208,7 @@ impl JobState {
             current: Mutex::new(None),
             estop: Mutex::new(None),
             scene: Mutex::new(None),
+            prompts: Mutex::new(HashMap::new()),
         }
     }
 }
@@ -162,6 +268,26 @@ impl Runtime {
             return true;
         }
         false
+    }
+
+    /// Opens a prompt for a job; the answer arrives on the receiver.
+    pub fn open_prompt(&self, id: i64) -> std::sync::mpsc::Receiver<bool> {
+        let (tx, rx) = std::sync::mpsc::channel();
+        lock(&self.jobs.prompts).insert(id, tx);
+        rx
+    }
+
+    /// Closes a job's prompt.
+    pub fn close_prompt(&self, id: i64) {
+        lock(&self.jobs.prompts).remove(&id);
+    }
+
+    /// Answers a job's open prompt; `false` when the job has none.
+    pub fn answer_prompt(&self, id: i64, accept: bool) -> bool {
+        match lock(&self.jobs.prompts).remove(&id) {
+            Some(tx) => tx.send(accept).is_ok(),
+            None => false,
+        }
     }
 
     /// The collision scene of the current model version (built once per version).
@@ -241,7 +367,11 @@ impl Runtime {
         .await
     }
 
-    async fn run_job(&self, store: &Store, id: i64) -> Result<(), crate::store::StoreError> {
+    async fn run_job(
+        self: &Arc<Self>,
+        store: &Store,
+        id: i64,
+    ) -> Result<(), crate::store::StoreError> {
         let Some(job) = store.call(move |c| jobs::get(c, id)).await? else {
             return Ok(());
         };
@@ -280,6 +410,10 @@ impl Runtime {
         .await?;
         let outcome = match spec {
             JobSpec::Move { joints_rad } => self.run_move(store, id, joints_rad, &cancel).await,
+            other => {
+                self.run_procedure(store, (id, &kind), other, cancel.clone())
+                    .await
+            }
         };
         *lock(&self.jobs.current) = None;
         match outcome {
@@ -297,6 +431,168 @@ impl Runtime {
                     .await
             }
         }
+    }
+
+    /// A docking procedure ([`super::procedure`]) on a blocking thread.
+    async fn run_procedure(
+        self: &Arc<Self>,
+        store: &Store,
+        (id, kind): (i64, &str),
+        spec: JobSpec,
+        cancel: Arc<AtomicBool>,
+    ) -> Result<Result<Value, (&'static str, String)>, crate::store::StoreError> {
+        let camera = self.camera();
+        let cal_id = camera.id;
+        store
+            .call(move |c| jobs::set_calibration(c, id, cal_id))
+            .await?;
+        let me = self.clone();
+        let store2 = store.clone();
+        let handle = tokio::runtime::Handle::current();
+        let auto = matches!(spec, JobSpec::Calibrate { auto_accept: true });
+        let kind_s = kind.to_string();
+        let joined = tokio::task::spawn_blocking(move || {
+            let mut io = JobIo::new(
+                me.clone(),
+                store2.clone(),
+                handle,
+                (id, &kind_s),
+                cancel,
+                auto,
+            );
+            let s = &me.cell.scenario;
+            let mut p = Procedure::new(s, &me.cell.arm, me.model(), camera, &mut io);
+            let result: Result<Value, Failure> = match spec {
+                JobSpec::Autodock { site } => p
+                    .autodock(site)
+                    .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
+                JobSpec::Dock { site } => p
+                    .dock(site)
+                    .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
+                JobSpec::Undock => p.undock().map(|q| json!({"joints_rad": q})),
+                JobSpec::Calibrate { .. } => p.calibrate().and_then(|r| {
+                    me.store_calibration(&store2, id, &r)
+                        .map_err(|e| Failure::Abort {
+                            phase: "calibration".into(),
+                            reason: format!("could not store the calibration: {e}"),
+                        })
+                }),
+                JobSpec::Move { .. } => Ok(Value::Null),
+            };
+            result
+        })
+        .await
+        .map_err(|e| crate::store::StoreError::Worker(e.to_string()))?;
+        if self.hardware.arm.state().moving {
+            self.hardware.arm.stop();
+        }
+        Ok(match joined {
+            Ok(v) => Ok(v),
+            Err(Failure::Stopped(Stop::Cancelled(r))) => {
+                self.hardware.arm.reset_stop();
+                Err((
+                    "cancelled",
+                    format!("cancelled: {r}; the arm stopped where it was"),
+                ))
+            }
+            Err(f) => Err(("failed", f.reason())),
+        })
+    }
+
+    /// The active camera calibration (the scenario's nominal camera before any).
+    pub fn camera(&self) -> CameraCalibration {
+        self.camera
+            .read()
+            .map(|c| c.clone())
+            .unwrap_or_else(|p| p.into_inner().clone())
+    }
+
+    /// Switches the cell to a calibration.
+    pub fn set_camera(&self, camera: CameraCalibration) {
+        *self.camera.write().unwrap_or_else(|p| p.into_inner()) = camera;
+    }
+
+    /// Loads the active calibration from the store (the nominal camera when there is none).
+    pub fn restore_camera(&self, store: &Store) -> Result<Option<i64>, crate::store::StoreError> {
+        let Some(row) = store.with_conn(calibrations::active)? else {
+            return Ok(None);
+        };
+        match CameraCalibration::from_stored(row.id, &row.params) {
+            Some(c) => {
+                self.set_camera(c);
+                Ok(Some(row.id))
+            }
+            None => {
+                tracing::warn!(
+                    id = row.id,
+                    "the active calibration does not read back; using the nominal camera"
+                );
+                Ok(None)
+            }
+        }
+    }
+
+    /// Stores an accepted calibration as the active one and switches to it (audited).
+    fn store_calibration(
+        &self,
+        store: &Store,
+        job: i64,
+        r: &CalibrationReport,
+    ) -> Result<Value, crate::store::StoreError> {
+        let params = json!({"intrinsics": r.camera.intrinsics,
+            "flange_from_camera": super::procedure::iso_json(&r.camera.flange_from_camera)});
+        let covariance = r.camera.flange_from_camera_covariance.map(|m| {
+            json!(
+                m.row_iter()
+                    .map(|row| row.iter().cloned().collect::<Vec<f64>>())
+                    .collect::<Vec<_>>()
+            )
+        });
+        let residuals = json!({"views": r.views.iter().map(|v| json!({"joints_rad": v.joints_rad,
+            "points_found": v.points_found, "rms_px": v.calibration.residuals.rms_px,
+            "object_err_mm": v.calibration.residuals.object_err_mm,
+            "intrinsics": v.calibration.intrinsics})).collect::<Vec<_>>(),
+            "hand_eye_chi2_per_dof": r.hand_eye_chi2_per_dof,
+            "hand_eye_rms_rotation_rad": r.hand_eye_rms_rotation_rad,
+            "hand_eye_rms_translation_m": r.hand_eye_rms_translation_m});
+        let points = json!(r.views.iter().map(|v| &v.points).collect::<Vec<_>>());
+        let images = json!({"job": job, "views": r.views.len()});
+        let who = store.with_conn(|c| {
+            jobs::get(c, job).map(|j| j.map(|j| j.submitted_by).unwrap_or_default())
+        })?;
+        let id = store.with_conn(|c| {
+            let id = calibrations::insert_active(
+                c,
+                &calibrations::NewCalibration {
+                    params: &params,
+                    covariance: covariance.as_ref(),
+                    residuals: &residuals,
+                    points: &points,
+                    images: &images,
+                    created_by: &who,
+                    accepted_by: &who,
+                },
+            )?;
+            let target = format!("calibration/{id}");
+            crate::store::audit::record(
+                c,
+                &crate::store::audit::AuditEntry {
+                    actor: &crate::store::audit::Actor {
+                        name: who.clone(),
+                        role: None,
+                    },
+                    action: "calibration.activate",
+                    target: Some(&target),
+                    outcome: "ok",
+                    details: json!({"job": job, "source": "calibrate job (accepted by the operator)"}),
+                },
+            )?;
+            Ok(id)
+        })?;
+        let mut camera = r.camera.clone();
+        camera.id = Some(id);
+        self.set_camera(camera);
+        Ok(json!({"calibration_id": id, "params": params, "residuals": residuals}))
     }
 
     /// A guarded move. `Ok(Err((state, reason)))` is a job that ended without success.

@@ -3,7 +3,9 @@
 //! The one place that owns these tasks and channels (docking procedures will run here).
 //! The procedures' sans-I/O cores live in submodules: [`ranging`] (range sensing, report §6.1).
 
+pub mod job_io;
 pub mod jobs;
+pub mod procedure;
 pub mod ranging;
 
 use std::sync::{Arc, RwLock};
@@ -26,6 +28,8 @@ pub struct Runtime {
     pub truth: Option<Arc<TrueWorld>>,
     /// The job queue, the job running now, the e-stop latch, the collision scene cache.
     pub jobs: jobs::JobState,
+    /// The active camera calibration.
+    pub camera: RwLock<procedure::CameraCalibration>,
 }
 
 impl std::fmt::Debug for Runtime {
@@ -44,6 +48,7 @@ impl Runtime {
         truth: Option<Arc<TrueWorld>>,
     ) -> Arc<Runtime> {
         let model = cell.scenario.nominal_model();
+        let camera = procedure::CameraCalibration::nominal(&cell.scenario);
         Arc::new(Runtime {
             cell,
             hardware,
@@ -51,6 +56,7 @@ impl Runtime {
             model: RwLock::new(model),
             truth,
             jobs: jobs::JobState::new(),
+            camera: RwLock::new(camera),
         })
     }
 

@@ -49,6 +49,8 @@ struct ArmState {
 pub struct SimCell {
     pub world: Arc<TrueWorld>,
     renderer: CameraRenderer,
+    /// The calibration target on its fixture (rendered where the camera sees it).
+    target: crate::sim::render::TwoPlaneTarget,
     clock: SimClock,
     state: Mutex<ArmState>,
     states_tx: watch::Sender<JointState>,
@@ -81,6 +83,7 @@ impl SimCell {
         Ok(Arc::new(SimCell {
             world: Arc::new(world),
             renderer,
+            target: crate::sim::render::TwoPlaneTarget::report_default(),
             clock,
             state: Mutex::new(ArmState {
                 t_s: 0.0,
@@ -320,10 +323,9 @@ impl Camera for SimCamera {
             let cell = &self.0;
             cell.wait(CAMERA_CAPTURE_S).await;
             let physical = cell.physical_joints();
-            let pose = cell.world.tubesheet_from_camera(&physical);
             let frame = cell
-                .renderer
-                .render(&cell.world.camera, &pose, cell.next_seed())
+                .world
+                .capture(&cell.renderer, &cell.target, &physical, cell.next_seed())
                 .map_err(|e| DriverError::Io(format!("simulated camera: {e}")))?;
             let t_s = cell.advance(CAMERA_CAPTURE_S);
             Ok(GrayImage {

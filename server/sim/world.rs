@@ -55,6 +55,8 @@ pub struct TrueWorld {
     pub arm: ArmModel,
     pub joint_zero_offsets_rad: Joints,
     pub lighting: Lighting,
+    /// Where the calibration target really is (its fixture deviates from the scenario's).
+    pub base_from_target: Isometry3<f64>,
 }
 
 fn uniform(rng: &mut ChaCha8Rng, half_width: f64) -> f64 {
@@ -138,6 +140,12 @@ impl TrueWorld {
                 render::HoleStatus::Open
             };
             let dev = t.hole_position_dev_mm * mm;
+            // Drawn at the common bound and scaled, so that every other draw stays as it was.
+            let scale = if drilled && t.hole_position_dev_mm > 0.0 {
+                t.drilled_position_dev_mm / t.hole_position_dev_mm
+            } else {
+                1.0
+            };
             let mut fray = Fray::random(rng.random());
             if fray_scale == 0.0 {
                 fray = Fray::none();
@@ -148,7 +156,10 @@ impl TrueWorld {
             holes.push(TrueHole {
                 row: id.row as u32,
                 col: id.col as u32,
-                center_xy_m: [n.x + uniform(&mut rng, dev), n.y + uniform(&mut rng, dev)],
+                center_xy_m: [
+                    n.x + scale * uniform(&mut rng, dev),
+                    n.y + scale * uniform(&mut rng, dev),
+                ],
                 radius_m: grid.diameter(id) / 2.0,
                 status,
                 fray,
@@ -197,6 +208,22 @@ impl TrueWorld {
         let mut lighting = Lighting::random(rng.random());
         lighting.noise_sigma_grey = c.noise_grey;
         lighting.falloff = lighting.falloff.min(t.lighting_falloff);
+        // Drawn last, so that adding it left every earlier draw (and the benchmarks' worlds)
+        // as it was.
+        let td = t.calibration_target_dev_mm * mm;
+        let ta = t.calibration_target_dev_deg.to_radians();
+        let base_from_target = Isometry3::from_parts(
+            Translation3::new(
+                uniform(&mut rng, td),
+                uniform(&mut rng, td),
+                uniform(&mut rng, td),
+            ),
+            UnitQuaternion::from_euler_angles(
+                uniform(&mut rng, ta),
+                uniform(&mut rng, ta),
+                uniform(&mut rng, ta),
+            ),
+        ) * scenario.calibration.base_from_target;
         Ok(TrueWorld {
             seed,
             scenario,
@@ -212,6 +239,7 @@ impl TrueWorld {
             arm,
             joint_zero_offsets_rad,
             lighting,
+            base_from_target,
         })
     }
 
@@ -267,6 +295,32 @@ impl TrueWorld {
     /// `base_from_flange` of the real arm at the joints it reports.
     pub fn base_from_flange(&self, reported: &Joints) -> Isometry3<f64> {
         self.arm.forward(reported)
+    }
+
+    /// `base_from_camera`, truly, at the joints the arm reports.
+    pub fn base_from_camera(&self, reported: &Joints) -> Isometry3<f64> {
+        self.base_from_flange(reported)
+            * self.scenario.end_effector.flange_from_plate
+            * self.plate_from_camera
+    }
+
+    /// What the true camera sees at the joints the arm reports: the face and, where it is in
+    /// front of it, the calibration target on its fixture.
+    pub fn capture(
+        &self,
+        renderer: &render::CameraRenderer,
+        target: &render::TwoPlaneTarget,
+        reported: &Joints,
+        seed: u64,
+    ) -> Result<render::Frame, render::RenderError> {
+        let camera_from_target = self.base_from_camera(reported).inverse() * self.base_from_target;
+        renderer.render_with_target(
+            &self.camera,
+            &self.tubesheet_from_camera(reported),
+            target,
+            &camera_from_target,
+            seed,
+        )
     }
 
     /// `tubesheet_from_camera`, truly, at the joints the arm reports.

@@ -224,3 +224,30 @@ pub fn interrupt_unfinished(conn: &Connection) -> Result<Vec<i64>, StoreError> {
     }
     Ok(ids)
 }
+
+/// Moves a running job to `waiting_for_operator` (a prompt) or back to `running`.
+pub fn set_waiting(conn: &Connection, id: i64, waiting: bool) -> Result<(), StoreError> {
+    let (from, to) = if waiting {
+        ("running", "waiting_for_operator")
+    } else {
+        ("waiting_for_operator", "running")
+    };
+    conn.execute(
+        "UPDATE jobs SET state = ?3 WHERE id = ?1 AND state = ?2",
+        params![id, from, to],
+    )?;
+    Ok(())
+}
+
+/// Records the calibration a job works with.
+pub fn set_calibration(
+    conn: &Connection,
+    id: i64,
+    calibration_id: Option<i64>,
+) -> Result<(), StoreError> {
+    conn.execute(
+        "UPDATE jobs SET calibration_id = ?2 WHERE id = ?1",
+        params![id, calibration_id],
+    )?;
+    Ok(())
+}

@@ -9,6 +9,7 @@
 //! instead of being migrated.
 
 pub mod audit;
+pub mod calibrations;
 pub mod jobs;
 pub mod models;
 pub mod tokens;

@@ -7,5 +7,6 @@ pub mod plan;
 pub mod range;
 pub mod range_sim;
 pub mod render;
+pub mod trial;
 pub mod vision;
 pub mod vision_sim;

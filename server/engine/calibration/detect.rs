@@ -68,6 +68,16 @@ impl Default for DetectOptions {
     }
 }
 
+/// A dark blob as [`dark_blobs`] reports it.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct DarkBlob {
+    /// Sub-pixel centroid (usable blobs) or the box centre (others), px.
+    pub centre: Point2<f64>,
+    pub area_px: usize,
+    /// Not touching the border and not larger than `max_area_px`.
+    pub usable: bool,
+}
+
 /// A dark connected component.
 #[derive(Debug, Clone)]
 struct Blob {
@@ -117,21 +127,6 @@ pub fn detect_target_points_with(
     predicted_px: &[Point2<f64>],
     options: &DetectOptions,
 ) -> Result<Vec<Option<Point2<f64>>>, DetectError> {
-    if width == 0 || height == 0 {
-        return Err(DetectError::ImageSize { width, height });
-    }
-    let (w, h) = (width as usize, height as usize);
-    let expected = w
-        .checked_mul(h)
-        .ok_or(DetectError::ImageSize { width, height })?;
-    if pixels.len() != expected {
-        return Err(DetectError::BufferSize {
-            width,
-            height,
-            expected,
-            actual: pixels.len(),
-        });
-    }
     for (index, p) in predicted_px.iter().enumerate() {
         if !(p.x.is_finite() && p.y.is_finite()) {
             return Err(DetectError::NonFinitePrediction {
@@ -157,11 +152,78 @@ pub fn detect_target_points_with(
             reason: "must be non-negative",
         });
     }
+    let found = dark_blobs(width, height, pixels, options)?;
     let mut none = vec![None; predicted_px.len()];
     if predicted_px.is_empty() {
         return Ok(none);
     }
+    let gate = options.gate_px.unwrap_or_else(|| {
+        let mut min_d = f64::INFINITY;
+        for (i, a) in predicted_px.iter().enumerate() {
+            for b in &predicted_px[i + 1..] {
+                min_d = min_d.min((a - b).norm());
+            }
+        }
+        if min_d.is_finite() && min_d > 0.0 {
+            0.4 * min_d
+        } else {
+            25.0
+        }
+    });
 
+    let mut claim: Vec<Option<usize>> = vec![None; predicted_px.len()];
+    for (k, p) in predicted_px.iter().enumerate() {
+        let inside: Vec<usize> = found
+            .iter()
+            .enumerate()
+            .filter(|(_, b)| (b.centre - p).norm() <= gate)
+            .map(|(i, _)| i)
+            .collect();
+        if let [only] = inside[..]
+            && found[only].usable
+        {
+            claim[k] = Some(only);
+        }
+    }
+    for k in 0..predicted_px.len() {
+        if let Some(b) = claim[k] {
+            let duplicated = claim
+                .iter()
+                .enumerate()
+                .any(|(j, c)| j != k && *c == Some(b));
+            if !duplicated {
+                none[k] = Some(found[b].centre);
+            }
+        }
+    }
+    Ok(none)
+}
+
+/// Every dark blob of the image (at least `min_area_px`): its sub-pixel centroid and whether
+/// it is usable as a dot (not touching the border, not larger than `max_area_px`; unusable
+/// ones carry their box centre). Empty when the image has no contrast. For coarse
+/// registration before [`detect_target_points_with`].
+pub fn dark_blobs(
+    width: u32,
+    height: u32,
+    pixels: &[u8],
+    options: &DetectOptions,
+) -> Result<Vec<DarkBlob>, DetectError> {
+    if width == 0 || height == 0 {
+        return Err(DetectError::ImageSize { width, height });
+    }
+    let (w, h) = (width as usize, height as usize);
+    let expected = w
+        .checked_mul(h)
+        .ok_or(DetectError::ImageSize { width, height })?;
+    if pixels.len() != expected {
+        return Err(DetectError::BufferSize {
+            width,
+            height,
+            expected,
+            actual: pixels.len(),
+        });
+    }
     // Global levels from the histogram.
     let mut hist = [0usize; 256];
     for &p in pixels {
@@ -181,10 +243,9 @@ pub fn detect_target_points_with(
     let background = level_at(0.5);
     let dark = level_at(0.01);
     if background - dark < options.min_contrast {
-        return Ok(none);
+        return Ok(Vec::new());
     }
     let threshold = 0.5 * (background + dark);
-
     // 4-connected components of dark pixels.
     let mut labels = vec![0u32; expected];
     let mut blobs: Vec<Blob> = Vec::new();
@@ -238,7 +299,7 @@ pub fn detect_target_points_with(
     }
 
     // Centroids of the usable blobs; unusable ones still count for ambiguity.
-    let mut found: Vec<(Point2<f64>, bool)> = Vec::new();
+    let mut found: Vec<DarkBlob> = Vec::new();
     for blob in blobs.iter().filter(|b| b.area >= options.min_area_px) {
         let usable = !blob.touches_border && blob.area <= options.max_area_px;
         let centre = if usable {
@@ -247,57 +308,22 @@ pub fn detect_target_points_with(
             None
         };
         match centre {
-            Some(c) => found.push((c, true)),
-            None => found.push((
-                Point2::new(
+            Some(c) => found.push(DarkBlob {
+                centre: c,
+                area_px: blob.area,
+                usable: true,
+            }),
+            None => found.push(DarkBlob {
+                centre: Point2::new(
                     0.5 * (blob.x0 + blob.x1) as f64,
                     0.5 * (blob.y0 + blob.y1) as f64,
                 ),
-                false,
-            )),
+                area_px: blob.area,
+                usable: false,
+            }),
         }
     }
-
-    let gate = options.gate_px.unwrap_or_else(|| {
-        let mut min_d = f64::INFINITY;
-        for (i, a) in predicted_px.iter().enumerate() {
-            for b in &predicted_px[i + 1..] {
-                min_d = min_d.min((a - b).norm());
-            }
-        }
-        if min_d.is_finite() && min_d > 0.0 {
-            0.4 * min_d
-        } else {
-            25.0
-        }
-    });
-
-    let mut claim: Vec<Option<usize>> = vec![None; predicted_px.len()];
-    for (k, p) in predicted_px.iter().enumerate() {
-        let inside: Vec<usize> = found
-            .iter()
-            .enumerate()
-            .filter(|(_, (c, _))| (c - p).norm() <= gate)
-            .map(|(i, _)| i)
-            .collect();
-        if let [only] = inside[..]
-            && found[only].1
-        {
-            claim[k] = Some(only);
-        }
-    }
-    for k in 0..predicted_px.len() {
-        if let Some(b) = claim[k] {
-            let duplicated = claim
-                .iter()
-                .enumerate()
-                .any(|(j, c)| j != k && *c == Some(b));
-            if !duplicated {
-                none[k] = Some(found[b].0);
-            }
-        }
-    }
-    Ok(none)
+    Ok(found)
 }
 
 /// Intensity-weighted, background-subtracted centroid of a blob (module doc). `None` when the

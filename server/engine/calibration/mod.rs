@@ -29,7 +29,10 @@ mod refine;
 mod synth;
 mod target;
 
-pub use detect::{DetectError, DetectOptions, detect_target_points, detect_target_points_with};
+pub use detect::{
+    DarkBlob, DetectError, DetectOptions, dark_blobs, detect_target_points,
+    detect_target_points_with,
+};
 pub use hand_eye::{HandEyeCalibration, HandEyeObservation, solve_hand_eye};
 pub use model::{CameraParams, NPARAM, PARAMETER_NAMES};
 pub use synth::{SyntheticCamera, SyntheticScene, draw_synthetic_camera, synthesize_scene};

@@ -54,7 +54,18 @@ struct RawScenario {
     end_effector: RawEndEffector,
     arm: RawArm,
     sensors: RawSensors,
+    calibration: RawCalibration,
     truth: TruthSpec,
+}
+
+#[derive(Debug, Clone, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct RawCalibration {
+    target_position_mm: [f64; 3],
+    target_rpy_deg: [f64; 3],
+    camera_standoff_mm: f64,
+    poses: usize,
+    tilt_deg: f64,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -194,6 +205,9 @@ pub struct TruthSpec {
     pub bow_deg: f64,
     pub bow_span_mm: f64,
     pub hole_position_dev_mm: f64,
+    /// The drilled docking holes' own position deviation: they were drilled for the pegs'
+    /// pattern (the mock-up overdrilled them to 0.8125 in), so they sit closer to it.
+    pub drilled_position_dev_mm: f64,
     pub fray_mm: f64,
     pub plugged_fraction: f64,
     pub sleeved_fraction: f64,
@@ -206,6 +220,8 @@ pub struct TruthSpec {
     pub joint_zero_offset_deg: f64,
     pub link_length_dev_mm: f64,
     pub lighting_falloff: f64,
+    pub calibration_target_dev_mm: f64,
+    pub calibration_target_dev_deg: f64,
 }
 
 // ---- The engine's view (SI) ----------------------------------------------------------------
@@ -348,6 +364,19 @@ pub struct DockingSpec {
     pub ranging_standoff_m: f64,
 }
 
+/// The calibration fixture and the calibrate procedure's views of it.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CalibrationSpec {
+    /// Nominal `base_from_target` (target frame: z toward the camera), m.
+    pub base_from_target: Isometry3<f64>,
+    /// Camera to target (plane A) distance of the views, m.
+    pub camera_standoff_m: f64,
+    /// Number of views (≥ 3 for the hand–eye solution).
+    pub poses: usize,
+    /// Largest tilt of a view from the target's normal, rad.
+    pub tilt_rad: f64,
+}
+
 /// A validated scenario in SI units.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
@@ -358,6 +387,7 @@ pub struct Scenario {
     pub prior_attitude_sigma_rad: f64,
     pub prior_hole_sigma_m: f64,
     pub docking: DockingSpec,
+    pub calibration: CalibrationSpec,
     pub environment: Environment,
     pub end_effector: EndEffector,
     pub arm: ArmSpec,
@@ -615,12 +645,55 @@ impl RawScenario {
                 docking.ranging_standoff_m / MM,
             ));
         }
+        let c = &self.calibration;
+        let mut target_xyz = [0.0; 3];
+        let mut target_rpy = [0.0; 3];
+        for i in 0..3 {
+            target_xyz[i] = finite("calibration.target_position_mm", c.target_position_mm[i])? * MM;
+            target_rpy[i] = finite("calibration.target_rpy_deg", c.target_rpy_deg[i])?.to_radians();
+        }
+        if !(3..=20).contains(&c.poses) {
+            return Err(invalid("calibration.poses", "must be 3..=20", c.poses));
+        }
+        let tilt = non_negative("calibration.tilt_deg", c.tilt_deg)?;
+        if tilt > 20.0 {
+            return Err(invalid("calibration.tilt_deg", "must be at most 20", tilt));
+        }
+        let calibration = CalibrationSpec {
+            base_from_target: Isometry3::from_parts(
+                Translation3::new(target_xyz[0], target_xyz[1], target_xyz[2]),
+                nalgebra::UnitQuaternion::from_euler_angles(
+                    target_rpy[0],
+                    target_rpy[1],
+                    target_rpy[2],
+                ),
+            ),
+            camera_standoff_m: positive("calibration.camera_standoff_mm", c.camera_standoff_mm)?
+                * MM,
+            poses: c.poses,
+            tilt_rad: tilt.to_radians(),
+        };
+        // The fixture is in the cell for good: an obstacle like any other, from the target's
+        // near plate (B, 20 mm toward the camera) up to the face (target z points down).
+        let mut environment = environment;
+        let face_gap_m = (calibration.base_from_target.translation.z - nominal_height_m).abs();
+        let near_m = 0.020;
+        environment.obstacles.push(BoxObstacle {
+            name: "calibration target".into(),
+            base_from_box: calibration.base_from_target
+                * Isometry3::translation(0.0, 0.0, (near_m - face_gap_m) / 2.0),
+            half_extents_m: Vector3::new(0.045, 0.020, (near_m + face_gap_m) / 2.0),
+        });
         let truth = self.truth;
         for (field, v) in [
             ("truth.height_dev_mm", truth.height_dev_mm),
             ("truth.attitude_dev_deg", truth.attitude_dev_deg),
             ("truth.bow_deg", truth.bow_deg),
             ("truth.hole_position_dev_mm", truth.hole_position_dev_mm),
+            (
+                "truth.drilled_position_dev_mm",
+                truth.drilled_position_dev_mm,
+            ),
             ("truth.fray_mm", truth.fray_mm),
             ("truth.camera_f_rel_dev", truth.camera_f_rel_dev),
             ("truth.camera_kappa1_rel_dev", truth.camera_kappa1_rel_dev),
@@ -630,6 +703,14 @@ impl RawScenario {
             ("truth.camera_mount_dev_deg", truth.camera_mount_dev_deg),
             ("truth.joint_zero_offset_deg", truth.joint_zero_offset_deg),
             ("truth.link_length_dev_mm", truth.link_length_dev_mm),
+            (
+                "truth.calibration_target_dev_mm",
+                truth.calibration_target_dev_mm,
+            ),
+            (
+                "truth.calibration_target_dev_deg",
+                truth.calibration_target_dev_deg,
+            ),
         ] {
             non_negative(field, v)?;
         }
@@ -661,6 +742,7 @@ impl RawScenario {
                 tp.hole_position_sigma_mm,
             )? * MM,
             docking,
+            calibration,
             environment,
             end_effector: ee,
             arm,

@@ -1,0 +1,243 @@
+//! [`CellIo`] for the job runner: the procedures run on a blocking thread and reach the async
+//! drivers through the runtime's handle; every step goes to the store and the hub at once;
+//! cancel and e-stop are seen before every device call and when a motion stops.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::Duration;
+
+use serde_json::{Value, json};
+use tokio::runtime::Handle;
+
+use super::Runtime;
+use super::procedure::{CellIo, Image, Stop};
+use crate::drivers::MotionOutcome;
+use crate::engine::collision::TrajectoryCheck;
+use crate::engine::geometry::TubesheetModel;
+use crate::engine::geometry::tubesheet::ModelChange;
+use crate::engine::kinematics::Joints;
+use crate::engine::planning::trajectory::TimedTrajectory;
+use crate::store::{Store, jobs, models};
+
+/// How long a prompt waits for an answer before the job fails.
+pub const PROMPT_TIMEOUT: Duration = Duration::from_secs(30 * 60);
+
+pub struct JobIo {
+    pub runtime: Arc<Runtime>,
+    pub store: Store,
+    pub handle: Handle,
+    pub id: i64,
+    pub kind: String,
+    pub cancel: Arc<AtomicBool>,
+    /// Answer prompts without asking (`params.auto_accept`).
+    pub auto_accept: bool,
+    prompts: usize,
+}
+
+impl JobIo {
+    pub fn new(
+        runtime: Arc<Runtime>,
+        store: Store,
+        handle: Handle,
+        (id, kind): (i64, &str),
+        cancel: Arc<AtomicBool>,
+        auto_accept: bool,
+    ) -> JobIo {
+        JobIo {
+            runtime,
+            store,
+            handle,
+            id,
+            kind: kind.to_string(),
+            cancel,
+            auto_accept,
+            prompts: 0,
+        }
+    }
+
+    fn stopped(&self) -> Option<Stop> {
+        if let Some(who) = self.runtime.estopped_by() {
+            return Some(Stop::Estop(format!("e-stop latched by {who}")));
+        }
+        if self.cancel.load(Ordering::SeqCst) {
+            return Some(Stop::Cancelled("the job was cancelled".into()));
+        }
+        None
+    }
+
+    fn check(&self) -> Result<(), Stop> {
+        self.stopped().map_or(Ok(()), Err)
+    }
+
+    fn publish_event(&self, state: &str, phase: &str, message: &str, data: Value) {
+        let (id, p, m, d) = (
+            self.id,
+            phase.to_string(),
+            message.to_string(),
+            data.clone(),
+        );
+        if let Err(e) = self.store.with_conn(|c| jobs::add_event(c, id, &p, &m, &d)) {
+            tracing::error!(job = id, error = %e, "could not store a job event");
+        }
+        self.runtime.hub.publish(
+            json!({"type": "job_event", "job_id": self.id, "kind": self.kind,
+            "state": state, "phase": phase, "message": message,
+            "progress": data.get("progress").cloned().unwrap_or(Value::Null), "data": data}),
+        );
+    }
+}
+
+impl CellIo for JobIo {
+    fn joints(&mut self) -> Result<Joints, Stop> {
+        self.check()?;
+        Ok(self.runtime.hardware.arm.state().joints)
+    }
+
+    fn limits(&mut self) -> (Joints, Joints) {
+        self.runtime.hardware.arm.limits()
+    }
+
+    fn follow(&mut self, trajectory: &TimedTrajectory) -> Result<Joints, Stop> {
+        self.check()?;
+        let arm = self.runtime.hardware.arm.clone();
+        let outcome = self.handle.block_on(arm.follow(trajectory.clone()));
+        match outcome {
+            Ok(MotionOutcome::Completed { joints }) => Ok(joints),
+            Ok(MotionOutcome::Stopped { joints, t_s }) => {
+                Err(self.stopped().unwrap_or_else(|| {
+                    Stop::Device(format!(
+                        "the arm stopped at {t_s:.2} s before the end of the motion, at {:?} deg",
+                        joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
+                    ))
+                }))
+            }
+            Err(e) => Err(Stop::Device(format!("the arm refused the motion: {e}"))),
+        }
+    }
+
+    fn read_triad(&mut self) -> Result<[Option<f64>; 3], Stop> {
+        self.check()?;
+        let triad = self.runtime.hardware.triad.clone();
+        let raw = self
+            .handle
+            .block_on(triad.read())
+            .map_err(|e| Stop::Device(format!("range triad: {e}")))?;
+        let beams: Vec<Value> = raw
+            .ranges_m
+            .iter()
+            .enumerate()
+            .map(|(i, r)| json!({"sensor": i, "range_m": r,
+                "status": if r.is_some() { "reading" } else { "dropout" },
+                "why": if r.is_some() { "as read; the filter's verdict is in the job log" } else { "no echo" }}))
+            .collect();
+        self.runtime.hub.publish(
+            json!({"type": "range_reading", "t_s": raw.t_s, "job_id": self.id, "beams": beams}),
+        );
+        Ok(raw.ranges_m)
+    }
+
+    fn capture(&mut self) -> Result<Image, Stop> {
+        self.check()?;
+        let camera = self.runtime.hardware.camera.clone();
+        let img = self
+            .handle
+            .block_on(camera.capture())
+            .map_err(|e| Stop::Device(format!("camera: {e}")))?;
+        Ok(Image {
+            width: img.width,
+            height: img.height,
+            pixels: img.pixels,
+        })
+    }
+
+    fn event(&mut self, phase: &str, message: &str, data: Value) {
+        self.publish_event("running", phase, message, data);
+    }
+
+    fn trajectory(&mut self, purpose: &str, trajectory: &TimedTrajectory, check: &TrajectoryCheck) {
+        self.runtime.hub.publish(
+            json!({"type": "trajectory", "job_id": self.id, "purpose": purpose,
+            "joints_rad": trajectory.waypoints, "times_s": trajectory.times_s, "check": check}),
+        );
+    }
+
+    fn model_changed(&mut self, model: &TubesheetModel, change: &ModelChange) {
+        let sigma = self.runtime.cell.scenario.prior_hole_sigma_m;
+        if let Err(e) = self
+            .store
+            .with_conn(|c| models::insert(c, model, change, sigma))
+        {
+            tracing::error!(job = self.id, error = %e, "could not store a model version");
+        }
+        {
+            let mut m = self
+                .runtime
+                .model
+                .write()
+                .unwrap_or_else(|p| p.into_inner());
+            *m = model.clone();
+        }
+        let scene = self.runtime.scene();
+        self.runtime
+            .hub
+            .publish(json!({"type": "model_update", "version": model.version,
+            "scene_tubesheet": scene.get("tubesheet").cloned().unwrap_or(Value::Null)}));
+    }
+
+    fn confirm(&mut self, prompt: &str, data: Value) -> Result<bool, Stop> {
+        self.check()?;
+        if self.auto_accept {
+            self.publish_event(
+                "running",
+                "prompt",
+                &format!("{prompt} (accepted automatically: auto_accept)"),
+                data,
+            );
+            return Ok(true);
+        }
+        self.prompts += 1;
+        let prompt_id = format!("p{}", self.prompts);
+        let rx = self.runtime.open_prompt(self.id);
+        let id = self.id;
+        if let Err(e) = self.store.with_conn(|c| jobs::set_waiting(c, id, true)) {
+            return Err(Stop::Device(format!("could not record the prompt: {e}")));
+        }
+        let mut d = data;
+        d["prompt"] = json!({"id": prompt_id, "text": prompt, "choices": ["accept", "reject"]});
+        let prompt_json = d["prompt"].clone();
+        self.publish_event("waiting_for_operator", "prompt", prompt, d);
+        let started = std::time::Instant::now();
+        let answer = loop {
+            if let Some(s) = self.stopped() {
+                break Err(s);
+            }
+            match rx.recv_timeout(Duration::from_millis(200)) {
+                Ok(a) => break Ok(a),
+                Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
+                    if started.elapsed() > PROMPT_TIMEOUT {
+                        break Err(Stop::Cancelled(format!(
+                            "no answer to the prompt within {} min",
+                            PROMPT_TIMEOUT.as_secs() / 60
+                        )));
+                    }
+                }
+                Err(std::sync::mpsc::RecvTimeoutError::Disconnected) => {
+                    break Err(Stop::Cancelled("the prompt was withdrawn".into()));
+                }
+            }
+        };
+        self.runtime.close_prompt(self.id);
+        let _ = self.store.with_conn(|c| jobs::set_waiting(c, id, false));
+        let accepted = answer?;
+        self.publish_event(
+            "running",
+            "prompt",
+            &format!(
+                "operator {} the prompt",
+                if accepted { "accepted" } else { "rejected" }
+            ),
+            json!({"prompt": prompt_json, "accepted": accepted}),
+        );
+        Ok(accepted)
+    }
+}

@@ -1,0 +1,1240 @@
+//! The docking procedures of the source report (§8) — calibrate, autodock, dock, undock —
+//! written once, synchronously, against the [`CellIo`] trait: the job runner implements it
+//! over the async drivers (and the store and hub), `tubedock trial` over the simulator's truth
+//! directly. The procedures see only what the cell reports (joints, ranges, images) and the
+//! model; never the truth.
+//!
+//! Every motion is a guarded move ([`Procedure::guarded_move`]): timed within the arm's
+//! limits, checked for collision in the model at its current version (continuous check,
+//! [`CollisionScene::check_trajectory`]), published, and only then executed. A check that
+//! fails aborts the procedure before the arm moves.
+//!
+//! # autodock (report §8)
+//! 1. Range sensing ([`super::ranging::RangePhase`]: Kalman fusion from many poses, gross-error
+//!    reasoning, the planner's nearest valid configuration, the stop rule) → the local plane
+//!    at the docking holes → a new model version.
+//! 2. The camera under each docking hole in turn (at `docking.camera_standoff_m`, the plate
+//!    parallel to the model's face): image, detect in plane mode with the active calibration
+//!    (intrinsics, `flange_from_camera`), match to the model's predictions, fuse → a new model
+//!    version per image. A docking hole not seen open aborts.
+//! 3. Insertion waypoints from the model: the plate pose that puts peg i on `site[i]`
+//!    ([`plate_for_site`]), the approach (peg tips `docking.approach_m` below the face), then a
+//!    straight line along the face normal to `docking.insertion_depth_m` above it, 1 mm steps.
+//! 4. Each motion checked in the model before it runs; done.
+//!
+//! # dock
+//! The insertion from the current model alone, but first one verification image of a docking
+//! hole: if the hole is not where the model says within [`VERIFY_LIMIT_M`], it aborts (the
+//! report's dock trusted the model blindly).
+//!
+//! # undock
+//! Straight back out along the plate's normal by `insertion_depth + approach`.
+//!
+//! # calibrate (report §6.3)
+//! `calibration.poses` views of the two-plane target on its fixture (the first square on,
+//! the rest tilted by up to `calibration.tilt_rad` and turned about the optical axis), each:
+//! guarded move, image, sub-pixel dot centroids ([`detect_target_points_with`], predictions
+//! from the nominal target pose, refined once by an affine fit), Tsai's calibration; then the
+//! hand–eye solution ([`solve_hand_eye`]) for `flange_from_camera`. The operator confirms the
+//! start and accepts the result ([`CellIo::confirm`]).
+//!
+//! Frames and units: base frame, metres, radians, except where a name says mm or px.
+
+use std::time::{Duration, Instant};
+
+use nalgebra::{
+    Isometry3, Matrix2x3, Matrix6, Point2, Point3, Translation3, UnitQuaternion, Vector3,
+};
+use serde::Serialize;
+use serde_json::{Value, json};
+
+use super::ranging::{RangeConfig, RangePhase, Request};
+use crate::engine::calibration::{
+    CalibrationInput, CalibrationOptions, CalibrationPoint, DarkBlob, DetectOptions,
+    HandEyeObservation, TsaiCalibration, TwoPlaneTarget, calibrate, dark_blobs,
+    detect_target_points_with, solve_hand_eye,
+};
+use crate::engine::camera::TsaiIntrinsics;
+use crate::engine::collision::{CollisionScene, DEFAULT_TOLERANCE_M, TrajectoryCheck};
+use crate::engine::geometry::poses::{flange_for_camera_under, flange_for_plate, plate_for_site};
+use crate::engine::geometry::tubesheet::ModelChange;
+use crate::engine::geometry::{EndEffector, HoleId, HoleStatus, Scenario, TubesheetModel};
+use crate::engine::kinematics::{ArmModel, Joints};
+use crate::engine::planning::trajectory::{TimedTrajectory, straight_line_joints};
+use crate::engine::vision::update::update_from_image;
+use crate::engine::vision::{GrayImage, PlaneDetectParams, Workspace, detect_holes_plane_with};
+
+/// A docking hole seen more than this from the model's prediction makes `dock` abort: the
+/// pegs' radial clearance is 1.43 mm, and the model (with the arm's repeatability on top)
+/// must leave most of it.
+pub const VERIFY_LIMIT_M: f64 = 0.5e-3;
+
+/// Straight-line steps of an insertion or retraction, m.
+pub const INSERTION_STEP_M: f64 = 1e-3;
+
+/// The plate pose in the tubesheet plane (x, y, yaw) and the approach and docked flange
+/// poses.
+type InsertionPoses = ((f64, f64, f64), Isometry3<f64>, Isometry3<f64>);
+
+/// How the cell stopped a procedure from outside: the procedure ends at once.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Stop {
+    /// The operator (or the lease) cancelled; the arm stopped where it was.
+    Cancelled(String),
+    /// E-stop.
+    Estop(String),
+    /// A device failed.
+    Device(String),
+}
+
+/// Why a procedure ended without success.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Failure {
+    /// The system saw a problem and stopped, saying why (phase, reason).
+    Abort {
+        phase: String,
+        reason: String,
+    },
+    Stopped(Stop),
+}
+
+impl Failure {
+    fn abort(phase: &str, reason: impl Into<String>) -> Failure {
+        Failure::Abort {
+            phase: phase.into(),
+            reason: reason.into(),
+        }
+    }
+
+    /// One line for the job's `reason`.
+    pub fn reason(&self) -> String {
+        match self {
+            Failure::Abort { phase, reason } => format!("aborted in {phase}: {reason}"),
+            Failure::Stopped(Stop::Cancelled(r)) => format!("cancelled: {r}"),
+            Failure::Stopped(Stop::Estop(r)) => format!("stopped by e-stop: {r}"),
+            Failure::Stopped(Stop::Device(r)) => format!("device failure: {r}"),
+        }
+    }
+}
+
+impl From<Stop> for Failure {
+    fn from(s: Stop) -> Failure {
+        Failure::Stopped(s)
+    }
+}
+
+/// An image as the camera delivered it (8-bit grey, row-major).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Image {
+    pub width: u32,
+    pub height: u32,
+    pub pixels: Vec<u8>,
+}
+
+/// What a procedure needs of the cell. Every call may block (hardware); the procedure's own
+/// compute time is measured without them.
+pub trait CellIo {
+    /// The joints the arm reports now.
+    fn joints(&mut self) -> Result<Joints, Stop>;
+    /// The arm's velocity and acceleration limits (rad/s, rad/s²).
+    fn limits(&mut self) -> (Joints, Joints);
+    /// Executes a checked trajectory; returns the joints reported at its end.
+    fn follow(&mut self, trajectory: &TimedTrajectory) -> Result<Joints, Stop>;
+    /// One triad reading (`None` = no echo).
+    fn read_triad(&mut self) -> Result<[Option<f64>; 3], Stop>;
+    /// One image.
+    fn capture(&mut self) -> Result<Image, Stop>;
+    /// A step of the procedure, for the job log and the viewer.
+    fn event(&mut self, phase: &str, message: &str, data: Value);
+    /// A planned trajectory and its check, before it runs (or instead, when it fails).
+    fn trajectory(&mut self, purpose: &str, trajectory: &TimedTrajectory, check: &TrajectoryCheck);
+    /// A new model version (persist it, publish it).
+    fn model_changed(&mut self, model: &TubesheetModel, change: &ModelChange);
+    /// An operator prompt; `Ok(true)` to go on.
+    fn confirm(&mut self, prompt: &str, data: Value) -> Result<bool, Stop>;
+}
+
+/// The camera as the engine knows it: intrinsics and mounting, from the calibrate procedure
+/// (or the scenario's nominal values before any calibration).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CameraCalibration {
+    /// The stored calibration's id, if it is one.
+    pub id: Option<i64>,
+    pub intrinsics: TsaiIntrinsics,
+    /// `flange_from_camera`, m.
+    #[serde(serialize_with = "ser_iso")]
+    pub flange_from_camera: Isometry3<f64>,
+    /// Its covariance `(rotation rad, translation m)`, when measured.
+    pub flange_from_camera_covariance: Option<Matrix6<f64>>,
+}
+
+fn ser_iso<S: serde::Serializer>(iso: &Isometry3<f64>, s: S) -> Result<S::Ok, S::Error> {
+    iso_json(iso).serialize(s)
+}
+
+/// `{"translation_m":[3],"quaternion_xyzw":[4]}`.
+pub fn iso_json(iso: &Isometry3<f64>) -> Value {
+    let q = iso.rotation.quaternion();
+    json!({"translation_m": [iso.translation.x, iso.translation.y, iso.translation.z],
+        "quaternion_xyzw": [q.i, q.j, q.k, q.w]})
+}
+
+/// Reads [`iso_json`]'s shape back.
+pub fn iso_from_json(v: &Value) -> Option<Isometry3<f64>> {
+    let t: Vec<f64> = serde_json::from_value(v.get("translation_m")?.clone()).ok()?;
+    let q: Vec<f64> = serde_json::from_value(v.get("quaternion_xyzw")?.clone()).ok()?;
+    if t.len() != 3 || q.len() != 4 || !t.iter().chain(&q).all(|x| x.is_finite()) {
+        return None;
+    }
+    let quat = nalgebra::Quaternion::new(q[3], q[0], q[1], q[2]);
+    if (quat.norm() - 1.0).abs() > 1e-6 {
+        return None;
+    }
+    Some(Isometry3::from_parts(
+        Translation3::new(t[0], t[1], t[2]),
+        UnitQuaternion::from_quaternion(quat),
+    ))
+}
+
+impl CameraCalibration {
+    /// The scenario's nominal camera and mounting (what an uncalibrated cell assumes).
+    pub fn nominal(s: &Scenario) -> CameraCalibration {
+        CameraCalibration {
+            id: None,
+            intrinsics: nominal_intrinsics(s),
+            flange_from_camera: s.end_effector.flange_from_camera(),
+            flange_from_camera_covariance: None,
+        }
+    }
+
+    /// A stored calibration's parameters (`{"intrinsics", "flange_from_camera"}`, as the
+    /// calibrate job stores them); `None` when they do not read back.
+    pub fn from_stored(id: i64, params: &Value) -> Option<CameraCalibration> {
+        let intrinsics: TsaiIntrinsics =
+            serde_json::from_value(params.get("intrinsics")?.clone()).ok()?;
+        let flange_from_camera = iso_from_json(params.get("flange_from_camera")?)?;
+        let finite = [
+            intrinsics.f_mm,
+            intrinsics.kappa1,
+            intrinsics.kappa2,
+            intrinsics.sx,
+        ]
+        .iter()
+        .chain(&intrinsics.center_px)
+        .all(|v| v.is_finite());
+        (finite && intrinsics.f_mm > 0.0 && intrinsics.sx > 0.0).then_some(CameraCalibration {
+            id: Some(id),
+            intrinsics,
+            flange_from_camera,
+            flange_from_camera_covariance: None,
+        })
+    }
+
+    /// The end effector with the camera where this calibration puts it.
+    fn end_effector(&self, ee: &EndEffector) -> EndEffector {
+        let mut e = ee.clone();
+        e.plate_from_camera = ee.flange_from_plate.inverse() * self.flange_from_camera;
+        e
+    }
+}
+
+/// The scenario's nominal camera as Tsai intrinsics.
+pub fn nominal_intrinsics(s: &Scenario) -> TsaiIntrinsics {
+    let c = &s.camera;
+    TsaiIntrinsics {
+        f_mm: c.f_mm,
+        kappa1: c.kappa1,
+        kappa2: c.kappa2,
+        sx: c.sx,
+        center_px: c.center_px,
+        pixel_size_mm: c.pixel_size_mm,
+        image_size: c.image_size,
+    }
+}
+
+/// Counters of one procedure run.
+#[derive(Debug, Clone, Default, Serialize)]
+pub struct Stats {
+    pub readings: usize,
+    pub images: usize,
+    pub moves: usize,
+    /// Arm motion time of the executed trajectories, s.
+    pub motion_s: f64,
+    /// The engine's own time (everything but the cell's calls), ms.
+    pub compute_ms: f64,
+}
+
+/// A docking's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct DockReport {
+    /// Joints at full depth.
+    pub joints_rad: Joints,
+    /// The plate pose used, tubesheet plane (x m, y m, yaw rad).
+    pub plate: (f64, f64, f64),
+    pub model_version: u64,
+    pub stats: Stats,
+}
+
+/// A calibration's result (what the `calibrations` table stores).
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationReport {
+    pub camera: CameraCalibration,
+    /// Per view: the arm joints, the points used, the Tsai result.
+    pub views: Vec<CalibrationView>,
+    pub hand_eye_chi2_per_dof: f64,
+    pub hand_eye_rms_rotation_rad: f64,
+    pub hand_eye_rms_translation_m: f64,
+    pub stats: Stats,
+}
+
+/// One view of the target.
+#[derive(Debug, Clone, Serialize)]
+pub struct CalibrationView {
+    pub joints_rad: Joints,
+    pub points_found: usize,
+    /// `(world mm, image px)` of every point used.
+    pub points: Vec<([f64; 3], [f64; 2])>,
+    pub calibration: TsaiCalibration,
+}
+
+/// A procedure with its cell, model and camera.
+pub struct Procedure<'a, I: CellIo> {
+    pub scenario: &'a Scenario,
+    pub arm: &'a ArmModel,
+    pub model: TubesheetModel,
+    pub camera: CameraCalibration,
+    pub stats: Stats,
+    io: &'a mut I,
+    io_time: Duration,
+    started: Instant,
+    scene: Option<(u64, CollisionScene)>,
+    ws: Workspace,
+}
+
+/// Calls the cell, counting the time outside the engine.
+macro_rules! io {
+    ($self:ident . $call:ident ( $($arg:expr),* )) => {{
+        let t0 = Instant::now();
+        let r = $self.io.$call($($arg),*);
+        $self.io_time += t0.elapsed();
+        r
+    }};
+}
+
+impl<'a, I: CellIo> Procedure<'a, I> {
+    pub fn new(
+        scenario: &'a Scenario,
+        arm: &'a ArmModel,
+        model: TubesheetModel,
+        camera: CameraCalibration,
+        io: &'a mut I,
+    ) -> Self {
+        Procedure {
+            scenario,
+            arm,
+            model,
+            camera,
+            stats: Stats::default(),
+            io,
+            io_time: Duration::ZERO,
+            started: Instant::now(),
+            scene: None,
+            ws: Workspace::default(),
+        }
+    }
+
+    fn finish_stats(&mut self) -> Stats {
+        let mut s = self.stats.clone();
+        s.compute_ms = (self.started.elapsed().saturating_sub(self.io_time)).as_secs_f64() * 1e3;
+        s
+    }
+
+    fn event(&mut self, phase: &str, message: &str, data: Value) {
+        io!(self.event(phase, message, data));
+    }
+
+    fn apply(&mut self, change: ModelChange) {
+        self.model = self.model.apply(&change);
+        io!(self.model_changed(&self.model, &change));
+    }
+
+    /// Checks a joint path in the model and, when it is free, executes it. Returns the
+    /// joints reported at its end.
+    pub fn guarded_move(&mut self, path: &[Joints], purpose: &str) -> Result<Joints, Failure> {
+        let (v, a) = io!(self.limits());
+        let trajectory = TimedTrajectory::new(path, &v, &a)
+            .map_err(|e| Failure::abort(purpose, format!("cannot time the motion: {e}")))?;
+        let version = self.model.version;
+        if self.scene.as_ref().map(|(v, _)| *v) != Some(version) {
+            let s = self.scenario;
+            self.scene = Some((
+                version,
+                CollisionScene::new(self.arm, &s.end_effector, &s.environment, &self.model),
+            ));
+        }
+        let Some((_, scene)) = self.scene.as_ref() else {
+            return Err(Failure::abort(purpose, "no collision scene"));
+        };
+        let check = scene
+            .check_trajectory(
+                &trajectory.waypoints,
+                Some(&trajectory.times_s),
+                DEFAULT_TOLERANCE_M,
+            )
+            .map_err(|e| {
+                Failure::abort(
+                    purpose,
+                    format!("the collision check could not be computed: {e}"),
+                )
+            })?;
+        io!(self.trajectory(purpose, &trajectory, &check));
+        if let TrajectoryCheck::Collision { collision, t, .. } = &check {
+            return Err(Failure::abort(
+                purpose,
+                format!(
+                    "collision check failed: {} would touch {} at t = {:.2} s (depth {:.1} mm); the arm did not move",
+                    collision.link,
+                    collision.obstacle,
+                    t,
+                    collision.depth_m * 1e3
+                ),
+            ));
+        }
+        let end = io!(self.follow(&trajectory))?;
+        self.stats.moves += 1;
+        self.stats.motion_s += trajectory.duration_s();
+        Ok(end)
+    }
+
+    /// A joint-space move from where the arm is to `target`.
+    fn move_to(&mut self, target: Joints, purpose: &str) -> Result<Joints, Failure> {
+        let from = io!(self.joints())?;
+        self.guarded_move(&[from, target], purpose)
+    }
+
+    fn solve(&mut self, pose: &Isometry3<f64>, phase: &str, what: &str) -> Result<Joints, Failure> {
+        let from = io!(self.joints())?;
+        self.arm
+            .inverse_nearest(pose, &from)
+            .map_err(|e| Failure::abort(phase, format!("inverse kinematics for {what}: {e}")))?
+            .ok_or_else(|| Failure::abort(phase, format!("the arm cannot reach {what}")))
+    }
+
+    /// Range sensing: the local plane at the site into the model.
+    pub fn range(&mut self, site: [HoleId; 4]) -> Result<(), Failure> {
+        let mut phase = RangePhase::new(
+            self.scenario,
+            self.arm,
+            &self.model,
+            site,
+            RangeConfig::default(),
+        )
+        .map_err(|e| Failure::abort("ranging", e.to_string()))?;
+        self.event(
+            "ranging",
+            "range sensing: triad readings around the docking site",
+            json!({"progress": 0.05}),
+        );
+        let mut logged = 0;
+        let result = loop {
+            let request = phase.next();
+            for ev in &phase.events()[logged..] {
+                let data = serde_json::to_value(ev).unwrap_or(Value::Null);
+                io!(self.event("ranging", "range phase", data));
+            }
+            logged = phase.events().len();
+            match request {
+                Request::MoveTo { joints, .. } => {
+                    let reported = self.move_to(joints, "ranging")?;
+                    let ranges = io!(self.read_triad())?;
+                    self.stats.readings += 1;
+                    phase
+                        .feed(&reported, ranges)
+                        .map_err(|e| Failure::abort("ranging", e.to_string()))?;
+                }
+                Request::Done(r) => break r,
+                Request::Failed(reason) => return Err(Failure::abort("ranging", reason)),
+            }
+        };
+        for ev in &phase.events()[logged..] {
+            let data = serde_json::to_value(ev).unwrap_or(Value::Null);
+            io!(self.event("ranging", "range phase", data));
+        }
+        let p = &result.plane;
+        let message = format!(
+            "plane from {} readings: height {:.2} mm ± {:.3}, roll {:.3}° pitch {:.3}° (stop: {:?})",
+            result.readings,
+            p.height_m * 1e3,
+            p.covariance[(0, 0)].max(0.0).sqrt() * 1e3,
+            p.roll_rad.to_degrees(),
+            p.pitch_rad.to_degrees(),
+            result.stop_reason
+        );
+        self.apply(result.change.clone());
+        self.event(
+            "ranging",
+            &message,
+            json!({"progress": 0.4, "plane": result.plane, "readings": result.readings,
+                "model_version": self.model.version}),
+        );
+        Ok(())
+    }
+
+    /// Puts the camera under `hole`, images it and fuses what it sees. Returns the residual
+    /// (found − predicted, m) of `hole` itself, `None` when it was not matched.
+    pub fn image_hole(
+        &mut self,
+        hole: HoleId,
+        phase: &str,
+        fuse: bool,
+    ) -> Result<Option<(nalgebra::Vector2<f64>, HoleStatus)>, Failure> {
+        let s = self.scenario;
+        let ee = self.camera.end_effector(&s.end_effector);
+        // The plate square to the sheet's columns (yaw 0): the camera's turn does not matter
+        // to the detector.
+        let pose =
+            flange_for_camera_under(&self.model, &ee, hole, s.docking.camera_standoff_m, 0.0)
+                .ok_or_else(|| {
+                    Failure::abort(phase, format!("{hole} is not on the model's sheet"))
+                })?;
+        let q = self.solve(&pose, phase, &format!("the camera pose under {hole}"))?;
+        let reported = self.move_to(q, phase)?;
+        let image = io!(self.capture())?;
+        self.stats.images += 1;
+        let img = GrayImage::new(image.width as usize, image.height as usize, &image.pixels)
+            .map_err(|e| Failure::abort(phase, format!("the camera's image is unusable: {e}")))?;
+        let base_from_camera = self.arm.forward(&reported) * self.camera.flange_from_camera;
+        let plane_from_camera = self.model.base_from_tubesheet().inverse() * base_from_camera;
+        let found = detect_holes_plane_with(
+            &mut self.ws,
+            &img,
+            &self.camera.intrinsics,
+            &plane_from_camera,
+            &PlaneDetectParams::default(),
+        )
+        .map_err(|e| Failure::abort(phase, format!("hole detection failed: {e}")))?;
+        let in_view = self.holes_in_view(&plane_from_camera);
+        let update = update_from_image(
+            &self.model,
+            &found,
+            &Isometry3::identity(),
+            &in_view,
+            0.4 * self.model.grid.spec.pitch_m,
+            &format!("{phase}: image under {hole}"),
+        )
+        .map_err(|e| Failure::abort(phase, format!("matching the holes failed: {e}")))?;
+        let own = update
+            .matched
+            .iter()
+            .find(|(h, _)| *h == hole)
+            .map(|(_, r)| *r);
+        if let (Some(r), Some(c)) = (own, self.model.hole_center_in_tubesheet(hole)) {
+            let seen = c.coords.xy() + r;
+            let radius = found
+                .iter()
+                .min_by(|a, b| {
+                    (a.centre_in_plane_m.coords - seen)
+                        .norm()
+                        .total_cmp(&(b.centre_in_plane_m.coords - seen).norm())
+                })
+                .map(|f| f.radius_m);
+            let drilled = self.model.grid.diameter(hole) / 2.0;
+            if let Some(radius) = radius
+                && (radius / drilled - 1.0).abs() > MAX_RADIUS_ERROR
+            {
+                return Err(Failure::abort(
+                    phase,
+                    format!(
+                        "{hole} measures {:.2} mm in radius, not {:.2} mm: the camera's calibration or the plane is off; calibrate again",
+                        radius * 1e3,
+                        drilled * 1e3
+                    ),
+                ));
+            }
+        }
+        let status = match &update.change {
+            ModelChange::Holes { updates, .. } => updates
+                .iter()
+                .find(|u| u.hole == hole)
+                .map(|u| u.estimate.status),
+            _ => None,
+        };
+        let message = format!(
+            "image under {hole}: {} holes found, {} matched, {} refused{}",
+            found.len(),
+            update.matched.len(),
+            update.refused.len(),
+            own.map(|r| format!("; {hole} off the model by {:.3} mm", r.norm() * 1e3))
+                .unwrap_or_default()
+        );
+        let matched: Vec<Value> = update
+            .matched
+            .iter()
+            .map(|(h, r)| json!({"hole": h.to_string(), "residual_mm": [r.x * 1e3, r.y * 1e3]}))
+            .collect();
+        self.event(
+            phase,
+            &message,
+            json!({"hole": hole.to_string(), "found": found.len(), "matched": matched,
+                "refused": update.refused.len()}),
+        );
+        if fuse {
+            self.apply(update.change);
+        }
+        Ok(own.zip(status))
+    }
+
+    /// Holes whose model centre projects inside the image with a hole's radius to spare.
+    fn holes_in_view(&self, plane_from_camera: &Isometry3<f64>) -> Vec<HoleId> {
+        let k = &self.camera.intrinsics;
+        let camera_from_plane = plane_from_camera.inverse();
+        let c = plane_from_camera * Point3::origin();
+        let grid = &self.model.grid;
+        let r_m = grid.spec.hole_diameter_m / 2.0;
+        grid.holes_near(nalgebra::Vector2::new(c.x, c.y), 0.12)
+            .into_iter()
+            .filter(|h| {
+                let Some(p) = self.model.hole_center_in_tubesheet(*h) else {
+                    return false;
+                };
+                let pc = camera_from_plane * p;
+                let Some(px) = k.project(&pc) else {
+                    return false;
+                };
+                let r_px = k.f_mm * r_m / pc.z / k.pixel_size_mm[1];
+                let [w, hgt] = k.image_size;
+                px.x > r_px && px.y > r_px && px.x < w as f64 - r_px && px.y < hgt as f64 - r_px
+            })
+            .collect()
+    }
+
+    /// The plate pose for the site and the approach and docked flange poses.
+    fn insertion_poses(
+        &self,
+        site: &[HoleId; 4],
+    ) -> Result<InsertionPoses, Failure> {
+        let s = self.scenario;
+        let ee = &s.end_effector;
+        let (x, y, yaw) = plate_for_site(&self.model, ee, site)
+            .ok_or_else(|| Failure::abort("insertion", "a docking hole is not in the model"))?;
+        let d = &s.docking;
+        let approach = flange_for_plate(&self.model, ee, x, y, ee.peg.length_m + d.approach_m, yaw);
+        let docked = flange_for_plate(
+            &self.model,
+            ee,
+            x,
+            y,
+            ee.peg.length_m - d.insertion_depth_m,
+            yaw,
+        );
+        Ok(((x, y, yaw), approach, docked))
+    }
+
+    /// Approach, then the straight insertion, each checked in the model first.
+    fn insert(&mut self, site: [HoleId; 4]) -> Result<DockReport, Failure> {
+        let (plate, approach, docked) = self.insertion_poses(&site)?;
+        // Every docking hole must be open in the model.
+        for h in site {
+            match self.model.hole(h).map(|e| e.status) {
+                Some(HoleStatus::Open) | Some(HoleStatus::Unknown) => {}
+                Some(other) => {
+                    return Err(Failure::abort(
+                        "insertion",
+                        format!("docking hole {h} is {} in the model", other.as_str()),
+                    ));
+                }
+                None => {
+                    return Err(Failure::abort(
+                        "insertion",
+                        format!("{h} is not on the sheet"),
+                    ));
+                }
+            }
+        }
+        let q_app = self.solve(&approach, "insertion", "the approach pose")?;
+        self.event(
+            "insertion",
+            &format!(
+                "approach: plate at ({:.2}, {:.2}) mm, yaw {:.3}°, peg tips {:.0} mm below the face",
+                plate.0 * 1e3,
+                plate.1 * 1e3,
+                plate.2.to_degrees(),
+                self.scenario.docking.approach_m * 1e3
+            ),
+            json!({"progress": 0.8}),
+        );
+        let at_approach = self.move_to(q_app, "approach")?;
+        let path =
+            straight_line_joints(self.arm, &approach, &docked, &at_approach, INSERTION_STEP_M)
+                .map_err(|e| Failure::abort("insertion", format!("the insertion line: {e}")))?;
+        self.event(
+            "insertion",
+            &format!(
+                "inserting {:.0} mm along the face normal ({} waypoints)",
+                (self.scenario.docking.approach_m + self.scenario.docking.insertion_depth_m) * 1e3,
+                path.len()
+            ),
+            json!({"progress": 0.9}),
+        );
+        let joints = self.guarded_move(&path, "insertion")?;
+        let stats = self.finish_stats();
+        Ok(DockReport {
+            joints_rad: joints,
+            plate,
+            model_version: self.model.version,
+            stats,
+        })
+    }
+
+    /// The report's autodock (module docs).
+    pub fn autodock(&mut self, site: [HoleId; 4]) -> Result<DockReport, Failure> {
+        self.range(site)?;
+        for (i, h) in site.iter().enumerate() {
+            let seen = self.image_hole(*h, "vision", true)?;
+            match seen {
+                Some((_, HoleStatus::Open)) => {}
+                Some((_, other)) => {
+                    return Err(Failure::abort(
+                        "vision",
+                        format!("docking hole {h} is {}, not open", other.as_str()),
+                    ));
+                }
+                None => {
+                    return Err(Failure::abort(
+                        "vision",
+                        format!("docking hole {h} was not found in its image"),
+                    ));
+                }
+            }
+            self.event(
+                "vision",
+                &format!("docking hole {} of 4 located", i + 1),
+                json!({"progress": 0.45 + 0.08 * (i + 1) as f64}),
+            );
+        }
+        self.insert(site)
+    }
+
+    /// The insertion from the current model, after one verification image (module docs).
+    pub fn dock(&mut self, site: [HoleId; 4]) -> Result<DockReport, Failure> {
+        let seen = self.image_hole(site[0], "verification", false)?;
+        match seen {
+            Some((r, HoleStatus::Open)) if r.norm() <= VERIFY_LIMIT_M => {
+                self.event(
+                    "verification",
+                    &format!(
+                        "{} is {:.3} mm from the model (limit {:.1} mm): docking on the model",
+                        site[0],
+                        r.norm() * 1e3,
+                        VERIFY_LIMIT_M * 1e3
+                    ),
+                    json!({"progress": 0.5}),
+                );
+            }
+            Some((r, HoleStatus::Open)) => {
+                return Err(Failure::abort(
+                    "verification",
+                    format!(
+                        "{} is {:.2} mm from where the model puts it (limit {:.1} mm): the model has drifted; run autodock",
+                        site[0],
+                        r.norm() * 1e3,
+                        VERIFY_LIMIT_M * 1e3
+                    ),
+                ));
+            }
+            Some((_, other)) => {
+                return Err(Failure::abort(
+                    "verification",
+                    format!("docking hole {} is {}, not open", site[0], other.as_str()),
+                ));
+            }
+            None => {
+                return Err(Failure::abort(
+                    "verification",
+                    format!(
+                        "docking hole {} was not found where the model puts it: the model has drifted; run autodock",
+                        site[0]
+                    ),
+                ));
+            }
+        }
+        self.insert(site)
+    }
+
+    /// Straight back out along the plate's normal.
+    pub fn undock(&mut self) -> Result<Joints, Failure> {
+        let q = io!(self.joints())?;
+        let here = self.arm.forward(&q);
+        let d = &self.scenario.docking;
+        let ee = &self.scenario.end_effector;
+        let back = here
+            * ee.flange_from_plate
+            * Isometry3::translation(0.0, 0.0, -(d.insertion_depth_m + d.approach_m))
+            * ee.flange_from_plate.inverse();
+        let path = straight_line_joints(self.arm, &here, &back, &q, INSERTION_STEP_M)
+            .map_err(|e| Failure::abort("undock", format!("the retraction line: {e}")))?;
+        self.event(
+            "undock",
+            &format!(
+                "retracting {:.0} mm along the pegs' axes",
+                (d.insertion_depth_m + d.approach_m) * 1e3
+            ),
+            json!({"progress": 0.2}),
+        );
+        self.guarded_move(&path, "undock")
+    }
+
+    /// The calibrate procedure (module docs).
+    pub fn calibrate(&mut self) -> Result<CalibrationReport, Failure> {
+        let s = self.scenario;
+        let spec = &s.calibration;
+        let target = TwoPlaneTarget::report_default();
+        let world_mm = target.points_mm();
+        let centre_mm =
+            world_mm.iter().fold(Vector3::zeros(), |a, p| a + p.coords) / world_mm.len() as f64;
+        if !io!(self.confirm(
+            "The camera will view the calibration target on its fixture. Start?",
+            json!({"views": spec.poses})
+        ))? {
+            return Err(Failure::abort(
+                "calibration",
+                "the operator declined to start",
+            ));
+        }
+        let nominal_cam = s.end_effector.flange_from_camera();
+        let nominal_k = nominal_intrinsics(s);
+        let mut views: Vec<CalibrationView> = Vec::new();
+        let mut observations = Vec::new();
+        for k in 0..spec.poses {
+            let target_from_camera = view_pose(
+                k,
+                spec.poses,
+                spec.tilt_rad,
+                spec.camera_standoff_m,
+                &(centre_mm * 1e-3),
+            );
+            let base_from_camera = spec.base_from_target * target_from_camera;
+            let flange = base_from_camera * nominal_cam.inverse();
+            let q = self.solve(
+                &flange,
+                "calibration",
+                &format!("calibration view {}", k + 1),
+            )?;
+            let reported = self.move_to(q, "calibration")?;
+            let image = io!(self.capture())?;
+            self.stats.images += 1;
+            // Predictions from the nominal camera and target pose.
+            let camera_from_target =
+                (self.arm.forward(&reported) * nominal_cam).inverse() * spec.base_from_target;
+            let predicted: Vec<Point2<f64>> = world_mm
+                .iter()
+                .map(|p| {
+                    nominal_k
+                        .project(&(camera_from_target * (p * 1e-3)))
+                        .unwrap_or(Point2::new(-1e6, -1e6))
+                })
+                .collect();
+            let found = detect_refined(&image, &predicted)
+                .map_err(|e| Failure::abort("calibration", format!("view {}: {e}", k + 1)))?;
+            let points: Vec<CalibrationPoint> = world_mm
+                .iter()
+                .zip(&found)
+                .filter_map(|(w, f)| {
+                    f.map(|px| CalibrationPoint {
+                        world_mm: *w,
+                        image_px: px,
+                    })
+                })
+                .collect();
+            let input = CalibrationInput {
+                image_size: nominal_k.image_size,
+                center_px: nominal_k.center_px,
+                pixel_size_mm: nominal_k.pixel_size_mm,
+                points: points.clone(),
+                held_out: Vec::new(),
+            };
+            let cal = match calibrate(&input, &CalibrationOptions::default()) {
+                Ok(c) => c,
+                Err(e) => {
+                    self.event(
+                        "calibration",
+                        &format!(
+                            "view {} dropped ({} of 24 points found): {e}",
+                            k + 1,
+                            points.len()
+                        ),
+                        json!({"view": k + 1}),
+                    );
+                    continue;
+                }
+            };
+            if let Some(why) = implausible(&cal, &nominal_k) {
+                self.event(
+                    "calibration",
+                    &format!(
+                        "view {} dropped ({} of 24 points): {why}",
+                        k + 1,
+                        points.len()
+                    ),
+                    json!({"view": k + 1, "rms_px": cal.residuals.rms_px}),
+                );
+                continue;
+            }
+            let base_from_flange = self.arm.forward(&reported);
+            let obs =
+                HandEyeObservation::from_calibration(base_from_flange, &cal).ok_or_else(|| {
+                    Failure::abort(
+                        "calibration",
+                        format!("view {}: the calibration has no covariance", k + 1),
+                    )
+                })?;
+            observations.push(obs);
+            self.event(
+                "calibration",
+                &format!(
+                    "view {} of {}: {} of 24 points, rms {:.3} px, f {:.4} mm",
+                    k + 1,
+                    spec.poses,
+                    points.len(),
+                    cal.residuals.rms_px,
+                    cal.intrinsics.f_mm
+                ),
+                json!({"progress": 0.1 + 0.7 * (k + 1) as f64 / spec.poses as f64,
+                    "rms_px": cal.residuals.rms_px}),
+            );
+            views.push(CalibrationView {
+                joints_rad: reported,
+                points_found: points.len(),
+                points: points
+                    .iter()
+                    .map(|p| {
+                        (
+                            [p.world_mm.x, p.world_mm.y, p.world_mm.z],
+                            [p.image_px.x, p.image_px.y],
+                        )
+                    })
+                    .collect(),
+                calibration: cal,
+            });
+        }
+        if views.len() < 3 {
+            return Err(Failure::abort(
+                "calibration",
+                format!(
+                    "only {} of {} views gave a usable calibration (at least 3 are needed): check the target and the lighting",
+                    views.len(),
+                    spec.poses
+                ),
+            ));
+        }
+        let he = robust_hand_eye(&observations, &nominal_cam, &mut views)
+            .map_err(|e| Failure::abort("calibration", format!("hand-eye: {e}")))?;
+        if he.chi2_per_dof > MAX_HAND_EYE_CHI2 {
+            self.event(
+                "calibration",
+                &format!(
+                    "hand-eye residuals are {:.1}× what the views' covariances explain",
+                    he.chi2_per_dof
+                ),
+                json!({"chi2_per_dof": he.chi2_per_dof}),
+            );
+        }
+        // Each intrinsic parameter is the median over the views: one view's centre is weakly
+        // determined (the target is small), and a median ignores the one that strayed.
+        let median = |f: &dyn Fn(&TsaiIntrinsics) -> f64| {
+            let mut v: Vec<f64> = views.iter().map(|w| f(&w.calibration.intrinsics)).collect();
+            v.sort_by(f64::total_cmp);
+            let n = v.len();
+            if n % 2 == 1 {
+                v[n / 2]
+            } else {
+                0.5 * (v[n / 2 - 1] + v[n / 2])
+            }
+        };
+        let mut intrinsics = views[0].calibration.intrinsics;
+        intrinsics.f_mm = median(&|k| k.f_mm);
+        intrinsics.kappa1 = median(&|k| k.kappa1);
+        intrinsics.kappa2 = median(&|k| k.kappa2);
+        intrinsics.sx = median(&|k| k.sx);
+        intrinsics.center_px = [median(&|k| k.center_px[0]), median(&|k| k.center_px[1])];
+        let camera = CameraCalibration {
+            id: None,
+            intrinsics,
+            flange_from_camera: he.flange_from_camera,
+            flange_from_camera_covariance: Some(he.flange_from_camera_covariance),
+        };
+        let dt = (he.flange_from_camera.translation.vector - nominal_cam.translation.vector).norm();
+        let summary = json!({
+            "f_mm": intrinsics.f_mm, "kappa1": intrinsics.kappa1, "sx": intrinsics.sx,
+            "center_px": intrinsics.center_px,
+            "rms_px": views.iter().map(|v| v.calibration.residuals.rms_px).collect::<Vec<_>>(),
+            "hand_eye_chi2_per_dof": he.chi2_per_dof,
+            "hand_eye_rms_translation_mm": he.rms_translation_m * 1e3,
+            "mount_offset_from_nominal_mm": dt * 1e3,
+        });
+        if !io!(self.confirm(
+            &format!(
+                "Calibration done: f {:.4} mm, rms {:.3} px (square-on view), camera {:.2} mm from its nominal mount. Accept?",
+                intrinsics.f_mm,
+                views[0].calibration.residuals.rms_px,
+                dt * 1e3
+            ),
+            summary.clone()
+        ))? {
+            return Err(Failure::abort("calibration", "the operator rejected the result"));
+        }
+        self.event(
+            "calibration",
+            "calibration accepted",
+            json!({"progress": 0.9, "result": summary}),
+        );
+        // Away from the fixture, to the scenario's home pose.
+        self.move_to(s.arm.home_rad, "calibration")?;
+        self.camera = camera.clone();
+        let stats = self.finish_stats();
+        Ok(CalibrationReport {
+            camera,
+            views,
+            hand_eye_chi2_per_dof: he.chi2_per_dof,
+            hand_eye_rms_rotation_rad: he.rms_rotation_rad,
+            hand_eye_rms_translation_m: he.rms_translation_m,
+            stats,
+        })
+    }
+}
+
+/// Why a view's calibration cannot be right, if it cannot: a reprojection error far above the
+/// centroids' noise (a mismatched dot, a bad image), or a camera far from the nominal one
+/// (the truth deviates by a few per cent and pixels; this is ten times that).
+fn implausible(cal: &TsaiCalibration, nominal: &TsaiIntrinsics) -> Option<String> {
+    let k = &cal.intrinsics;
+    if cal.residuals.rms_px > MAX_VIEW_RMS_PX {
+        return Some(format!(
+            "reprojection error {:.2} px is above {MAX_VIEW_RMS_PX} px",
+            cal.residuals.rms_px
+        ));
+    }
+    let df = (k.f_mm / nominal.f_mm - 1.0).abs();
+    if df > 0.15 {
+        return Some(format!(
+            "focal length {:.3} mm is {:.0} % from the nominal {:.3} mm",
+            k.f_mm,
+            df * 100.0,
+            nominal.f_mm
+        ));
+    }
+    let dc = ((k.center_px[0] - nominal.center_px[0]).powi(2)
+        + (k.center_px[1] - nominal.center_px[1]).powi(2))
+    .sqrt();
+    if dc > 30.0 {
+        return Some(format!("image centre {dc:.1} px from the nominal one"));
+    }
+    None
+}
+
+/// How far the measured mount may lie from the nominal one: three times the mounting
+/// tolerance the scenario's truth draws within (1 mm and 0.5° per axis).
+pub const MAX_MOUNT_OFFSET_M: f64 = 3e-3;
+/// See [`MAX_MOUNT_OFFSET_M`], rad.
+pub const MAX_MOUNT_TURN_RAD: f64 = 1.5 * std::f64::consts::PI / 180.0;
+/// Above this χ²/dof the hand–eye fit is reported as inconsistent in the log.
+pub const MAX_HAND_EYE_CHI2: f64 = 10.0;
+
+/// Why a mount cannot be right, if it cannot.
+fn implausible_mount(found: &Isometry3<f64>, nominal: &Isometry3<f64>) -> Option<String> {
+    let d = nominal.inverse() * found;
+    let (t, a) = (d.translation.vector.norm(), d.rotation.angle());
+    (t > MAX_MOUNT_OFFSET_M || a > MAX_MOUNT_TURN_RAD).then(|| {
+        format!(
+            "the camera would sit {:.2} mm and {:.2}° from its nominal mount (at most {:.0} mm and {:.1}°)",
+            t * 1e3,
+            a.to_degrees(),
+            MAX_MOUNT_OFFSET_M * 1e3,
+            MAX_MOUNT_TURN_RAD.to_degrees()
+        )
+    })
+}
+
+/// The hand–eye solution of all views; when it is implausible ([`implausible_mount`]) or its
+/// χ²/dof exceeds [`MAX_HAND_EYE_CHI2`], the best plausible solution leaving one view out
+/// (that view is then dropped from `views`). An error when no solution is plausible.
+fn robust_hand_eye(
+    observations: &[HandEyeObservation],
+    nominal: &Isometry3<f64>,
+    views: &mut Vec<CalibrationView>,
+) -> Result<crate::engine::calibration::HandEyeCalibration, String> {
+    let all = solve_hand_eye(observations).map_err(|e| e.to_string())?;
+    let bad = implausible_mount(&all.flange_from_camera, nominal);
+    if bad.is_none() && all.chi2_per_dof <= MAX_HAND_EYE_CHI2 {
+        return Ok(all);
+    }
+    let mut best: Option<(usize, crate::engine::calibration::HandEyeCalibration)> = None;
+    if observations.len() > 3 {
+        for leave in 0..observations.len() {
+            let rest: Vec<HandEyeObservation> = observations
+                .iter()
+                .enumerate()
+                .filter(|(i, _)| *i != leave)
+                .map(|(_, o)| *o)
+                .collect();
+            let Ok(he) = solve_hand_eye(&rest) else {
+                continue;
+            };
+            if implausible_mount(&he.flange_from_camera, nominal).is_none()
+                && best
+                    .as_ref()
+                    .is_none_or(|(_, b)| he.chi2_per_dof < b.chi2_per_dof)
+            {
+                best = Some((leave, he));
+            }
+        }
+    }
+    match (best, bad) {
+        (Some((leave, he)), _)
+            if he.chi2_per_dof < all.chi2_per_dof || bad_is_some(&all, nominal) =>
+        {
+            views.remove(leave);
+            Ok(he)
+        }
+        (_, None) => Ok(all),
+        (_, Some(why)) => Err(format!("{why}; no subset of the views agrees")),
+    }
+}
+
+fn bad_is_some(
+    he: &crate::engine::calibration::HandEyeCalibration,
+    nominal: &Isometry3<f64>,
+) -> bool {
+    implausible_mount(&he.flange_from_camera, nominal).is_some()
+}
+
+/// A view whose fit leaves more than this RMS reprojection error is dropped, px.
+pub const MAX_VIEW_RMS_PX: f64 = 0.5;
+
+/// A docking hole whose measured radius differs from the drilled one by more than this
+/// fraction aborts the procedure: the camera's scale (its calibration, or the plane) is wrong.
+pub const MAX_RADIUS_ERROR: f64 = 0.04;
+
+/// `target_from_camera` of calibration view `k` of `n`: the camera `standoff` from the
+/// target's point `centre` along the target's z (which points toward the camera), looking
+/// back at it; view 0 square on, the others tilted by `tilt` about axes spread around the
+/// normal and turned ±15° about the optical axis.
+pub fn view_pose(
+    k: usize,
+    n: usize,
+    tilt: f64,
+    standoff: f64,
+    centre: &Vector3<f64>,
+) -> Isometry3<f64> {
+    let look = UnitQuaternion::from_axis_angle(&Vector3::x_axis(), std::f64::consts::PI);
+    let (axis_angle, spin) = if k == 0 {
+        (0.0, 0.0)
+    } else {
+        let phi = std::f64::consts::TAU * (k - 1) as f64 / (n - 1).max(1) as f64;
+        let spin = if k.is_multiple_of(2) { 15f64 } else { -15f64 }.to_radians();
+        (phi, spin)
+    };
+    let tilt_rot = if k == 0 {
+        UnitQuaternion::identity()
+    } else {
+        let axis =
+            nalgebra::Unit::new_normalize(Vector3::new(axis_angle.cos(), axis_angle.sin(), 0.0));
+        UnitQuaternion::from_axis_angle(&axis, tilt)
+    };
+    let spin_rot = UnitQuaternion::from_axis_angle(&Vector3::z_axis(), spin);
+    // About the centre: camera at centre + R_tilt·(0, 0, standoff), oriented R_tilt·look·spin.
+    let position = centre + tilt_rot * Vector3::new(0.0, 0.0, standoff);
+    Isometry3::from_parts(Translation3::from(position), tilt_rot * look * spin_rot)
+}
+
+/// The image shift that lays the most predictions onto dot-sized blobs (each within a
+/// quarter of the dots' spacing), over every shift that carries one prediction onto one blob;
+/// ties go to the smaller shift. The nominal target pose, camera and mounting put the
+/// predictions up to about half a spacing off, more than the detector's gate.
+fn coarse_shift(blobs: &[DarkBlob], predicted: &[Point2<f64>]) -> nalgebra::Vector2<f64> {
+    let mut spacing = f64::INFINITY;
+    for (i, a) in predicted.iter().enumerate() {
+        for b in &predicted[i + 1..] {
+            spacing = spacing.min((a - b).norm());
+        }
+    }
+    if !spacing.is_finite() {
+        return nalgebra::Vector2::zeros();
+    }
+    // A dot is about 0.4 of the spacing across (4 mm dots, 10 mm apart): keep blobs whose area
+    // is within a factor of 4 of that disc's.
+    let dot_area = std::f64::consts::PI * (0.2 * spacing).powi(2);
+    let dots: Vec<Point2<f64>> = blobs
+        .iter()
+        .filter(|b| {
+            b.usable && (b.area_px as f64) > dot_area / 4.0 && (b.area_px as f64) < dot_area * 4.0
+        })
+        .map(|b| b.centre)
+        .collect();
+    let radius = 0.25 * spacing;
+    let mut best = (0usize, f64::INFINITY, nalgebra::Vector2::zeros());
+    for p in predicted {
+        for d in &dots {
+            let t = d - p;
+            let score = predicted
+                .iter()
+                .filter(|q| dots.iter().any(|d| (*q + t - d).norm() < radius))
+                .count();
+            if score > best.0 || (score == best.0 && t.norm() < best.1) {
+                best = (score, t.norm(), t);
+            }
+        }
+    }
+    best.2
+}
+
+/// Dot centroids in three steps: a coarse shift ([`coarse_shift`]), a first match, then the
+/// affine map that best carries the shifted predictions onto what was found and a final match
+/// with the predictions moved by it.
+fn detect_refined(
+    image: &Image,
+    predicted: &[Point2<f64>],
+) -> Result<Vec<Option<Point2<f64>>>, String> {
+    let opts = DetectOptions::default();
+    let blobs =
+        dark_blobs(image.width, image.height, &image.pixels, &opts).map_err(|e| e.to_string())?;
+    let shift = coarse_shift(&blobs, predicted);
+    let predicted: Vec<Point2<f64>> = predicted.iter().map(|p| p + shift).collect();
+    let predicted = &predicted[..];
+    let first =
+        detect_target_points_with(image.width, image.height, &image.pixels, predicted, &opts)
+            .map_err(|e| e.to_string())?;
+    let pairs: Vec<(Point2<f64>, Point2<f64>)> = predicted
+        .iter()
+        .zip(&first)
+        .filter_map(|(p, f)| f.map(|f| (*p, f)))
+        .collect();
+    if pairs.len() < 6 {
+        return Err(format!(
+            "only {} of {} target dots found near their predictions: is the target in view?",
+            pairs.len(),
+            predicted.len()
+        ));
+    }
+    // Least squares `f = A·[p; 1]` (2×3).
+    let mut ata = nalgebra::Matrix3::<f64>::zeros();
+    let mut atb = Matrix2x3::<f64>::zeros();
+    for (p, f) in &pairs {
+        let v = Vector3::new(p.x, p.y, 1.0);
+        ata += v * v.transpose();
+        atb += nalgebra::Vector2::new(f.x, f.y) * v.transpose();
+    }
+    let Some(inv) = ata.try_inverse() else {
+        return Ok(first);
+    };
+    let a = atb * inv;
+    let moved: Vec<Point2<f64>> = predicted
+        .iter()
+        .map(|p| {
+            let q = a * Vector3::new(p.x, p.y, 1.0);
+            Point2::new(q.x, q.y)
+        })
+        .collect();
+    detect_target_points_with(image.width, image.height, &image.pixels, &moved, &opts)
+        .map_err(|e| e.to_string())
+}
