@@ -35,6 +35,19 @@ pub struct ServeArgs {
     /// Simulated motion runs this many times faster than real time [default: 1].
     #[arg(long, env = "TUBEDOCK_SIM_SPEED", value_name = "X")]
     pub sim_speed: Option<f64>,
+    /// Start a new recording file at this size [default: 1073741824].
+    #[arg(long, env = "TUBEDOCK_RECORD_MAX_FILE_BYTES", value_name = "BYTES")]
+    pub record_max_file_bytes: Option<u64>,
+    /// Start a new recording file after this many seconds [default: 3600].
+    #[arg(long, env = "TUBEDOCK_RECORD_MAX_FILE_S", value_name = "S")]
+    pub record_max_file_s: Option<u64>,
+    /// End a recording chunk at this many uncompressed bytes [default: 262144].
+    #[arg(long, env = "TUBEDOCK_RECORD_CHUNK_BYTES", value_name = "BYTES")]
+    pub record_chunk_bytes: Option<usize>,
+    /// End a recording chunk when its first message is this old: at most this much is lost if
+    /// the server is killed [default: 1000].
+    #[arg(long, env = "TUBEDOCK_RECORD_CHUNK_MS", value_name = "MS")]
+    pub record_chunk_ms: Option<u64>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -46,6 +59,10 @@ pub struct ConfigFile {
     pub scenario: Option<PathBuf>,
     pub seed: Option<u64>,
     pub sim_speed: Option<f64>,
+    pub record_max_file_bytes: Option<u64>,
+    pub record_max_file_s: Option<u64>,
+    pub record_chunk_bytes: Option<usize>,
+    pub record_chunk_ms: Option<u64>,
 }
 
 /// The resolved configuration the server runs with.
@@ -57,6 +74,8 @@ pub struct ServeConfig {
     pub scenario: Option<PathBuf>,
     pub seed: u64,
     pub sim_speed: f64,
+    /// How recordings are cut into files and chunks.
+    pub record: crate::record::RecordConfig,
 }
 
 /// A configuration that cannot be used; the message names the source and the field.
@@ -75,6 +94,8 @@ pub enum ConfigError {
     EmptyDb { origin: &'static str },
     #[error("invalid sim_speed {value} (from {origin}): expected a number from 0.01 to 1000")]
     SimSpeed { value: f64, origin: &'static str },
+    #[error("invalid {message}")]
+    Record { message: String },
 }
 
 impl ConfigFile {
@@ -137,12 +158,43 @@ impl ServeConfig {
         }
         let (seed, _) = pick(args.seed, file.seed, 1);
         let scenario = args.scenario.clone().or(file.scenario.clone());
+        let defaults = crate::record::RecordConfig::default();
+        let record = crate::record::RecordConfig {
+            max_file_bytes: pick(
+                args.record_max_file_bytes,
+                file.record_max_file_bytes,
+                defaults.max_file_bytes,
+            )
+            .0,
+            max_file_s: pick(
+                args.record_max_file_s,
+                file.record_max_file_s,
+                defaults.max_file_s,
+            )
+            .0,
+            chunk_bytes: pick(
+                args.record_chunk_bytes,
+                file.record_chunk_bytes,
+                defaults.chunk_bytes,
+            )
+            .0,
+            chunk_ms: pick(
+                args.record_chunk_ms,
+                file.record_chunk_ms,
+                defaults.chunk_ms,
+            )
+            .0,
+        };
+        record
+            .validate()
+            .map_err(|message| ConfigError::Record { message })?;
         Ok(ServeConfig {
             addr,
             db,
             scenario,
             seed,
             sim_speed,
+            record,
         })
     }
 }
@@ -179,6 +231,30 @@ mod tests {
         let c = ServeConfig::resolve(&args).unwrap();
         assert_eq!(c.addr.port(), 9002);
         assert_eq!(c.db, PathBuf::from("from-file.db"));
+    }
+
+    #[test]
+    fn recording_limits_come_from_the_file_and_bad_ones_are_named() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(&path, "record_max_file_s = 60\nrecord_chunk_ms = 200\n").unwrap();
+        let args = ServeArgs {
+            config: Some(path),
+            ..Default::default()
+        };
+        let c = ServeConfig::resolve(&args).unwrap();
+        assert_eq!(c.record.max_file_s, 60);
+        assert_eq!(c.record.chunk_ms, 200);
+        assert_eq!(
+            c.record.chunk_bytes,
+            crate::record::RecordConfig::default().chunk_bytes
+        );
+        let bad = ServeArgs {
+            record_chunk_ms: Some(0),
+            ..Default::default()
+        };
+        let err = ServeConfig::resolve(&bad).unwrap_err().to_string();
+        assert!(err.contains("record_chunk_ms"), "{err}");
     }
 
     #[test]

@@ -43,6 +43,9 @@ enum Command {
     /// API tokens: create (printed once), list, revoke.
     #[command(subcommand)]
     Token(cli::token::TokenCommand),
+    /// MCAP recordings: check and summarise a file.
+    #[command(subcommand)]
+    Recording(cli::recording::RecordingCommand),
     /// Benchmarks (release builds): they print their measured figures.
     #[command(subcommand)]
     Bench(cli::compute::BenchCommand),
@@ -73,11 +76,15 @@ fn main() -> ExitCode {
 }
 
 fn init_logging() {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+    // Lines go to stderr and, while a recorder runs, into its file (`/log`, foxglove.Log).
+    tracing_subscriber::registry()
+        .with(filter)
+        .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr))
+        .with(tubedock::record::log::layer())
         .init();
 }
 
@@ -91,6 +98,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::DetectHoles(args) => cli::compute::detect_holes(args),
         Command::Bench(cmd) => cli::compute::bench(cmd),
         Command::Token(cmd) => cli::token::run(cmd),
+        Command::Recording(cmd) => cli::recording::run(cmd),
     }
 }
 

@@ -25,6 +25,8 @@ use crate::store::{Store, StoreError};
 pub struct RunningServer {
     pub addr: SocketAddr,
     pub store: Store,
+    /// The hub every stream message goes through (tests compare recordings with it).
+    pub hub: Hub,
     /// On the first start with no tokens at all, the admin token created so that the first
     /// operator can sign in (shown once; only its hash is stored).
     pub initial_admin_token: Option<String>,
@@ -127,18 +129,30 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     if !interrupted.is_empty() {
         tracing::warn!(jobs = ?interrupted, "marked jobs left unfinished by the last run as interrupted");
     }
-    // Every run is recorded, in a folder beside the database.
-    let recordings_dir = config
-        .db
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .map(|p| p.join("recordings"))
-        .unwrap_or_else(|| std::path::PathBuf::from("recordings"));
+    // Every run is recorded, in a folder beside the database; files a killed run left open
+    // are read back and listed as recovered first.
+    let recordings_dir = crate::record::recordings_dir(&config.db);
+    let recover_store = store.clone();
+    let recover_dir = recordings_dir.clone();
+    tokio::task::spawn_blocking(move || {
+        crate::record::recover::recover_open_rows(&recover_store, &recover_dir)
+    })
+    .await
+    .context("recording recovery worker failed")??;
     let (recorder_stop, recorder_stop_rx) = oneshot::channel::<()>();
     let recorder = crate::record::spawn_recorder(
-        &runtime.hub,
+        runtime.clone(),
         store.clone(),
         recordings_dir,
+        config.record,
+        crate::record::writer::RunInfo {
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            scenario: runtime.cell.source.clone(),
+            seed: config.seed,
+            hardware: runtime.hardware.kind.to_string(),
+            model_version,
+            calibration_id: None,
+        },
         recorder_stop_rx,
     )?;
     let publisher = runtime.spawn_joint_publisher();
@@ -150,6 +164,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         runtime,
     };
     let shutdown_runtime = state.runtime.clone();
+    let state_hub = state.runtime.hub.clone();
     let app = api::app(state);
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let task_store = store.clone();
@@ -227,6 +242,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     Ok(RunningServer {
         addr,
         store,
+        hub: state_hub,
         initial_admin_token,
         stop: Some(stop_tx),
         task,

@@ -12,6 +12,7 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
         scenario: None,
         seed: 1,
         sim_speed: 1.0,
+        record: Default::default(),
     }
 }
 

@@ -19,6 +19,7 @@ fn config(
         scenario,
         seed: 1,
         sim_speed,
+        record: Default::default(),
     }
 }
 

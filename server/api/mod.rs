@@ -7,6 +7,7 @@ pub mod error;
 pub mod health;
 pub mod jobs;
 pub mod model;
+pub mod recordings;
 pub mod scene;
 pub mod static_files;
 pub mod stream;
@@ -41,6 +42,7 @@ pub fn app(state: AppState) -> Router {
         .merge(health::router())
         .merge(jobs::router())
         .merge(model::router())
+        .merge(recordings::router())
         .merge(scene::router())
         .merge(stream::router())
         .fallback(api_not_found);

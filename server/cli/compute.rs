@@ -60,6 +60,9 @@ pub enum Polarity {
 
 #[derive(Debug, clap::Subcommand)]
 pub enum BenchCommand {
+    /// Recording cost: joint states at 50 Hz and camera frames at 10 Hz into MCAP, CPU as %
+    /// of one core.
+    Record(super::recording::BenchRecordArgs),
     /// Hole detection on simulator images with known truth (or the detector's own synthetic
     /// generator with --synthetic).
     Vision {
@@ -205,6 +208,7 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
 
 pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        BenchCommand::Record(args) => super::recording::bench(args)?,
         BenchCommand::Vision {
             images,
             seed,

@@ -23,10 +23,16 @@ use rusqlite::{Connection, OpenFlags};
 pub const APPLICATION_ID: i32 = 0x5442_444B;
 
 /// The migrations, in order. Index `i` holds migration `i + 1`.
-const MIGRATIONS: &[(&str, &str)] = &[(
-    "0001_initial",
-    include_str!("../../migrations/0001_initial.sql"),
-)];
+const MIGRATIONS: &[(&str, &str)] = &[
+    (
+        "0001_initial",
+        include_str!("../../migrations/0001_initial.sql"),
+    ),
+    (
+        "0002_recordings",
+        include_str!("../../migrations/0002_recordings.sql"),
+    ),
+];
 
 /// Why the database could not be opened or used.
 #[derive(Debug, thiserror::Error)]

@@ -1,0 +1,366 @@
+//! The recorder task: subscribes to the hub and to the log, writes every message (raw on
+//! `/tubedock/<type>`, plus the Foxglove messages derived from it), cuts chunks by size and age,
+//! and rotates to a new file — each with its own `recordings` row — on the size or time limit
+//! of [`RecordConfig`]. Closing a file (summary, hash, row) runs on the blocking pool so the
+//! next file's messages are not held up.
+
+use std::collections::BTreeSet;
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use serde_json::Value;
+use tokio::sync::broadcast::error::RecvError;
+
+use super::catalog::{self, Outcome};
+use super::derive::{Derived, Frames};
+use super::log::LogLine;
+use super::schemas::{self, ChannelSpec};
+use super::writer::{McapFile, RunInfo};
+use super::{RecordConfig, RecordError, now_ns};
+use crate::docking::Runtime;
+use crate::store::{Store, now_ms};
+
+/// The file being written.
+struct Current {
+    file: McapFile,
+    row_id: i64,
+    name: String,
+    opened: Instant,
+    jobs: BTreeSet<i64>,
+    skipped: u64,
+}
+
+/// Everything the task owns.
+pub struct Session {
+    store: Store,
+    dir: PathBuf,
+    config: RecordConfig,
+    runtime: Arc<Runtime>,
+    info: RunInfo,
+    frames: Frames,
+    tf: ChannelSpec,
+    image: ChannelSpec,
+    log: ChannelSpec,
+    part: u32,
+    current: Option<Current>,
+    closing: Vec<tokio::task::JoinHandle<()>>,
+}
+
+impl Session {
+    /// Opens the first file (and its row).
+    pub fn open(
+        store: Store,
+        dir: PathBuf,
+        config: RecordConfig,
+        runtime: Arc<Runtime>,
+        info: RunInfo,
+    ) -> Result<Session, RecordError> {
+        std::fs::create_dir_all(&dir).map_err(|source| RecordError::Create {
+            path: dir.clone(),
+            source,
+        })?;
+        let frames = Frames::new(
+            runtime.cell.arm.clone(),
+            &runtime.cell.scenario.end_effector,
+        );
+        let mut session = Session {
+            store,
+            dir,
+            config,
+            runtime,
+            info,
+            frames,
+            tf: schemas::frame_transform_channel(),
+            image: schemas::compressed_image_channel(),
+            log: schemas::log_channel(),
+            part: 0,
+            current: None,
+            closing: Vec::new(),
+        };
+        session.current = Some(session.new_file()?);
+        Ok(session)
+    }
+
+    /// The path of the file being written.
+    pub fn current_path(&self) -> Option<PathBuf> {
+        self.current.as_ref().map(|c| c.file.path().to_path_buf())
+    }
+
+    fn new_file(&mut self) -> Result<Current, RecordError> {
+        self.part += 1;
+        let started_ms = now_ms();
+        let name = format!(
+            "tubedock-{started_ms}-{}-{:04}.mcap",
+            std::process::id(),
+            self.part
+        );
+        let path = self.dir.join(&name);
+        let model = self.runtime.model();
+        self.info.model_version = model.version;
+        let mut file = McapFile::create(&path, &self.info, self.part, started_ms)?;
+        // The frames that do not follow the joints, so every file has the whole tree.
+        let t_ns = now_ns();
+        for bytes in self
+            .frames
+            .static_transforms(t_ns, &model.base_from_tubesheet())
+        {
+            file.write(&self.tf, t_ns, &bytes)?;
+        }
+        let row_name = name.clone();
+        let row_id = self
+            .store
+            .with_conn(|c| catalog::insert_open(c, &row_name, started_ms))?;
+        Ok(Current {
+            file,
+            row_id,
+            name,
+            opened: Instant::now(),
+            jobs: BTreeSet::new(),
+            skipped: 0,
+        })
+    }
+
+    fn current(&mut self) -> Result<&mut Current, RecordError> {
+        self.current.as_mut().ok_or_else(|| RecordError::Mcap {
+            path: PathBuf::new(),
+            message: "no recording is open".into(),
+        })
+    }
+
+    /// Writes one hub message stamped `t_ns`.
+    pub fn write_hub(&mut self, message: &Value, t_ns: u64) -> Result<(), RecordError> {
+        let kind = message["type"].as_str().unwrap_or("unknown");
+        let data = serde_json::to_vec(message).map_err(|e| RecordError::Mcap {
+            path: PathBuf::new(),
+            message: format!("cannot encode a hub message: {e}"),
+        })?;
+        let derived = self.frames.derive(message, t_ns);
+        let (tf, image) = (&self.tf, &self.image);
+        let current = self.current.as_mut().ok_or_else(|| RecordError::Mcap {
+            path: PathBuf::new(),
+            message: "no recording is open".into(),
+        })?;
+        let topic = format!("/tubedock/{kind}");
+        if !current.file.write_known(&topic, t_ns, &data)? {
+            current
+                .file
+                .write(&schemas::hub_channel(kind), t_ns, &data)?;
+        }
+        if kind == "job_event"
+            && let Some(id) = message["job_id"].as_i64()
+        {
+            current.jobs.insert(id);
+        }
+        for (which, bytes) in derived {
+            let spec = match which {
+                Derived::Transform => tf,
+                Derived::Image => image,
+            };
+            current.file.write(spec, t_ns, &bytes)?;
+        }
+        self.after_write()
+    }
+
+    /// Writes one log line.
+    pub fn write_log(&mut self, line: &LogLine) -> Result<(), RecordError> {
+        let bytes = super::derive::log_json(line);
+        let spec = &self.log;
+        let current = self.current.as_mut().ok_or_else(|| RecordError::Mcap {
+            path: PathBuf::new(),
+            message: "no recording is open".into(),
+        })?;
+        current.file.write(spec, line.t_ns, &bytes)?;
+        self.after_write()
+    }
+
+    /// Counts messages the recorder missed (it fell behind the hub).
+    pub fn note_skipped(&mut self, n: u64) {
+        if let Some(c) = self.current.as_mut() {
+            c.skipped += n;
+        }
+    }
+
+    fn after_write(&mut self) -> Result<(), RecordError> {
+        let chunk_bytes = self.config.chunk_bytes;
+        let current = self.current()?;
+        if current.file.pending_bytes() >= chunk_bytes {
+            current.file.flush_chunk()?;
+            self.rotate_if_due()?;
+        }
+        Ok(())
+    }
+
+    /// Ends a chunk that has waited long enough and rotates a file that is due; called on a
+    /// timer.
+    pub fn tick(&mut self) -> Result<(), RecordError> {
+        let chunk_ns = self.config.chunk_ms * 1_000_000;
+        let current = self.current()?;
+        if let Some(since) = current.file.pending_since_ns()
+            && now_ns().saturating_sub(since) >= chunk_ns
+        {
+            current.file.flush_chunk()?;
+        }
+        self.rotate_if_due()
+    }
+
+    fn rotate_if_due(&mut self) -> Result<(), RecordError> {
+        let config = self.config;
+        let current = self.current()?;
+        let size = std::fs::metadata(current.file.path())
+            .map(|m| m.len())
+            .unwrap_or(0);
+        let reason = if size >= config.max_file_bytes {
+            format!(
+                "size limit: {size} bytes on disk reached record_max_file_bytes ({})",
+                config.max_file_bytes
+            )
+        } else if current.opened.elapsed() >= Duration::from_secs(config.max_file_s) {
+            format!(
+                "time limit: open for record_max_file_s ({} s)",
+                config.max_file_s
+            )
+        } else {
+            return Ok(());
+        };
+        let next = self.new_file()?;
+        if let Some(old) = self.current.replace(next) {
+            let next_name = self
+                .current
+                .as_ref()
+                .map(|c| c.name.clone())
+                .unwrap_or_default();
+            tracing::info!(file = %old.name, next = %next_name, %reason, "recording rotated");
+            self.closing.push(close_in_background(
+                self.store.clone(),
+                old,
+                format!("closed: {reason}"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Closes the file being written and waits for every close in flight.
+    pub async fn close(mut self, note: &str) {
+        if let Some(current) = self.current.take() {
+            self.closing.push(close_in_background(
+                self.store.clone(),
+                current,
+                note.to_string(),
+            ));
+        }
+        for task in self.closing.drain(..) {
+            if task.await.is_err() {
+                tracing::error!(
+                    "closing a recording failed; it stays open and is recovered on the next start"
+                );
+            }
+        }
+    }
+}
+
+fn close_in_background(
+    store: Store,
+    current: Current,
+    note: String,
+) -> tokio::task::JoinHandle<()> {
+    tokio::task::spawn_blocking(move || close_file(&store, current, note))
+}
+
+/// Finishes a file and lists it `closed`; if finishing fails, reads back what is readable and
+/// lists it `recovered` instead.
+fn close_file(store: &Store, current: Current, note: String) {
+    let Current {
+        file,
+        row_id,
+        name,
+        jobs,
+        skipped,
+        ..
+    } = current;
+    let messages = file.messages;
+    let path = file.path().to_path_buf();
+    let mut note = note;
+    if skipped > 0 {
+        note.push_str(&format!(
+            "; {skipped} hub messages were skipped (the recorder fell behind)"
+        ));
+    }
+    let result = match file.finish() {
+        Ok(closed) => store.with_conn(|c| {
+            catalog::finish(
+                c,
+                row_id,
+                "closed",
+                &Outcome {
+                    ended_ms: now_ms(),
+                    size_bytes: closed.size_bytes,
+                    sha256: Some(closed.sha256.clone()),
+                    jobs: jobs.iter().copied().collect(),
+                    messages,
+                    note: note.clone(),
+                },
+            )
+        }),
+        Err(e) => {
+            tracing::error!(file = %name, error = %e, "could not finish the recording; recovering what is readable");
+            let (outcome, _) = super::recover::read_back(&path, now_ms());
+            let outcome = Outcome {
+                note: format!("{note}; finishing failed ({e}); {}", outcome.note),
+                ..outcome
+            };
+            store.with_conn(|c| catalog::finish(c, row_id, "recovered", &outcome))
+        }
+    };
+    match result {
+        Ok(()) => tracing::info!(file = %name, messages, "recording closed"),
+        Err(e) => tracing::error!(file = %name, error = %e, "could not list the closed recording"),
+    }
+}
+
+/// Records the hub (and the log) into `dir` until `stop` fires. The first file and its row
+/// exist when this returns; await the task after firing `stop`.
+pub fn spawn_recorder(
+    runtime: Arc<Runtime>,
+    store: Store,
+    dir: PathBuf,
+    config: RecordConfig,
+    info: RunInfo,
+    mut stop: tokio::sync::oneshot::Receiver<()>,
+) -> Result<tokio::task::JoinHandle<()>, RecordError> {
+    let mut rx = runtime.hub.subscribe();
+    let mut logs = super::log::subscribe();
+    let mut session = Session::open(store, dir, config, runtime, info)?;
+    let period = Duration::from_millis((config.chunk_ms / 4).max(5));
+    Ok(tokio::spawn(async move {
+        let mut tick = tokio::time::interval(period);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let mut note = "closed: server stopped".to_string();
+        loop {
+            let result = tokio::select! {
+                m = rx.recv() => match m {
+                    Ok(m) => session.write_hub(&m, now_ns()),
+                    Err(RecvError::Lagged(n)) => {
+                        tracing::warn!(skipped = n, "recorder fell behind the hub; messages skipped");
+                        session.note_skipped(n);
+                        Ok(())
+                    }
+                    Err(RecvError::Closed) => break,
+                },
+                l = logs.recv() => match l {
+                    Ok(line) => session.write_log(&line),
+                    // Missed log lines are not worth a log line of their own.
+                    Err(_) => Ok(()),
+                },
+                _ = tick.tick() => session.tick(),
+                _ = &mut stop => break,
+            };
+            if let Err(e) = result {
+                tracing::error!(error = %e, "recording stopped");
+                note = format!("closed after a write error: {e}");
+                break;
+            }
+        }
+        session.close(&note).await;
+    }))
+}

@@ -1,0 +1,210 @@
+//! The JSON Schemas written into recordings: one per hub message type (`tubedock.<type>`, the
+//! shapes of `web/PROTOCOL.md`), and the Foxglove well-known schemas tubedock derives
+//! (`foxglove.FrameTransform`, `foxglove.Log`, `foxglove.CompressedImage`, after
+//! <https://docs.foxglove.dev/docs/visualization/message-schemas>), so that Foxglove-compatible
+//! viewers (Foxglove, Lichtblick) show the arm's frames, the log and the camera.
+//!
+//! Units as everywhere in tubedock: metres, radians, seconds; a Foxglove `time` is
+//! `{"sec", "nsec"}` since the Unix epoch.
+
+use serde_json::{Value, json};
+
+/// Topic, schema name and schema of one channel.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ChannelSpec {
+    pub topic: String,
+    pub schema_name: String,
+    pub schema: Value,
+}
+
+fn time() -> Value {
+    json!({"type": "object", "title": "time",
+           "properties": {"sec": {"type": "integer", "minimum": 0},
+                          "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}},
+           "required": ["sec", "nsec"]})
+}
+
+fn numbers(description: &str) -> Value {
+    json!({"type": "array", "items": {"type": "number"}, "description": description})
+}
+
+fn object(title: &str, description: &str, properties: Value, required: &[&str]) -> Value {
+    json!({"$schema": "https://json-schema.org/draft/2020-12/schema",
+           "title": title, "description": description, "type": "object",
+           "properties": properties, "required": required})
+}
+
+/// The channel of a hub message type: topic `/tubedock/<type>`, schema `tubedock.<type>`.
+pub fn hub_channel(kind: &str) -> ChannelSpec {
+    let title = format!("tubedock.{kind}");
+    let tag = json!({"const": kind});
+    let schema = match kind {
+        "joint_state" => object(
+            &title,
+            "the arm's joint angles (rad) at simulator or hardware time t_s (s)",
+            json!({"type": tag, "t_s": {"type": "number"},
+                   "joints_rad": numbers("one angle per joint, rad"),
+                   "moving": {"type": "boolean"}}),
+            &["type", "t_s", "joints_rad", "moving"],
+        ),
+        "job_event" => object(
+            &title,
+            "a change of a job: state, phase, message, progress 0..1, optional prompt and data",
+            json!({"type": tag, "job_id": {"type": "integer"}, "kind": {"type": "string"},
+                   "state": {"enum": ["queued", "running", "waiting_for_operator", "succeeded",
+                                      "failed", "cancelled", "interrupted"]},
+                   "phase": {"type": "string"}, "message": {"type": "string"},
+                   "progress": {"type": ["number", "null"]},
+                   "prompt": {"type": ["object", "null"]}, "data": {}}),
+            &["type", "job_id", "state"],
+        ),
+        "trajectory" => object(
+            &title,
+            "a planned path (joint waypoints, rad, at times_s) with its collision verdict",
+            json!({"type": tag,
+                   "joints_rad": {"type": "array", "items": numbers("joint angles, rad")},
+                   "times_s": numbers("waypoint times, s, rising from 0"),
+                   "check": {"type": "object"}}),
+            &["type", "joints_rad", "times_s", "check"],
+        ),
+        "estop" => object(
+            &title,
+            "the e-stop latch changed",
+            json!({"type": tag, "latched": {"type": "boolean"}, "by": {"type": "string"}}),
+            &["type", "latched"],
+        ),
+        "camera_frame" => object(
+            &title,
+            "a camera image (PNG, base64) with the detected circles (px)",
+            json!({"type": tag, "png_base64": {"type": "string", "contentEncoding": "base64"},
+                   "width": {"type": "integer"}, "height": {"type": "integer"},
+                   "circles": {"type": "array"}}),
+            &["type", "png_base64"],
+        ),
+        "range_reading" => object(
+            &title,
+            "one triad reading: per beam the range (m, null on a dropout), status and why",
+            json!({"type": tag, "beams": {"type": "array"}}),
+            &["type", "beams"],
+        ),
+        "model_update" => object(
+            &title,
+            "the tubesheet model changed (same shape as scene.tubesheet)",
+            json!({"type": tag, "scene_tubesheet": {"type": "object"}}),
+            &["type", "scene_tubesheet"],
+        ),
+        _ => object(
+            &title,
+            "a tubedock stream message; see web/PROTOCOL.md",
+            json!({"type": tag}),
+            &["type"],
+        ),
+    };
+    ChannelSpec {
+        topic: format!("/tubedock/{kind}"),
+        schema_name: title,
+        schema,
+    }
+}
+
+/// `foxglove.FrameTransform` on `/tf`: the pose of `child_frame_id` in `parent_frame_id`
+/// (i.e. `parent_from_child`).
+pub fn frame_transform_channel() -> ChannelSpec {
+    let vector = json!({"type": "object", "title": "foxglove.Vector3",
+        "properties": {"x": {"type": "number"}, "y": {"type": "number"}, "z": {"type": "number"}},
+        "required": ["x", "y", "z"]});
+    let quaternion = json!({"type": "object", "title": "foxglove.Quaternion",
+        "properties": {"x": {"type": "number"}, "y": {"type": "number"},
+                       "z": {"type": "number"}, "w": {"type": "number"}},
+        "required": ["x", "y", "z", "w"]});
+    ChannelSpec {
+        topic: "/tf".into(),
+        schema_name: "foxglove.FrameTransform".into(),
+        schema: object(
+            "foxglove.FrameTransform",
+            "A transform between two reference frames in 3D space",
+            json!({"timestamp": time(), "parent_frame_id": {"type": "string"},
+                   "child_frame_id": {"type": "string"},
+                   "translation": vector, "rotation": quaternion}),
+            &[
+                "timestamp",
+                "parent_frame_id",
+                "child_frame_id",
+                "translation",
+                "rotation",
+            ],
+        ),
+    }
+}
+
+/// `foxglove.Log` on `/log`: the server's log lines.
+pub fn log_channel() -> ChannelSpec {
+    let levels: Vec<Value> = ["UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"]
+        .iter()
+        .enumerate()
+        .map(|(i, name)| json!({"title": name, "const": i}))
+        .collect();
+    ChannelSpec {
+        topic: "/log".into(),
+        schema_name: "foxglove.Log".into(),
+        schema: object(
+            "foxglove.Log",
+            "A log message",
+            json!({"timestamp": time(),
+                   "level": {"title": "foxglove.LogLevel", "oneOf": levels},
+                   "message": {"type": "string"}, "name": {"type": "string"},
+                   "file": {"type": "string"}, "line": {"type": "integer", "minimum": 0}}),
+            &["timestamp", "level", "message", "name", "file", "line"],
+        ),
+    }
+}
+
+/// `foxglove.CompressedImage` on `/camera/image`.
+pub fn compressed_image_channel() -> ChannelSpec {
+    ChannelSpec {
+        topic: "/camera/image".into(),
+        schema_name: "foxglove.CompressedImage".into(),
+        schema: object(
+            "foxglove.CompressedImage",
+            "A compressed image",
+            json!({"timestamp": time(), "frame_id": {"type": "string"},
+                   "data": {"type": "string", "contentEncoding": "base64"},
+                   "format": {"type": "string"}}),
+            &["timestamp", "frame_id", "data", "format"],
+        ),
+    }
+}
+
+/// A Foxglove `time` for `t_ns` nanoseconds since the Unix epoch.
+pub fn foxglove_time(t_ns: u64) -> Value {
+    json!({"sec": t_ns / 1_000_000_000, "nsec": t_ns % 1_000_000_000})
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_schema_is_an_object_schema_with_its_title() {
+        for spec in [
+            hub_channel("joint_state"),
+            hub_channel("job_event"),
+            hub_channel("something_new"),
+            frame_transform_channel(),
+            log_channel(),
+            compressed_image_channel(),
+        ] {
+            assert_eq!(spec.schema["title"], spec.schema_name.as_str());
+            assert_eq!(spec.schema["type"], "object");
+            assert!(spec.topic.starts_with('/'));
+        }
+        assert_eq!(hub_channel("estop").topic, "/tubedock/estop");
+    }
+
+    #[test]
+    fn foxglove_time_splits_seconds_and_nanoseconds() {
+        let t = foxglove_time(1_700_000_000_123_456_789);
+        assert_eq!(t["sec"], 1_700_000_000u64);
+        assert_eq!(t["nsec"], 123_456_789u64);
+    }
+}
