@@ -261,6 +261,11 @@ fn classify(e: mcap::McapError, report: &ScanReport, fed: u64, limits: ReadLimit
         }
     }
     match e {
+        E::UnexpectedEof if fed <= offset => Damage::Truncated {
+            offset,
+            reason: "the file ends after its last whole record, without a summary or footer (it was never closed)"
+                .into(),
+        },
         E::UnexpectedEof => Damage::Truncated {
             offset,
             reason: format!(

@@ -1,0 +1,663 @@
+//! Recordings end to end: a run read back message for message against what the hub sent
+//! (with the Foxglove frames, metadata and the catalogue row), the recordings API (list,
+//! filters, download, refused paths), rotation by size and by time, a real `tubedock serve`
+//! killed with SIGKILL and recovered on the next start, and damaged files refused cleanly by
+//! `tubedock recording info`.
+
+mod common;
+
+use std::collections::BTreeMap;
+use std::io::BufRead;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+use serde_json::{Value, json};
+use tubedock::config::ServeConfig;
+use tubedock::record::RecordConfig;
+use tubedock::record::catalog::{self, ListQuery, RecordingRow};
+use tubedock::record::read::{ReadLimits, ScanReport, scan_file};
+
+fn config(dir: &tempfile::TempDir, record: RecordConfig) -> ServeConfig {
+    ServeConfig {
+        addr: "127.0.0.1:0".parse().unwrap(),
+        db: dir.path().join("tubedock.db"),
+        scenario: None,
+        seed: 1,
+        sim_speed: 50.0,
+        record,
+    }
+}
+
+/// Every message of a file: (topic, schema name, JSON).
+fn read_all(path: &Path) -> (ScanReport, Vec<(String, String, Value)>) {
+    let mut out = Vec::new();
+    let report = scan_file(path, ReadLimits::default(), &mut |m| {
+        out.push((
+            m.channel.topic.clone(),
+            m.channel.schema_name.clone(),
+            serde_json::from_slice(m.data).expect("every message is JSON"),
+        ))
+    })
+    .unwrap();
+    (report, out)
+}
+
+fn rows(store: &tubedock::store::Store) -> Vec<RecordingRow> {
+    let mut rows = store
+        .with_conn(|c| {
+            catalog::list(
+                c,
+                &ListQuery {
+                    limit: 1000,
+                    ..Default::default()
+                },
+            )
+        })
+        .unwrap();
+    rows.reverse();
+    rows
+}
+
+fn sha256_hex(bytes: &[u8]) -> String {
+    use sha2::Digest;
+    sha2::Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}
+
+async fn submit_and_wait(addr: std::net::SocketAddr, token: &str, body: &str) -> Value {
+    let (status, resp) = common::http_auth(addr, "POST", "/api/v1/jobs", Some(body), token).await;
+    assert_eq!(status, 202, "{resp}");
+    let id = serde_json::from_str::<Value>(&resp).unwrap()["id"]
+        .as_i64()
+        .unwrap();
+    for _ in 0..600 {
+        let (_, body) =
+            common::http_auth(addr, "GET", &format!("/api/v1/jobs/{id}"), None, token).await;
+        let job: Value = serde_json::from_str(&body).unwrap();
+        if !["queued", "running"].contains(&job["state"].as_str().unwrap()) {
+            return job;
+        }
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    panic!("job {id} did not end");
+}
+
+#[tokio::test]
+async fn a_run_is_read_back_message_for_message() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let mut hub_rx = server.hub.subscribe();
+    let token = server.initial_admin_token.clone().unwrap();
+    // The hub does not carry camera frames yet: publish two, as the camera task will.
+    let frame = json!({"type": "camera_frame", "png_base64": "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAAAAAA6fptVAAAACklEQVR4nGNgAAAAAgABSK+kcQAAAABJRU5ErkJggg==",
+                       "width": 1, "height": 1, "circles": [{"x": 0.0, "y": 0.0, "r": 1.0, "status": "open"}]});
+    server.hub.publish(frame.clone());
+    let job = submit_and_wait(
+        server.addr,
+        &token,
+        r#"{"kind":"move","params":{"joints_deg":[10,-30,60,0,60,0]}}"#,
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    server.hub.publish(frame.clone());
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    // What the hub sent, per type, in order.
+    let mut sent: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+    loop {
+        match hub_rx.try_recv() {
+            Ok(m) => sent
+                .entry(format!("/tubedock/{}", m["type"].as_str().unwrap()))
+                .or_default()
+                .push((*m).clone()),
+            // Empty, or closed once the server (which held the sender) is gone.
+            Err(
+                tokio::sync::broadcast::error::TryRecvError::Empty
+                | tokio::sync::broadcast::error::TryRecvError::Closed,
+            ) => break,
+            Err(e) => panic!("the test fell behind the hub: {e}"),
+        }
+    }
+    let joint_states = sent["/tubedock/joint_state"].clone();
+    assert!(joint_states.len() >= 5, "{}", joint_states.len());
+    assert!(sent["/tubedock/job_event"].len() >= 4);
+
+    let store = tubedock::store::Store::open(store.path()).unwrap();
+    let rows = rows(&store);
+    assert_eq!(rows.len(), 1);
+    let row = &rows[0];
+    assert_eq!(row.state, "closed");
+    assert_eq!(row.jobs, vec![job["id"].as_i64().unwrap()]);
+    let path = dir.path().join("recordings").join(&row.path);
+    let bytes = std::fs::read(&path).unwrap();
+    assert_eq!(row.size_bytes, Some(bytes.len() as i64));
+    assert_eq!(row.sha256.as_deref(), Some(sha256_hex(&bytes).as_str()));
+
+    let (report, messages) = read_all(&path);
+    report.ensure_complete().unwrap();
+    assert_eq!(row.messages, Some(report.messages as i64));
+    // Raw hub messages: per topic, the same count and the same content in the same order.
+    let mut recorded: BTreeMap<String, Vec<Value>> = BTreeMap::new();
+    for (topic, schema, v) in &messages {
+        if topic.starts_with("/tubedock/") {
+            assert_eq!(
+                schema,
+                &format!("tubedock.{}", &topic["/tubedock/".len()..])
+            );
+            recorded.entry(topic.clone()).or_default().push(v.clone());
+        }
+    }
+    assert_eq!(
+        recorded.keys().collect::<Vec<_>>(),
+        sent.keys().collect::<Vec<_>>()
+    );
+    for (topic, values) in &sent {
+        assert_eq!(values.len(), recorded[topic].len(), "{topic}");
+        assert_eq!(values, &recorded[topic], "{topic}");
+    }
+    // Foxglove: one base→flange transform per joint state, by forward kinematics, and the
+    // three fixed frames; one image per camera frame; schemas as Foxglove names them.
+    let cell = tubedock::setup::load_cell(None).unwrap();
+    let flange: Vec<&Value> = messages
+        .iter()
+        .filter(|(t, _, v)| t == "/tf" && v["child_frame_id"] == "flange")
+        .map(|(_, _, v)| v)
+        .collect();
+    assert_eq!(flange.len(), joint_states.len());
+    for (tf, js) in flange.iter().zip(&joint_states) {
+        let q: Vec<f64> = js["joints_rad"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap())
+            .collect();
+        let pose = cell.arm.forward(&q.try_into().unwrap());
+        let t = &tf["translation"];
+        let d = (t["x"].as_f64().unwrap() - pose.translation.x).abs()
+            + (t["y"].as_f64().unwrap() - pose.translation.y).abs()
+            + (t["z"].as_f64().unwrap() - pose.translation.z).abs();
+        assert!(d < 1e-9, "{tf} vs {pose}");
+        assert_eq!(tf["parent_frame_id"], "base");
+    }
+    for child in ["plate", "camera", "tubesheet"] {
+        assert!(
+            messages
+                .iter()
+                .any(|(t, _, v)| t == "/tf" && v["child_frame_id"] == child),
+            "{child}"
+        );
+    }
+    let images: Vec<&Value> = messages
+        .iter()
+        .filter(|(t, _, _)| t == "/camera/image")
+        .map(|(_, _, v)| v)
+        .collect();
+    assert_eq!(images.len(), 2);
+    assert_eq!(images[0]["data"], frame["png_base64"]);
+    assert_eq!(images[0]["format"], "png");
+    let names = report.schema_names();
+    for name in [
+        "foxglove.CompressedImage",
+        "foxglove.FrameTransform",
+        "tubedock.joint_state",
+    ] {
+        assert!(names.contains(&name.to_string()), "{names:?}");
+    }
+    let (meta_name, meta) = &report.metadata[0];
+    assert_eq!(meta_name, "tubedock");
+    assert_eq!(meta["version"], env!("CARGO_PKG_VERSION"));
+    assert_eq!(meta["scenario"], "builtin:mockup");
+    assert_eq!(meta["model_version"], "1");
+    assert_eq!(meta["calibration_id"], "null");
+    // The mcap crate's own reader agrees: a summary with chunk indexes, and the same count.
+    let summary = mcap::Summary::read(&bytes).unwrap().expect("a summary");
+    assert!(!summary.chunk_indexes.is_empty());
+    assert_eq!(
+        summary.stats.unwrap().message_count,
+        report.messages,
+        "statistics"
+    );
+}
+
+#[tokio::test]
+async fn the_recordings_api_lists_downloads_and_refuses_escapes() {
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = config(&dir, RecordConfig::default());
+    let first = tubedock::serve::start(&cfg, false).await.unwrap();
+    let token = first.initial_admin_token.clone().unwrap();
+    first.shutdown().await.unwrap();
+    let server = tubedock::serve::start(&cfg, false).await.unwrap();
+    let viewer =
+        server
+            .store
+            .with_conn(|c| {
+                Ok(tubedock::store::tokens::create(
+                    c,
+                    "auditor",
+                    tubedock::store::tokens::Role::Viewer,
+                )
+                .unwrap())
+            })
+            .unwrap();
+    let get = |path: &str, t: &str| {
+        let path = path.to_string();
+        let t = t.to_string();
+        async move { common::http_auth(server.addr, "GET", &path, None, &t).await }
+    };
+    let (status, body) = get("/api/v1/recordings", &viewer).await;
+    assert_eq!(status, 200, "{body}");
+    let list: Value = serde_json::from_str(&body).unwrap();
+    let recs = list["recordings"].as_array().unwrap();
+    assert_eq!(recs.len(), 2, "{body}");
+    assert_eq!(
+        recs[0]["state"], "open",
+        "the running server's file, newest first"
+    );
+    assert_eq!(recs[1]["state"], "closed");
+    let closed_id = recs[1]["id"].as_i64().unwrap();
+    let (_, body) = get("/api/v1/recordings?state=closed", &viewer).await;
+    let only: Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(only["recordings"].as_array().unwrap().len(), 1);
+    let (_, body) = get("/api/v1/recordings?limit=1", &viewer).await;
+    let page: Value = serde_json::from_str(&body).unwrap();
+    let cursor = page["next_cursor"].as_i64().unwrap();
+    let (_, body) = get(
+        &format!("/api/v1/recordings?limit=1&cursor={cursor}"),
+        &viewer,
+    )
+    .await;
+    let page2: Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(page2["recordings"][0]["id"], closed_id);
+    for (bad, needle) in [
+        ("/api/v1/recordings?limit=0", "limit"),
+        ("/api/v1/recordings?state=lost", "state"),
+        ("/api/v1/recordings?since_ms=5&until_ms=1", "since_ms"),
+    ] {
+        let (status, body) = get(bad, &viewer).await;
+        assert_eq!(status, 422, "{bad}: {body}");
+        assert!(body.contains(needle), "{body}");
+    }
+    let (status, body) = get("/api/v1/recordings?color=red", &viewer).await;
+    assert_eq!(status, 400, "{body}");
+
+    // Download: the bytes on disk, whose hash is the row's.
+    let (status, body) = get(&format!("/api/v1/recordings/{closed_id}"), &viewer).await;
+    assert_eq!(status, 200);
+    let row: Value = serde_json::from_str(&body).unwrap();
+    let on_disk = std::fs::read(
+        dir.path()
+            .join("recordings")
+            .join(row["path"].as_str().unwrap()),
+    )
+    .unwrap();
+    let downloaded = download(server.addr, closed_id, &viewer).await;
+    assert_eq!(downloaded, on_disk);
+    assert_eq!(row["sha256"], sha256_hex(&downloaded));
+
+    // Rows whose path would leave the folder are refused, never opened.
+    std::fs::write(dir.path().join("outside.mcap"), b"secret").unwrap();
+    let escape_ids: Vec<i64> = ["../outside.mcap", "/etc/hostname"]
+        .iter()
+        .map(|p| {
+            server
+                .store
+                .with_conn(|c| catalog::insert_open(c, p, 0))
+                .unwrap()
+        })
+        .collect();
+    for id in escape_ids {
+        let (status, body) = get(&format!("/api/v1/recordings/{id}/file"), &viewer).await;
+        assert_eq!(status, 403, "{body}");
+        assert!(body.contains("path_refused"), "{body}");
+        assert!(!body.contains("secret"));
+    }
+    let missing = server
+        .store
+        .with_conn(|c| catalog::insert_open(c, "gone.mcap", 0))
+        .unwrap();
+    let (status, _) = get(&format!("/api/v1/recordings/{missing}/file"), &viewer).await;
+    assert_eq!(status, 410);
+    let (status, _) = get("/api/v1/recordings/99999/file", &viewer).await;
+    assert_eq!(status, 404);
+    let (status, _) = common::http(server.addr, "GET", "/api/v1/recordings", None).await;
+    assert_eq!(status, 401);
+    let _ = token;
+    server.shutdown().await.unwrap();
+}
+
+/// A raw GET of a file's bytes (the common helper reads text).
+async fn download(addr: std::net::SocketAddr, id: i64, token: &str) -> Vec<u8> {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut s = tokio::net::TcpStream::connect(addr).await.unwrap();
+    let req = format!(
+        "GET /api/v1/recordings/{id}/file HTTP/1.1\r\nHost: x\r\nConnection: close\r\nAuthorization: Bearer {token}\r\n\r\n"
+    );
+    s.write_all(req.as_bytes()).await.unwrap();
+    let mut raw = Vec::new();
+    s.read_to_end(&mut raw).await.unwrap();
+    let head_end = raw.windows(4).position(|w| w == b"\r\n\r\n").unwrap();
+    let head = String::from_utf8_lossy(&raw[..head_end]).to_ascii_lowercase();
+    assert!(head.starts_with("http/1.1 200"), "{head}");
+    assert!(head.contains("content-type: application/x-mcap"), "{head}");
+    let body = raw[head_end + 4..].to_vec();
+    if head.contains("transfer-encoding: chunked") {
+        dechunk(&body)
+    } else {
+        body
+    }
+}
+
+fn dechunk(mut b: &[u8]) -> Vec<u8> {
+    let mut out = Vec::new();
+    loop {
+        let line_end = b.windows(2).position(|w| w == b"\r\n").unwrap();
+        let n =
+            usize::from_str_radix(std::str::from_utf8(&b[..line_end]).unwrap().trim(), 16).unwrap();
+        if n == 0 {
+            return out;
+        }
+        out.extend_from_slice(&b[line_end + 2..line_end + 2 + n]);
+        b = &b[line_end + 2 + n + 2..];
+    }
+}
+
+#[tokio::test]
+async fn files_rotate_at_the_size_limit_each_with_its_own_row() {
+    let dir = tempfile::tempdir().unwrap();
+    let record = RecordConfig {
+        max_file_bytes: 64 << 10,
+        chunk_bytes: 8 << 10,
+        ..RecordConfig::default()
+    };
+    let server = tubedock::serve::start(&config(&dir, record), false)
+        .await
+        .unwrap();
+    // Poorly compressible payloads so the files grow: 3,000 messages of about 220 bytes.
+    let mut x: u64 = 1;
+    for i in 0..3000u64 {
+        let noise: String = (0..96)
+            .map(|_| {
+                x = x
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                format!("{:02x}", (x >> 56) as u8)
+            })
+            .collect::<Vec<_>>()
+            .join("");
+        server
+            .hub
+            .publish(json!({"type": "probe", "i": i, "noise": noise}));
+        if i % 200 == 0 {
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    let store = tubedock::store::Store::open(store.path()).unwrap();
+    let rows = rows(&store);
+    assert!(rows.len() >= 4, "{} files", rows.len());
+    let mut next = 0u64;
+    for row in &rows {
+        assert_eq!(row.state, "closed", "{row:?}");
+        let path = dir.path().join("recordings").join(&row.path);
+        let (report, messages) = read_all(&path);
+        report.ensure_complete().unwrap();
+        let size = std::fs::metadata(&path).unwrap().len();
+        assert_eq!(row.size_bytes, Some(size as i64));
+        // Each file stops at the first chunk that took it past the limit.
+        assert!(size < (64 << 10) + (16 << 10), "{size}");
+        // Every file has its own metadata and frames; the probes continue across files.
+        assert_eq!(report.metadata.len(), 1);
+        for (topic, _, v) in messages {
+            if topic == "/tubedock/probe" {
+                assert_eq!(v["i"], next, "{}", row.path);
+                next += 1;
+            }
+        }
+    }
+    assert_eq!(next, 3000, "every probe in exactly one file, in order");
+    assert!(rows[0].note.as_deref().unwrap().contains("size limit"));
+}
+
+#[tokio::test]
+async fn files_rotate_at_the_time_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let record = RecordConfig {
+        max_file_s: 1,
+        chunk_ms: 100,
+        ..RecordConfig::default()
+    };
+    let server = tubedock::serve::start(&config(&dir, record), false)
+        .await
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(2600)).await;
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    let rows = rows(&tubedock::store::Store::open(store.path()).unwrap());
+    assert!(rows.len() >= 3, "{rows:?}");
+    assert!(rows[0].note.as_deref().unwrap().contains("time limit"));
+    assert!(rows.iter().all(|r| r.state == "closed"));
+}
+
+/// A `tubedock serve` child process with its stdout lines.
+struct Child {
+    process: std::process::Child,
+    lines: std::sync::mpsc::Receiver<String>,
+}
+
+fn spawn_serve(db: &Path) -> (Child, std::net::SocketAddr, String) {
+    let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_tubedock"))
+        .args(["serve", "--addr", "127.0.0.1:0", "--sim-speed", "5"])
+        .arg("--db")
+        .arg(db)
+        .args(["--record-chunk-ms", "100"])
+        .env("RUST_LOG", "info")
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let stdout = process.stdout.take().unwrap();
+    let (tx, lines) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        for line in std::io::BufReader::new(stdout)
+            .lines()
+            .map_while(Result::ok)
+        {
+            let _ = tx.send(line);
+        }
+    });
+    let mut token = None;
+    let deadline = Instant::now() + Duration::from_secs(60);
+    loop {
+        let line = lines
+            .recv_timeout(deadline.saturating_duration_since(Instant::now()))
+            .expect("the server prints its address");
+        if let Some(t) = line.split("keep it safe): ").nth(1) {
+            token = Some(t.trim().to_string());
+        }
+        if let Some(rest) = line.split("serving on http://").nth(1) {
+            let addr = rest.split('/').next().unwrap().parse().unwrap();
+            return (
+                Child { process, lines },
+                addr,
+                token.expect("a first start prints a token"),
+            );
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_server_killed_mid_job_leaves_a_file_that_is_recovered_on_the_next_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let db = dir.path().join("tubedock.db");
+    let (mut child, addr, token) = spawn_serve(&db);
+    // A slow move (5× real time), so joint states stream while the server is killed.
+    let (status, resp) = common::http_auth(
+        addr,
+        "POST",
+        "/api/v1/jobs",
+        Some(r#"{"kind":"move","params":{"joints_deg":[40,-30,60,0,60,0]}}"#),
+        &token,
+    )
+    .await;
+    assert_eq!(status, 202, "{resp}");
+    let job_id = serde_json::from_str::<Value>(&resp).unwrap()["id"]
+        .as_i64()
+        .unwrap();
+    tokio::time::sleep(Duration::from_millis(700)).await;
+    let killed_ms = tubedock::store::now_ms();
+    child.process.kill().unwrap(); // SIGKILL
+    child.process.wait().unwrap();
+    drop(child.lines);
+
+    // As the killed server left it: one open row, a file without a summary.
+    let store = tubedock::store::Store::open(&db).unwrap();
+    let open = rows(&store);
+    assert_eq!(open.len(), 1);
+    assert_eq!(open[0].state, "open");
+    store.close().unwrap();
+    let path = dir.path().join("recordings").join(&open[0].path);
+    let (before, _) = read_all(&path);
+    assert!(!before.complete, "no summary after SIGKILL");
+
+    let cfg = ServeConfig {
+        db: db.clone(),
+        ..config(&dir, RecordConfig::default())
+    };
+    let again = tubedock::serve::start(&cfg, false).await.unwrap();
+    let row = again
+        .store
+        .with_conn(|c| catalog::get(c, open[0].id))
+        .unwrap()
+        .unwrap();
+    assert_eq!(row.state, "recovered", "{row:?}");
+    let bytes = std::fs::read(&path).unwrap();
+    assert_eq!(row.size_bytes, Some(bytes.len() as i64));
+    assert_eq!(row.sha256.as_deref(), Some(sha256_hex(&bytes).as_str()));
+    let (report, messages) = read_all(&path);
+    assert_eq!(row.messages, Some(report.messages as i64));
+    assert!(
+        row.note.as_deref().unwrap().starts_with("recovered:"),
+        "{row:?}"
+    );
+    // Everything but at most the last chunk: what cannot be read is less than one chunk
+    // (256 KiB uncompressed), and the readable messages reach to within about a chunk's age
+    // (100 ms, checked every 25 ms) of the kill.
+    let unreadable = report.total_bytes - report.readable_bytes;
+    assert!(unreadable < 256 << 10, "{unreadable} bytes unreadable");
+    let ended = row.ended_ms.unwrap();
+    assert!(
+        killed_ms - ended < 600,
+        "last readable message {} ms before the kill",
+        killed_ms - ended
+    );
+    assert_eq!(row.jobs, vec![job_id]);
+    let topics: Vec<&str> = messages.iter().map(|(t, _, _)| t.as_str()).collect();
+    for topic in [
+        "/tubedock/joint_state",
+        "/tubedock/job_event",
+        "/tf",
+        "/log",
+    ] {
+        assert!(
+            topics.contains(&topic),
+            "{topic} missing: {:?}",
+            report.messages_per_topic
+        );
+    }
+    let log = messages.iter().find(|(t, _, _)| t == "/log").unwrap();
+    assert_eq!(log.1, "foxglove.Log");
+    assert!(log.2["level"].as_u64().unwrap() >= 1 && log.2["name"].is_string());
+    // The recovery is audited, and the new run records into a new open file.
+    let audited: i64 = again
+        .store
+        .with_conn(|c| {
+            Ok(c.query_row(
+                "SELECT count(*) FROM audit_log WHERE action = 'recording.recovered'",
+                [],
+                |r| r.get(0),
+            )?)
+        })
+        .unwrap();
+    assert_eq!(audited, 1);
+    let now = rows(&again.store);
+    assert_eq!(now.len(), 2);
+    assert_eq!(now[1].state, "open");
+    again.shutdown().await.unwrap();
+}
+
+fn info(file: &Path) -> assert_cmd::assert::Assert {
+    assert_cmd::Command::new(env!("CARGO_BIN_EXE_tubedock"))
+        .args(["recording", "info", "--json"])
+        .arg(file)
+        .assert()
+}
+
+#[tokio::test]
+async fn damaged_files_are_refused_by_recording_info_naming_the_problem() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    for i in 0..50 {
+        server.hub.publish(json!({"type": "probe", "i": i}));
+    }
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    let row = rows(&tubedock::store::Store::open(store.path()).unwrap())[0].clone();
+    let good: PathBuf = dir.path().join("recordings").join(&row.path);
+    let out = info(&good).success().get_output().stdout.clone();
+    let doc: Value = serde_json::from_slice(&out).unwrap();
+    assert_eq!(doc["complete"], true);
+    assert!(
+        doc["schemas"]
+            .as_array()
+            .unwrap()
+            .contains(&json!("tubedock.probe"))
+    );
+
+    let bytes = std::fs::read(&good).unwrap();
+    let cases: Vec<(&str, Vec<u8>, &str)> = vec![
+        (
+            "truncated",
+            bytes[..bytes.len() - 30].to_vec(),
+            "truncated at byte",
+        ),
+        (
+            "not mcap",
+            b"GIF89a not a recording at all".to_vec(),
+            "not an MCAP file",
+        ),
+        ("empty", Vec::new(), "not an MCAP file"),
+        (
+            "huge length",
+            {
+                let mut b = bytes[..8].to_vec();
+                b.push(0x01);
+                b.extend_from_slice(&u64::MAX.to_le_bytes());
+                b
+            },
+            "over the limit",
+        ),
+    ];
+    for (name, content, needle) in cases {
+        let path = dir.path().join(format!("{}.mcap", name.replace(' ', "_")));
+        std::fs::write(&path, &content).unwrap();
+        let out = info(&path).failure().get_output().clone();
+        let stderr = String::from_utf8_lossy(&out.stderr);
+        assert!(stderr.contains(needle), "{name}: {stderr}");
+        assert!(!stderr.contains("panicked"), "{name}: {stderr}");
+        assert_eq!(stderr.lines().count(), 1, "{name}: one line: {stderr}");
+    }
+    let missing = info(&dir.path().join("nope.mcap"))
+        .failure()
+        .get_output()
+        .clone();
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("cannot read"));
+}
