@@ -43,6 +43,9 @@ enum Command {
     /// API tokens: create (printed once), list, revoke.
     #[command(subcommand)]
     Token(cli::token::TokenCommand),
+    /// Serve the viewer on a recording: its messages through the same stream as live, with
+    /// play, pause, speed and seek; nothing can be commanded.
+    Replay(cli::recording::ReplayArgs),
     /// MCAP recordings: check and summarise a file.
     #[command(subcommand)]
     Recording(cli::recording::RecordingCommand),
@@ -99,6 +102,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(cmd) => cli::compute::bench(cmd),
         Command::Token(cmd) => cli::token::run(cmd),
         Command::Recording(cmd) => cli::recording::run(cmd),
+        Command::Replay(args) => cli::recording::replay(args),
     }
 }
 

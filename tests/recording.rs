@@ -661,3 +661,180 @@ async fn damaged_files_are_refused_by_recording_info_naming_the_problem() {
         .clone();
     assert!(String::from_utf8_lossy(&missing.stderr).contains("cannot read"));
 }
+
+/// A closed recording of one move job in a fresh folder; returns its path.
+async fn record_a_move(dir: &tempfile::TempDir) -> PathBuf {
+    let server = tubedock::serve::start(&config(dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let token = server.initial_admin_token.clone().unwrap();
+    let job = submit_and_wait(
+        server.addr,
+        &token,
+        r#"{"kind":"move","params":{"joints_deg":[10,-30,60,0,60,0]}}"#,
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded");
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    let row = rows(&tubedock::store::Store::open(store.path()).unwrap())[0].clone();
+    dir.path().join("recordings").join(row.path)
+}
+
+fn hub_messages(path: &Path) -> Vec<(u64, Value)> {
+    let mut out = Vec::new();
+    scan_file(path, ReadLimits::default(), &mut |m| {
+        if m.channel.topic.starts_with("/tubedock/") {
+            out.push((m.log_time_ns, serde_json::from_slice(m.data).unwrap()));
+        }
+    })
+    .unwrap();
+    out
+}
+
+async fn control(addr: std::net::SocketAddr, token: &str, body: Value) -> (u16, Value) {
+    let (status, resp) = common::http_auth(
+        addr,
+        "POST",
+        "/api/v1/replay",
+        Some(&body.to_string()),
+        token,
+    )
+    .await;
+    (status, serde_json::from_str(&resp).unwrap_or(Value::Null))
+}
+
+#[tokio::test]
+async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() {
+    use tubedock::record::replay::{ReplayOptions, start_replay};
+    let dir = tempfile::tempdir().unwrap();
+    let path = record_a_move(&dir).await;
+    let expected = hub_messages(&path);
+    let options = ReplayOptions {
+        addr: "127.0.0.1:0".parse().unwrap(),
+        play: false,
+        speed: 1.0,
+    };
+    let replay = start_replay(&path, options.clone()).await.unwrap();
+    assert!(replay.index.from_summary);
+    let token = replay.token.clone();
+    let (status, body) =
+        common::http_auth(replay.addr, "GET", "/api/v1/replay", None, &token).await;
+    assert_eq!(status, 200, "{body}");
+    let st: Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(st["playing"], false);
+    assert_eq!(st["indexed_from"], "summary");
+    assert_eq!(st["metadata"]["scenario"], "builtin:mockup");
+
+    // Anything that would command the cell is refused.
+    for (method, route) in [
+        ("POST", "/api/v1/jobs"),
+        ("POST", "/api/v1/estop"),
+        ("DELETE", "/api/v1/estop"),
+        ("POST", "/api/v1/jobs/1/cancel"),
+    ] {
+        let (status, body) = common::http_auth(
+            replay.addr,
+            method,
+            route,
+            Some(r#"{"kind":"move","params":{"joints_deg":[0,0,0,0,0,0]}}"#),
+            &token,
+        )
+        .await;
+        assert_eq!(status, 409, "{method} {route}: {body}");
+        assert!(body.contains("replay"), "{body}");
+    }
+    for (bad, needle) in [
+        (json!({"action": "speed", "speed": 20.0}), "speed"),
+        (
+            json!({"action": "seek", "t_ms": 5}),
+            "outside the recording",
+        ),
+        (json!({"action": "rewind"}), "unknown action"),
+    ] {
+        let (status, body) = control(replay.addr, &token, bad.clone()).await;
+        assert_eq!(status, 422, "{bad}: {body}");
+        assert!(body.to_string().contains(needle), "{body}");
+    }
+
+    // Played at 10×, the stream carries the file's hub messages, in order, as recorded.
+    let mut rx = replay.hub.subscribe();
+    let (status, _) = control(
+        replay.addr,
+        &token,
+        json!({"action": "speed", "speed": 10.0}),
+    )
+    .await;
+    assert_eq!(status, 200);
+    let (status, _) = control(replay.addr, &token, json!({"action": "play"})).await;
+    assert_eq!(status, 200);
+    let mut got = Vec::new();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while got.len() < expected.len() && Instant::now() < deadline {
+        match tokio::time::timeout(Duration::from_secs(5), rx.recv()).await {
+            Ok(Ok(m)) => got.push((*m).clone()),
+            other => panic!("stream stalled after {} messages: {other:?}", got.len()),
+        }
+    }
+    let want: Vec<Value> = expected.iter().map(|(_, v)| v.clone()).collect();
+    assert_eq!(got, want);
+    tokio::time::sleep(Duration::from_millis(100)).await;
+    assert!(replay.control.status().ended);
+
+    // Seek to a joint state in the middle: a snapshot puts the arm where it was, then the
+    // messages continue from that point.
+    let joint_states: Vec<&(u64, Value)> = expected
+        .iter()
+        .filter(|(_, v)| v["type"] == "joint_state")
+        .collect();
+    let (t_mid, _) = joint_states[joint_states.len() / 2];
+    let t_ms = (*t_mid / 1_000_000) as i64 + 1;
+    let (status, body) =
+        control(replay.addr, &token, json!({"action": "seek", "t_ms": t_ms})).await;
+    assert_eq!(status, 200, "{body}");
+    let snap = tokio::time::timeout(Duration::from_secs(5), rx.recv())
+        .await
+        .unwrap()
+        .unwrap();
+    assert_eq!(snap["type"], "snapshot");
+    let before = expected
+        .iter()
+        .filter(|(t, v)| *t < t_ms as u64 * 1_000_000 && v["type"] == "joint_state")
+        .last()
+        .unwrap();
+    assert_eq!(snap["joints_rad"], before.1["joints_rad"]);
+    assert_eq!(snap["scene"]["arm"]["joints_rad"], before.1["joints_rad"]);
+    control(replay.addr, &token, json!({"action": "play"})).await;
+    let first = tokio::time::timeout(Duration::from_secs(5), rx.recv())
+        .await
+        .unwrap()
+        .unwrap();
+    let next = expected
+        .iter()
+        .find(|(t, _)| *t >= t_ms as u64 * 1_000_000)
+        .unwrap();
+    assert_eq!(*first, next.1);
+    replay.shutdown().await.unwrap();
+
+    // A recovered file (no summary: cut after its last chunk) replays from one scan.
+    let bytes = std::fs::read(&path).unwrap();
+    let index = tubedock::record::player::index_file(&path, ReadLimits::default()).unwrap();
+    let last = index.chunks.last().unwrap();
+    let cut = dir.path().join("cut.mcap");
+    std::fs::write(&cut, &bytes[..(last.offset + last.length) as usize]).unwrap();
+    let replay = start_replay(&cut, options.clone()).await.unwrap();
+    assert!(!replay.index.from_summary);
+    assert!(replay.index.warning.is_some());
+    assert_eq!(replay.index.chunks, index.chunks);
+    replay.shutdown().await.unwrap();
+
+    // Not a recording: refused naming the problem.
+    let junk = dir.path().join("junk.mcap");
+    std::fs::write(&junk, b"definitely not mcap").unwrap();
+    let err = start_replay(&junk, options)
+        .await
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(err.contains("not an MCAP file"), "{err}");
+}

@@ -63,6 +63,8 @@ pub enum BenchCommand {
     /// Recording cost: joint states at 50 Hz and camera frames at 10 Hz into MCAP, CPU as %
     /// of one core.
     Record(super::recording::BenchRecordArgs),
+    /// Seek times in a one-hour recording, through the summary and without one.
+    Seek(super::recording::BenchSeekArgs),
     /// Hole detection on simulator images with known truth (or the detector's own synthetic
     /// generator with --synthetic).
     Vision {
@@ -209,6 +211,7 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
 pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Record(args) => super::recording::bench(args)?,
+        BenchCommand::Seek(args) => super::recording::bench_seek(args)?,
         BenchCommand::Vision {
             images,
             seed,

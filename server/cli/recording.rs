@@ -112,19 +112,101 @@ fn print_human(doc: &Value) {
     }
 }
 
+#[derive(Debug, clap::Args)]
+pub struct BenchSeekArgs {
+    /// Length of the synthetic recording, hours.
+    #[arg(long, default_value_t = 1.0)]
+    pub hours: f64,
+    #[arg(long, default_value_t = 200)]
+    pub seeks: usize,
+    #[arg(long, default_value_t = 1)]
+    pub seed: u64,
+    #[arg(long)]
+    pub json: bool,
+}
+
+pub fn bench_seek(args: BenchSeekArgs) -> anyhow::Result<()> {
+    let doc = tubedock::record::bench::bench_seek(args.hours, args.seeks, args.seed)?;
+    print_doc(&doc, args.json);
+    Ok(())
+}
+
+fn print_doc(doc: &Value, json: bool) {
+    if json {
+        println!("{doc}");
+    } else {
+        println!(
+            "{}",
+            serde_json::to_string_pretty(doc).unwrap_or_else(|_| doc.to_string())
+        );
+    }
+}
+
 pub fn bench(args: BenchRecordArgs) -> anyhow::Result<()> {
     let doc = tubedock::record::bench::bench_record(tubedock::record::bench::BenchRecordArgs {
         seconds: args.seconds,
         joint_hz: args.joint_hz,
         image_hz: args.image_hz,
     })?;
-    if args.json {
-        println!("{doc}");
-    } else {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(&doc).unwrap_or_else(|_| doc.to_string())
-        );
-    }
+    print_doc(&doc, args.json);
     Ok(())
+}
+
+#[derive(Debug, clap::Args)]
+pub struct ReplayArgs {
+    /// The MCAP file (a closed recording, or a recovered one without a summary).
+    pub file: PathBuf,
+    /// Address to serve the viewer on.
+    #[arg(long, default_value = "127.0.0.1:8080", value_name = "HOST:PORT")]
+    pub addr: String,
+    /// Playback speed, 0.1 to 10.
+    #[arg(long, default_value_t = 1.0)]
+    pub speed: f64,
+    /// Start paused at the beginning (play with `POST /api/v1/replay {"action":"play"}`).
+    #[arg(long)]
+    pub paused: bool,
+}
+
+pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
+    let addr: std::net::SocketAddr = args.addr.parse().map_err(|_| {
+        anyhow::anyhow!(
+            "invalid --addr {:?}: expected HOST:PORT, e.g. 127.0.0.1:8080",
+            args.addr
+        )
+    })?;
+    let runtime = tokio::runtime::Builder::new_multi_thread()
+        .enable_all()
+        .build()?;
+    runtime.block_on(async {
+        let server = tubedock::record::replay::start_replay(
+            &args.file,
+            tubedock::record::replay::ReplayOptions {
+                addr,
+                play: !args.paused,
+                speed: args.speed,
+            },
+        )
+        .await?;
+        let i = &server.index;
+        println!(
+            "replaying {} ({} chunks, {:.1} s, indexed from its {}){}",
+            args.file.display(),
+            i.chunks.len(),
+            (i.end_ns.saturating_sub(i.start_ns)) as f64 / 1e9,
+            if i.from_summary {
+                "summary"
+            } else {
+                "one scan"
+            },
+            i.warning
+                .as_ref()
+                .map(|w| format!("; warning: {w}"))
+                .unwrap_or_default()
+        );
+        println!(
+            "open the viewer: http://{}/#token={} (control: GET/POST /api/v1/replay)",
+            server.addr, server.token
+        );
+        server.wait().await
+    })
 }

@@ -252,3 +252,94 @@ mod tests {
         assert!(b >= a && x > 0, "{a} {b}");
     }
 }
+
+/// `tubedock bench seek`: seek times in a long recording. A file of `hours` of joint states at
+/// 50 Hz (with their `/tf` transforms, cut into chunks as the recorder cuts them) is written
+/// with synthetic times, then `seeks` random positions are sought through the summary's chunk
+/// index, and again in a copy without its summary (indexed by one scan, then cached).
+pub fn bench_seek(hours: f64, seeks: usize, seed: u64) -> anyhow::Result<Value> {
+    use super::derive::Frames;
+    use super::player::{Player, index_file};
+    use super::read::ReadLimits;
+    use super::schemas::{frame_transform_channel, hub_channel};
+    use super::writer::McapFile;
+    use rand::{RngExt, SeedableRng};
+    if !(hours > 0.0 && hours <= 24.0) || seeks == 0 {
+        anyhow::bail!("--hours must be in (0, 24] and --seeks at least 1");
+    }
+    let cell = crate::setup::load_cell(None)?;
+    let frames = Frames::new(cell.arm.clone(), &cell.scenario.end_effector);
+    let dir = std::env::temp_dir().join(format!("tubedock-bench-seek-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    let path = dir.join("long.mcap");
+    let info = RunInfo {
+        version: env!("CARGO_PKG_VERSION").into(),
+        scenario: cell.source.clone(),
+        seed: 1,
+        hardware: "sim".into(),
+        model_version: 1,
+        calibration_id: None,
+    };
+    let written = Instant::now();
+    let mut file = McapFile::create(&path, &info, 1, 0)?;
+    let (js, tf) = (hub_channel("joint_state"), frame_transform_channel());
+    let chunk_bytes = RecordConfig::default().chunk_bytes;
+    let t0_ns: u64 = 1_800_000_000_000_000_000;
+    let n = (hours * 3600.0 * 50.0) as u64;
+    for i in 0..n {
+        let t_ns = t0_ns + i * 20_000_000;
+        let t = i as f64 * 0.02;
+        let q: Vec<f64> = (0..6).map(|k| 0.3 * (t * 0.1 + k as f64).sin()).collect();
+        let m = json!({"type": "joint_state", "t_s": t, "joints_rad": q, "moving": true});
+        file.write(&js, t_ns, m.to_string().as_bytes())?;
+        for (_, bytes) in frames.derive(&m, t_ns) {
+            file.write(&tf, t_ns, &bytes)?;
+        }
+        if file.pending_bytes() >= chunk_bytes {
+            file.flush_chunk()?;
+        }
+    }
+    let closed = file.finish()?;
+    let write_s = written.elapsed().as_secs_f64();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut run = |path: &std::path::Path| -> anyhow::Result<Value> {
+        let t = Instant::now();
+        let index = Arc::new(index_file(path, ReadLimits::default())?);
+        let index_ms = t.elapsed().as_secs_f64() * 1e3;
+        let mut player = Player::open(index.clone(), ReadLimits::default())?;
+        let mut times = Vec::with_capacity(seeks);
+        for _ in 0..seeks {
+            let target = rng.random_range(index.start_ns..=index.end_ns);
+            let t = Instant::now();
+            player.seek(target);
+            let got = player.peek_time().context("a message after every seek")?;
+            times.push(t.elapsed().as_secs_f64() * 1e3);
+            // The message found is the first at or after the target, at most one period on.
+            anyhow::ensure!(
+                got >= target && got - target <= 20_000_000,
+                "seek landed at {got}, target {target}"
+            );
+        }
+        times.sort_by(f64::total_cmp);
+        let at = |q: f64| times[((times.len() - 1) as f64 * q).round() as usize];
+        Ok(json!({
+            "indexed_from": if index.from_summary { "summary" } else { "scan" },
+            "index_ms": index_ms, "chunks": index.chunks.len(),
+            "seek_ms": {"median": at(0.5), "p95": at(0.95), "max": at(1.0)},
+        }))
+    };
+    let with_summary = run(&path)?;
+    // The same file as a killed server would leave it: cut after its last chunk.
+    let index = index_file(&path, ReadLimits::default())?;
+    let last = index.chunks.last().context("chunks")?;
+    let cut = dir.join("recovered.mcap");
+    let bytes = std::fs::read(&path)?;
+    std::fs::write(&cut, &bytes[..(last.offset + last.length) as usize])?;
+    let without_summary = run(&cut)?;
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(json!({
+        "hours": hours, "joint_states": n, "messages": n * 2,
+        "file_bytes": closed.size_bytes, "write_s": write_s, "seeks": seeks, "seed": seed,
+        "with_summary": with_summary, "without_summary": without_summary,
+    }))
+}

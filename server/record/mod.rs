@@ -25,9 +25,11 @@ pub mod bench;
 pub mod catalog;
 pub mod derive;
 pub mod log;
+pub mod player;
 pub mod read;
 pub mod recorder;
 pub mod recover;
+pub mod replay;
 pub mod schemas;
 pub mod writer;
 

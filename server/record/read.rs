@@ -84,6 +84,17 @@ pub struct ScannedMessage<'a> {
     pub chunk: Option<u64>,
 }
 
+/// Where a complete chunk lies in the file and the log times it spans (ns since the epoch).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ChunkRef {
+    /// Offset of the chunk record's opcode.
+    pub offset: u64,
+    /// The whole record: opcode, length and body.
+    pub length: u64,
+    pub start_ns: u64,
+    pub end_ns: u64,
+}
+
 /// What a scan found. Everything counts only records before the damage, if any.
 #[derive(Debug, Clone, Default)]
 pub struct ScanReport {
@@ -95,6 +106,8 @@ pub struct ScanReport {
     pub messages_per_topic: BTreeMap<String, u64>,
     /// Complete chunks read (CRC checked).
     pub chunks: u64,
+    /// Where each complete chunk is, in file order (an index for seeking).
+    pub chunk_refs: Vec<ChunkRef>,
     /// Log times of the first and last message read (ns since epoch), `None` without messages.
     pub first_ns: Option<u64>,
     pub last_ns: Option<u64>,
@@ -321,10 +334,38 @@ fn handle_top_record(
     let Record::Chunk { header, .. } = record else {
         return Err(corrupt(offset, "chunk record did not parse as a chunk"));
     };
+    let records = chunk_records(data, offset, limits)?;
+    let chunk_index = report.chunks;
+    for (opcode, data) in &records {
+        handle_record(report, *opcode, data, offset, Some(chunk_index), visit)?;
+    }
+    report.chunks += 1;
+    report.chunk_refs.push(ChunkRef {
+        offset,
+        length: 9 + data.len() as u64,
+        start_ns: header.message_start_time,
+        end_ns: header.message_end_time,
+    });
+    Ok(())
+}
+
+/// The records inside one chunk, given the chunk record's body (`data`, after opcode and
+/// length) found at `offset`: decompressed whole and CRC-checked before any is returned, with
+/// every length bounded by `limits`.
+pub fn chunk_records(
+    data: &[u8],
+    offset: u64,
+    limits: ReadLimits,
+) -> Result<Vec<(u8, Vec<u8>)>, Damage> {
+    let record = mcap::parse_record(op::CHUNK, data)
+        .map_err(|e| corrupt(offset, format!("chunk header: {e}")))?;
+    let Record::Chunk { header, .. } = record else {
+        return Err(corrupt(offset, "chunk record did not parse as a chunk"));
+    };
     if header.uncompressed_size > limits.max_record_bytes as u64 {
         return Err(Damage::TooLarge {
             offset,
-            opcode,
+            opcode: op::CHUNK,
             len: header.uncompressed_size,
             limit: limits.max_record_bytes,
         });
@@ -353,8 +394,6 @@ fn handle_top_record(
     buf[1..9].copy_from_slice(&(data.len() as u64).to_le_bytes());
     buf[9..].copy_from_slice(data);
     inner.notify_read(total);
-    let chunk_index = report.chunks;
-    // Records are collected first: the chunk counts only if it is whole.
     let mut records: Vec<(u8, Vec<u8>)> = Vec::new();
     let mut at_eof = false;
     loop {
@@ -373,11 +412,7 @@ fn handle_top_record(
             Some(Err(e)) => return Err(corrupt(offset, format!("chunk: {e}"))),
         }
     }
-    for (opcode, data) in &records {
-        handle_record(report, *opcode, data, offset, Some(chunk_index), visit)?;
-    }
-    report.chunks += 1;
-    Ok(())
+    Ok(records)
 }
 
 /// Handles a record that is not a chunk (from the file or from inside a chunk).

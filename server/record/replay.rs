@@ -1,0 +1,413 @@
+//! `tubedock replay FILE.mcap`: the viewer served on a recording. The file's hub messages are
+//! fed, paced by their log times, into a hub of its own, so the stream (`/api/v1/stream`) and
+//! the viewer are exactly those of a live server; `GET /api/v1/replay` tells where playback is
+//! and `POST /api/v1/replay` plays, pauses, sets the speed (0.1×–10×) or seeks (via the chunk
+//! index, see [`super::player`]). After a seek a `snapshot` puts viewers where the arm was.
+//! Everything that would command anything (jobs, e-stop, any other non-GET call) is refused
+//! with 409: a replay moves nothing. The cell (scenario, seed) is the one the file's metadata
+//! names; the database is a throw-away one in a temporary folder, with one viewer token.
+
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use anyhow::Context;
+use axum::Router;
+use axum::extract::{FromRef, Request, State};
+use axum::http::{Method, StatusCode};
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use serde::Deserialize;
+use serde_json::{Value, json};
+use tokio::sync::{mpsc, oneshot};
+
+use super::player::{FileIndex, Player, index_file};
+use super::read::ReadLimits;
+use crate::api::auth::Caller;
+use crate::api::{self, ApiError, ApiJson, AppState};
+use crate::docking::Runtime;
+use crate::drivers::sim::{SimCell, SimClock};
+use crate::hub::Hub;
+use crate::store::Store;
+use crate::store::tokens::{self, Role};
+
+/// A playback command.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Command {
+    Play,
+    Pause,
+    /// Times faster than recorded, 0.1 to 10.
+    Speed(f64),
+    /// To this log time, ns since the epoch.
+    Seek(u64),
+}
+
+/// Where playback is.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Status {
+    pub playing: bool,
+    pub speed: f64,
+    /// Log time of the last message sent, ns since the epoch.
+    pub position_ns: u64,
+    /// The end of the file (or of its readable part) was reached.
+    pub ended: bool,
+    /// A chunk that could not be read during playback.
+    pub damage: Option<String>,
+}
+
+/// Talks to the playback task.
+#[derive(Clone)]
+pub struct Control {
+    tx: mpsc::Sender<(Command, oneshot::Sender<Status>)>,
+    status: Arc<Mutex<Status>>,
+}
+
+impl Control {
+    /// Sends a command and waits until it is applied.
+    pub async fn send(&self, command: Command) -> Option<Status> {
+        let (tx, rx) = oneshot::channel();
+        self.tx.send((command, tx)).await.ok()?;
+        rx.await.ok()
+    }
+
+    pub fn status(&self) -> Status {
+        self.status
+            .lock()
+            .map(|s| s.clone())
+            .unwrap_or_else(|p| p.into_inner().clone())
+    }
+}
+
+fn snapshot(runtime: &Runtime, joint_state: &Value) -> Value {
+    let mut scene = runtime.scene();
+    scene["arm"]["joints_rad"] = joint_state["joints_rad"].clone();
+    json!({"type": "snapshot", "scene": scene, "joints_rad": joint_state["joints_rad"],
+           "t_s": joint_state["t_s"], "job": null})
+}
+
+/// The playback task: paces the player's messages onto `hub` by their log times.
+fn spawn_playback(
+    mut player: Player,
+    runtime: Arc<Runtime>,
+    playing: bool,
+    speed: f64,
+) -> (Control, tokio::task::JoinHandle<()>) {
+    let (tx, mut rx) = mpsc::channel::<(Command, oneshot::Sender<Status>)>(16);
+    let start_ns = player.index().start_ns;
+    let status = Arc::new(Mutex::new(Status {
+        playing,
+        speed,
+        position_ns: start_ns,
+        ended: false,
+        damage: None,
+    }));
+    let shared = status.clone();
+    let task = tokio::spawn(async move {
+        let mut s = shared
+            .lock()
+            .map(|s| s.clone())
+            .unwrap_or_else(|p| p.into_inner().clone());
+        // Wall time at which the file time `anchor_ns` is (or was) played.
+        let mut anchor = (Instant::now(), s.position_ns);
+        loop {
+            let next = if s.playing { player.peek_time() } else { None };
+            if s.playing && next.is_none() {
+                s.playing = false;
+                s.ended = true;
+                s.damage = player.damage.as_ref().map(|d| d.to_string());
+            }
+            if let Ok(mut g) = shared.lock() {
+                *g = s.clone();
+            }
+            let command = match next {
+                Some(t) => {
+                    let ahead_ns = t.saturating_sub(anchor.1) as f64 / s.speed;
+                    let due = anchor.0 + Duration::from_nanos(ahead_ns as u64);
+                    tokio::select! {
+                        _ = tokio::time::sleep_until(due.into()) => {
+                            if let Some(m) = player.next_message() {
+                                s.position_ns = m.t_ns;
+                                runtime.hub.publish((*m.value).clone());
+                            }
+                            continue;
+                        }
+                        c = rx.recv() => c,
+                    }
+                }
+                None => rx.recv().await,
+            };
+            let Some((command, reply)) = command else {
+                return;
+            };
+            match command {
+                Command::Play => {
+                    if s.ended {
+                        player.seek(start_ns);
+                        s.position_ns = start_ns;
+                        s.ended = false;
+                    }
+                    s.playing = true;
+                }
+                Command::Pause => s.playing = false,
+                Command::Speed(x) => s.speed = x,
+                Command::Seek(t) => {
+                    if let Some(js) = player.seek(t) {
+                        runtime.hub.publish(snapshot(&runtime, &js));
+                    }
+                    s.position_ns = t;
+                    s.ended = false;
+                }
+            }
+            anchor = (Instant::now(), s.position_ns);
+            if let Ok(mut g) = shared.lock() {
+                *g = s.clone();
+            }
+            let _ = reply.send(s.clone());
+        }
+    });
+    (Control { tx, status }, task)
+}
+
+#[derive(Clone)]
+struct ReplayState {
+    app: AppState,
+    control: Control,
+    index: Arc<FileIndex>,
+}
+
+impl FromRef<ReplayState> for AppState {
+    fn from_ref(s: &ReplayState) -> AppState {
+        s.app.clone()
+    }
+}
+
+fn status_json(index: &FileIndex, s: &Status) -> Value {
+    let ms = |ns: u64| (ns / 1_000_000) as i64;
+    json!({
+        "file": index.path.display().to_string(),
+        "indexed_from": if index.from_summary { "summary" } else { "scan" },
+        "chunks": index.chunks.len(),
+        "start_ms": ms(index.start_ns), "end_ms": ms(index.end_ns),
+        "position_ms": ms(s.position_ns), "playing": s.playing, "speed": s.speed,
+        "ended": s.ended, "warning": index.warning, "damage": s.damage,
+        "metadata": index.metadata,
+    })
+}
+
+async fn get_status(_caller: Caller, State(st): State<ReplayState>) -> axum::Json<Value> {
+    axum::Json(status_json(&st.index, &st.control.status()))
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ControlBody {
+    action: String,
+    speed: Option<f64>,
+    t_ms: Option<i64>,
+}
+
+fn invalid(message: String) -> ApiError {
+    ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", message)
+}
+
+async fn post_control(
+    _caller: Caller,
+    State(st): State<ReplayState>,
+    ApiJson(body): ApiJson<ControlBody>,
+) -> Result<axum::Json<Value>, ApiError> {
+    let command = match body.action.as_str() {
+        "play" => Command::Play,
+        "pause" => Command::Pause,
+        "speed" => match body.speed {
+            Some(x) if (0.1..=10.0).contains(&x) => Command::Speed(x),
+            Some(x) => return Err(invalid(format!("speed: must be 0.1 to 10 (got {x})"))),
+            None => return Err(invalid("speed: missing for action \"speed\"".into())),
+        },
+        "seek" => {
+            let (start, end) = (
+                (st.index.start_ns / 1_000_000) as i64,
+                (st.index.end_ns / 1_000_000) as i64 + 1,
+            );
+            match body.t_ms {
+                Some(t) if (start..=end).contains(&t) => Command::Seek(t as u64 * 1_000_000),
+                Some(t) => {
+                    return Err(invalid(format!(
+                        "t_ms: {t} is outside the recording ({start} to {end})"
+                    )));
+                }
+                None => return Err(invalid("t_ms: missing for action \"seek\"".into())),
+            }
+        }
+        other => {
+            return Err(invalid(format!(
+                "action: unknown action {other:?} (play, pause, speed, seek)"
+            )));
+        }
+    };
+    let status = st
+        .control
+        .send(command)
+        .await
+        .ok_or_else(|| ApiError::internal("the playback task has stopped"))?;
+    Ok(axum::Json(status_json(&st.index, &status)))
+}
+
+/// Refuses every call that could command anything: a replay moves nothing.
+async fn refuse_commands(request: Request, next: Next) -> Response {
+    let path = request.uri().path();
+    let reading = matches!(
+        *request.method(),
+        Method::GET | Method::HEAD | Method::OPTIONS
+    );
+    if path.starts_with("/api/") && !reading && path != "/api/v1/replay" {
+        let message = format!(
+            "this server replays a recording: {} {path} is refused (nothing can be commanded in replay)",
+            request.method()
+        );
+        return ApiError::new(StatusCode::CONFLICT, "replay", message).into_response();
+    }
+    next.run(request).await
+}
+
+/// A replay server that is serving.
+pub struct ReplayServer {
+    pub addr: SocketAddr,
+    /// A viewer token for this server (its database is temporary).
+    pub token: String,
+    pub hub: Hub,
+    pub control: Control,
+    pub index: Arc<FileIndex>,
+    stop: Option<oneshot::Sender<()>>,
+    task: tokio::task::JoinHandle<anyhow::Result<()>>,
+}
+
+impl ReplayServer {
+    /// Stops serving and removes the temporary database.
+    pub async fn shutdown(mut self) -> anyhow::Result<()> {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        self.task.await.context("replay server task panicked")?
+    }
+
+    /// Serves until SIGINT.
+    pub async fn wait(mut self) -> anyhow::Result<()> {
+        let stop = self.stop.take();
+        let _ = tokio::signal::ctrl_c().await;
+        if let Some(stop) = stop {
+            let _ = stop.send(());
+        }
+        self.task.await.context("replay server task panicked")?
+    }
+}
+
+/// Options of a replay.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    pub addr: SocketAddr,
+    /// Start playing at once (else paused at the start).
+    pub play: bool,
+    pub speed: f64,
+}
+
+/// Indexes `file`, starts the cell its metadata names, and serves the viewer on it.
+pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result<ReplayServer> {
+    if !(0.1..=10.0).contains(&options.speed) {
+        anyhow::bail!("--speed must be 0.1 to 10 (got {})", options.speed);
+    }
+    let path = file.to_path_buf();
+    let index = tokio::task::spawn_blocking(move || index_file(&path, ReadLimits::default()))
+        .await
+        .context("indexing worker failed")??;
+    if let Some(w) = &index.warning {
+        tracing::warn!(file = %file.display(), warning = %w, "replaying what is readable");
+    }
+    let index = Arc::new(index);
+    let listener = tokio::net::TcpListener::bind(options.addr)
+        .await
+        .with_context(|| format!("cannot listen on {}", options.addr))?;
+    let addr = listener.local_addr()?;
+    let runtime = replay_cell(&index.metadata)?;
+    let folder = std::env::temp_dir().join(format!(
+        "tubedock-replay-{}-{}",
+        std::process::id(),
+        super::now_ns()
+    ));
+    std::fs::create_dir_all(&folder)
+        .with_context(|| format!("cannot create {}", folder.display()))?;
+    let store = Store::open(&folder.join("replay.db"))?;
+    let token = store.with_conn(|c| {
+        tokens::create(c, "replay", Role::Viewer)
+            .map_err(|e| crate::store::StoreError::Worker(e.to_string()))
+    })?;
+    let player = Player::open(index.clone(), ReadLimits::default())?;
+    let (control, playback) = spawn_playback(player, runtime.clone(), options.play, options.speed);
+    let app_state = AppState {
+        store: store.clone(),
+        started: Instant::now(),
+        hardware: "replay",
+        runtime: runtime.clone(),
+    };
+    let replay_routes = Router::new()
+        .route("/api/v1/replay", get(get_status).post(post_control))
+        .with_state(ReplayState {
+            app: app_state.clone(),
+            control: control.clone(),
+            index: index.clone(),
+        });
+    let app = api::app(app_state)
+        .merge(replay_routes)
+        .layer(axum::middleware::from_fn(refuse_commands));
+    let (stop_tx, stop_rx) = oneshot::channel::<()>();
+    let hub = runtime.hub.clone();
+    let task = tokio::spawn(async move {
+        let served = axum::serve(listener, app)
+            .with_graceful_shutdown(async move {
+                let _ = stop_rx.await;
+            })
+            .await;
+        playback.abort();
+        let _ = store.close();
+        let _ = std::fs::remove_dir_all(&folder);
+        served.context("replay server failed")
+    });
+    Ok(ReplayServer {
+        addr,
+        token,
+        hub,
+        control,
+        index,
+        stop: Some(stop_tx),
+        task,
+    })
+}
+
+/// The cell of the recording's metadata (scenario and seed), on a simulator nothing commands.
+fn replay_cell(
+    metadata: &std::collections::BTreeMap<String, String>,
+) -> anyhow::Result<Arc<Runtime>> {
+    let scenario = match metadata.get("scenario").map(String::as_str) {
+        None | Some("builtin:mockup") => None,
+        Some(p) if Path::new(p).is_file() => Some(PathBuf::from(p)),
+        Some(p) => {
+            tracing::warn!(
+                scenario = p,
+                "the recording's scenario file is not here; showing the built-in mock-up"
+            );
+            None
+        }
+    };
+    let seed = metadata
+        .get("seed")
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(1);
+    let cell = crate::setup::load_cell(scenario.as_deref())?;
+    let world = crate::sim::world::TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, None)?;
+    let home = cell.scenario.arm.home_rad;
+    let sim = SimCell::new(world, home, SimClock::RealTime { speed: 1.0 })
+        .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
+    let truth = Some(sim.world.clone());
+    Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
+}
