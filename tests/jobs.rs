@@ -349,10 +349,13 @@ async fn every_run_is_recorded_as_mcap_and_listed() {
         let m = m.unwrap();
         *per_topic.entry(m.channel.topic.clone()).or_default() += 1;
         let v: serde_json::Value = serde_json::from_slice(&m.data).unwrap();
-        assert_eq!(
-            format!("/tubedock/{}", v["type"].as_str().unwrap()),
-            m.channel.topic
-        );
+        // Hub messages on their type's topic; the Foxglove topics (/tf, /log, ...) beside them.
+        if m.channel.topic.starts_with("/tubedock/") {
+            assert_eq!(
+                format!("/tubedock/{}", v["type"].as_str().unwrap()),
+                m.channel.topic
+            );
+        }
     }
     assert!(
         per_topic.get("/tubedock/job_event").copied().unwrap_or(0) >= 4,

@@ -143,11 +143,8 @@ async fn a_run_is_read_back_message_for_message() {
     // Raw hub messages: per topic, the same count and the same content in the same order.
     let mut recorded: BTreeMap<String, Vec<Value>> = BTreeMap::new();
     for (topic, schema, v) in &messages {
-        if topic.starts_with("/tubedock/") {
-            assert_eq!(
-                schema,
-                &format!("tubedock.{}", &topic["/tubedock/".len()..])
-            );
+        if let Some(kind) = topic.strip_prefix("/tubedock/") {
+            assert_eq!(schema, &format!("tubedock.{kind}"));
             recorded.entry(topic.clone()).or_default().push(v.clone());
         }
     }
@@ -450,6 +447,8 @@ struct Child {
     lines: std::sync::mpsc::Receiver<String>,
 }
 
+// The test kills and waits the child itself; on a start that fails the test fails with it.
+#[allow(clippy::zombie_processes)]
 fn spawn_serve(db: &Path) -> (Child, std::net::SocketAddr, String) {
     let mut process = std::process::Command::new(env!("CARGO_BIN_EXE_tubedock"))
         .args(["serve", "--addr", "127.0.0.1:0", "--sim-speed", "5"])
@@ -799,8 +798,8 @@ async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() 
     assert_eq!(snap["type"], "snapshot");
     let before = expected
         .iter()
-        .filter(|(t, v)| *t < t_ms as u64 * 1_000_000 && v["type"] == "joint_state")
-        .last()
+        .rev()
+        .find(|(t, v)| *t < t_ms as u64 * 1_000_000 && v["type"] == "joint_state")
         .unwrap();
     assert_eq!(snap["joints_rad"], before.1["joints_rad"]);
     assert_eq!(snap["scene"]["arm"]["joints_rad"], before.1["joints_rad"]);

@@ -221,38 +221,6 @@ pub fn bench_record(args: BenchRecordArgs) -> anyhow::Result<Value> {
     }))
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn base64_matches_rfc_4648_vectors() {
-        for (plain, encoded) in [
-            ("", ""),
-            ("f", "Zg=="),
-            ("fo", "Zm8="),
-            ("foo", "Zm9v"),
-            ("foob", "Zm9vYg=="),
-            ("fooba", "Zm9vYmE="),
-            ("foobar", "Zm9vYmFy"),
-        ] {
-            assert_eq!(base64_encode(plain.as_bytes()), encoded);
-        }
-    }
-
-    #[test]
-    fn process_cpu_time_is_read_and_grows() {
-        let a = process_cpu_s().unwrap();
-        let mut x = 0u64;
-        let t = Instant::now();
-        while t.elapsed() < Duration::from_millis(60) {
-            x = x.wrapping_add(std::hint::black_box(1));
-        }
-        let b = process_cpu_s().unwrap();
-        assert!(b >= a && x > 0, "{a} {b}");
-    }
-}
-
 /// `tubedock bench seek`: seek times in a long recording. A file of `hours` of joint states at
 /// 50 Hz (with their `/tf` transforms, cut into chunks as the recorder cuts them) is written
 /// with synthetic times, then `seeks` random positions are sought through the summary's chunk
@@ -342,4 +310,36 @@ pub fn bench_seek(hours: f64, seeks: usize, seed: u64) -> anyhow::Result<Value> 
         "file_bytes": closed.size_bytes, "write_s": write_s, "seeks": seeks, "seed": seed,
         "with_summary": with_summary, "without_summary": without_summary,
     }))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn base64_matches_rfc_4648_vectors() {
+        for (plain, encoded) in [
+            ("", ""),
+            ("f", "Zg=="),
+            ("fo", "Zm8="),
+            ("foo", "Zm9v"),
+            ("foob", "Zm9vYg=="),
+            ("fooba", "Zm9vYmE="),
+            ("foobar", "Zm9vYmFy"),
+        ] {
+            assert_eq!(base64_encode(plain.as_bytes()), encoded);
+        }
+    }
+
+    #[test]
+    fn process_cpu_time_is_read_and_grows() {
+        let a = process_cpu_s().unwrap();
+        let mut x = 0u64;
+        let t = Instant::now();
+        while t.elapsed() < Duration::from_millis(60) {
+            x = x.wrapping_add(std::hint::black_box(1));
+        }
+        let b = process_cpu_s().unwrap();
+        assert!(b >= a && x > 0, "{a} {b}");
+    }
 }

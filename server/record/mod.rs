@@ -5,7 +5,7 @@
 //! - [`writer`]: one file — zstd chunks cut by size and age, message and chunk indexes, a
 //!   summary when closed, a `tubedock` metadata record (version, scenario, seed, model version,
 //!   calibration id) at the start.
-//! - [`schemas`], [`derive`]: every hub message on `/tubedock/<type>` as JSON with a JSON
+//! - [`schemas`], [`derive`](mod@derive): every hub message on `/tubedock/<type>` as JSON with a JSON
 //!   Schema (exactly as the hub sent it), plus Foxglove well-known messages derived from them:
 //!   `foxglove.FrameTransform` on `/tf` (base→flange from the joints by forward kinematics;
 //!   flange→plate, plate→camera, base→tubesheet), `foxglove.CompressedImage` on
@@ -17,6 +17,9 @@
 //!   names any damage; [`recover`] uses it on start for rows a killed server left `open`.
 //! - [`catalog`]: the `recordings` rows, and the path check that keeps every recording inside
 //!   the recordings folder.
+//! - [`player`], [`replay`]: `tubedock replay` — a chunk index (summary, or one scan), seeks
+//!   by binary search, playback paced into a hub of its own behind the same API and stream.
+//! - [`bench`]: `tubedock bench record` and `bench seek`.
 //!
 //! Times in files are nanoseconds since the Unix epoch (log time = publish time = when the
 //! recorder received the message); times in the table are milliseconds.
