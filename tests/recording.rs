@@ -756,6 +756,27 @@ async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() 
         assert!(body.to_string().contains(needle), "{body}");
     }
 
+    // The timeline: the job and its phases, once the background pass is done.
+    let mut jobs = Value::Null;
+    for _ in 0..100 {
+        let (_, body) = common::http_auth(replay.addr, "GET", "/api/v1/replay", None, &token).await;
+        jobs = serde_json::from_str::<Value>(&body).unwrap()["jobs"].clone();
+        if !jobs.is_null() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let events = jobs[0]["events"].as_array().unwrap();
+    assert_eq!(jobs[0]["kind"], "move");
+    assert_eq!(
+        events.len(),
+        expected
+            .iter()
+            .filter(|(_, v)| v["type"] == "job_event")
+            .count()
+    );
+    assert_eq!(events.last().unwrap()["state"], "succeeded");
+
     // Played at 10×, the stream carries the file's hub messages, in order, as recorded.
     let mut rx = replay.hub.subscribe();
     let (status, _) = control(

@@ -431,3 +431,109 @@ impl Player {
         self.buffered.pop_front()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::schemas::hub_channel;
+    use crate::record::writer::{McapFile, RunInfo};
+    use rand::{RngExt, SeedableRng};
+
+    /// 2,000 joint states 20 ms apart, with a 30 s pause after the 1,000th (the arm still),
+    /// an estop in the pause, chunks of about 16 KiB.
+    fn long_file(dir: &Path) -> (PathBuf, Vec<(u64, Value)>) {
+        let path = dir.join("long.mcap");
+        let info = RunInfo {
+            version: "0".into(),
+            scenario: "builtin:mockup".into(),
+            seed: 1,
+            hardware: "sim".into(),
+            model_version: 1,
+            calibration_id: None,
+        };
+        let mut f = McapFile::create(&path, &info, 1, 0).unwrap();
+        let mut all = Vec::new();
+        let mut t_ns = 1_000_000_000_000u64;
+        for i in 0..2000u64 {
+            t_ns += if i == 1000 {
+                30_000_000_000
+            } else {
+                20_000_000
+            };
+            let v = serde_json::json!({"type": "joint_state", "t_s": i, "joints_rad": [i, 0, 0, 0, 0, 0], "moving": true});
+            f.write(&hub_channel("joint_state"), t_ns, v.to_string().as_bytes())
+                .unwrap();
+            all.push((t_ns, v));
+            if i == 1000 {
+                let e = serde_json::json!({"type": "estop", "latched": true, "by": "x"});
+                let te = t_ns - 10_000_000_000;
+                f.write(&hub_channel("estop"), te, e.to_string().as_bytes())
+                    .unwrap();
+                all.push((te, e));
+            }
+            if f.pending_bytes() > 16 << 10 {
+                f.flush_chunk().unwrap();
+            }
+        }
+        f.finish().unwrap();
+        all.sort_by_key(|(t, _)| *t);
+        (path, all)
+    }
+
+    #[test]
+    fn seeks_land_where_a_linear_search_does() {
+        let dir = tempfile::tempdir().unwrap();
+        let (path, all) = long_file(dir.path());
+        let index = Arc::new(index_file(&path, ReadLimits::default()).unwrap());
+        assert!(index.from_summary && index.chunks.len() > 10);
+        let mut player = Player::open(index.clone(), ReadLimits::default()).unwrap();
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(7);
+        let mut in_pause = 0;
+        for _ in 0..300 {
+            let target = rng.random_range(index.start_ns..=index.end_ns + 1);
+            let before = player.seek(target);
+            let expected = all.iter().find(|(t, _)| *t >= target);
+            let got = player.next_message();
+            assert_eq!(
+                got.as_ref().map(|m| (m.t_ns, (*m.value).clone())),
+                expected.cloned(),
+                "target {target}"
+            );
+            let last_joints = all
+                .iter()
+                .rev()
+                .find(|(t, v)| *t < target && v["type"] == "joint_state");
+            assert_eq!(
+                before.map(|v| (*v).clone()),
+                last_joints.map(|(_, v)| v.clone())
+            );
+            if last_joints.is_some_and(|(t, _)| target - t > 1_000_000_000) {
+                in_pause += 1;
+            }
+        }
+        assert!(
+            in_pause > 0,
+            "some targets fell in the pause (the look-back case)"
+        );
+    }
+
+    #[test]
+    fn a_file_without_its_summary_is_indexed_by_one_scan_to_the_same_chunks() {
+        let dir = tempfile::tempdir().unwrap();
+        let (path, _) = long_file(dir.path());
+        let with = index_file(&path, ReadLimits::default()).unwrap();
+        let last = with.chunks.last().unwrap();
+        let bytes = std::fs::read(&path).unwrap();
+        let cut = dir.path().join("cut.mcap");
+        std::fs::write(&cut, &bytes[..(last.offset + last.length) as usize + 5]).unwrap();
+        let without = index_file(&cut, ReadLimits::default()).unwrap();
+        assert!(!without.from_summary);
+        assert_eq!(without.chunks, with.chunks);
+        assert_eq!(
+            (without.start_ns, without.end_ns),
+            (with.start_ns, with.end_ns)
+        );
+        assert!(without.warning.unwrap().contains("truncated"));
+        assert_eq!(without.metadata["scenario"], "builtin:mockup");
+    }
+}

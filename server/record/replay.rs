@@ -1,8 +1,9 @@
 //! `tubedock replay FILE.mcap`: the viewer served on a recording. The file's hub messages are
 //! fed, paced by their log times, into a hub of its own, so the stream (`/api/v1/stream`) and
 //! the viewer are exactly those of a live server; `GET /api/v1/replay` tells where playback is
-//! and `POST /api/v1/replay` plays, pauses, sets the speed (0.1×–10×) or seeks (via the chunk
-//! index, see [`super::player`]). After a seek a `snapshot` puts viewers where the arm was.
+//! (with the jobs in the file and their phases, for a timeline, once a background pass has read
+//! them) and `POST /api/v1/replay` plays, pauses, sets the speed (0.1×–10×) or seeks (via the
+//! chunk index, see [`super::player`]). After a seek a `snapshot` puts viewers where the arm was.
 //! Everything that would command anything (jobs, e-stop, any other non-GET call) is refused
 //! with 409: a replay moves nothing. The cell (scenario, seed) is the one the file's metadata
 //! names; the database is a throw-away one in a temporary folder, with one viewer token.
@@ -175,6 +176,41 @@ struct ReplayState {
     app: AppState,
     control: Control,
     index: Arc<FileIndex>,
+    timeline: Timeline,
+}
+
+/// The jobs in the file and their phases, from a background pass over the whole file (`None`
+/// until it is done; seeking never waits for it).
+type Timeline = Arc<Mutex<Option<Value>>>;
+
+/// Reads every `job_event` of the file: per job, its kind and each event's time, state and
+/// phase, in order.
+fn read_timeline(path: &Path) -> Value {
+    let mut jobs: std::collections::BTreeMap<i64, Value> = std::collections::BTreeMap::new();
+    let scanned = super::read::scan_file(path, ReadLimits::default(), &mut |m| {
+        if m.channel.topic != "/tubedock/job_event" {
+            return;
+        }
+        let Ok(v) = serde_json::from_slice::<Value>(m.data) else {
+            return;
+        };
+        let Some(id) = v["job_id"].as_i64() else {
+            return;
+        };
+        let job = jobs
+            .entry(id)
+            .or_insert_with(|| json!({"job_id": id, "kind": v["kind"], "events": []}));
+        if let Some(events) = job["events"].as_array_mut() {
+            events.push(
+                json!({"t_ms": m.log_time_ns / 1_000_000, "state": v["state"],
+                               "phase": v["phase"], "message": v["message"]}),
+            );
+        }
+    });
+    match scanned {
+        Ok(_) => Value::Array(jobs.into_values().collect()),
+        Err(e) => json!({"error": format!("cannot read the file: {e}")}),
+    }
 }
 
 impl FromRef<ReplayState> for AppState {
@@ -183,7 +219,7 @@ impl FromRef<ReplayState> for AppState {
     }
 }
 
-fn status_json(index: &FileIndex, s: &Status) -> Value {
+fn status_json(index: &FileIndex, s: &Status, timeline: &Timeline) -> Value {
     let ms = |ns: u64| (ns / 1_000_000) as i64;
     json!({
         "file": index.path.display().to_string(),
@@ -193,11 +229,12 @@ fn status_json(index: &FileIndex, s: &Status) -> Value {
         "position_ms": ms(s.position_ns), "playing": s.playing, "speed": s.speed,
         "ended": s.ended, "warning": index.warning, "damage": s.damage,
         "metadata": index.metadata,
+        "jobs": timeline.lock().ok().and_then(|t| t.clone()),
     })
 }
 
 async fn get_status(_caller: Caller, State(st): State<ReplayState>) -> axum::Json<Value> {
-    axum::Json(status_json(&st.index, &st.control.status()))
+    axum::Json(status_json(&st.index, &st.control.status(), &st.timeline))
 }
 
 #[derive(Debug, Deserialize)]
@@ -251,7 +288,7 @@ async fn post_control(
         .send(command)
         .await
         .ok_or_else(|| ApiError::internal("the playback task has stopped"))?;
-    Ok(axum::Json(status_json(&st.index, &status)))
+    Ok(axum::Json(status_json(&st.index, &status, &st.timeline)))
 }
 
 /// Refuses every call that could command anything: a replay moves nothing.
@@ -350,12 +387,21 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         hardware: "replay",
         runtime: runtime.clone(),
     };
+    let timeline: Timeline = Arc::new(Mutex::new(None));
+    let (fill, timeline_path) = (timeline.clone(), index.path.clone());
+    tokio::task::spawn_blocking(move || {
+        let t = read_timeline(&timeline_path);
+        if let Ok(mut g) = fill.lock() {
+            *g = Some(t);
+        }
+    });
     let replay_routes = Router::new()
         .route("/api/v1/replay", get(get_status).post(post_control))
         .with_state(ReplayState {
             app: app_state.clone(),
             control: control.clone(),
             index: index.clone(),
+            timeline,
         });
     let app = api::app(app_state)
         .merge(replay_routes)
