@@ -4,7 +4,9 @@ Run by tests/run.sh inside a venv: starts `tubedock serve` (the binary given as 
 fresh folder, runs one move job, stops the server with SIGTERM, then opens the closed MCAP file
 with mcap.reader.make_reader: lists the schemas from the summary, decodes every message as
 JSON, and checks that the Foxglove and tubedock schemas and topics are there and that the
-summary's statistics agree with the messages read.
+summary's statistics agree with the messages read. Then a second server is killed with
+SIGKILL mid-move and its file (no summary) is read linearly with NonSeekingReader up to where
+it ends.
 """
 
 import json
@@ -18,7 +20,8 @@ import urllib.request
 from collections import Counter
 from pathlib import Path
 
-from mcap.reader import make_reader
+from mcap.exceptions import EndOfFile
+from mcap.reader import NonSeekingReader, make_reader
 
 
 def request(method, url, token, body=None):
@@ -30,10 +33,10 @@ def request(method, url, token, body=None):
         return json.loads(resp.read())
 
 
-def run_server(binary, folder):
+def run_server(binary, folder, *extra):
     proc = subprocess.Popen(
         [binary, "serve", "--addr", "127.0.0.1:0", "--db", str(folder / "tubedock.db"),
-         "--sim-speed", "20"],
+         "--sim-speed", "20", *extra],
         stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     token = base = None
     deadline = time.time() + 60
@@ -94,6 +97,30 @@ def main():
         assert metadata["tubedock"]["scenario"] == "builtin:mockup", metadata
         print(f"ok: {files[0].name} read by the Python mcap reader "
               f"({sum(per_topic.values())} messages, {len(schemas)} schemas)")
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        # Chunks every 100 ms, so the kill lands well after the move's first chunks.
+        proc, base, token = run_server(binary, folder, "--record-chunk-ms", "100")
+        try:
+            request("POST", f"{base}/api/v1/jobs", token,
+                    {"kind": "move", "params": {"joints_deg": [40, -30, 60, 0, 60, 0]}})
+            time.sleep(1.5)
+        finally:
+            proc.kill()  # SIGKILL: no summary, no footer
+            proc.wait(timeout=30)
+        (killed,) = (folder / "recordings").glob("*.mcap")
+        per_topic = Counter()
+        with open(killed, "rb") as f:
+            try:
+                for _, channel, message in NonSeekingReader(f).iter_messages(
+                        log_time_order=False):
+                    json.loads(message.data)
+                    per_topic[channel.topic] += 1
+            except EndOfFile:
+                pass  # where the killed server stopped writing
+        assert per_topic["/tubedock/joint_state"] > 0, per_topic
+        print(f"ok: {killed.name} (killed, no summary) read linearly: "
+              f"{sum(per_topic.values())} messages")
 
 
 if __name__ == "__main__":
