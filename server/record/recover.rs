@@ -80,7 +80,10 @@ pub fn describe(report: &ScanReport) -> String {
         report.messages, report.chunks, report.readable_bytes, report.total_bytes
     );
     match &report.damage {
-        Some(d) => s.push_str(&format!("; the last {lost} bytes are not readable: {d}")),
+        Some(d) if lost > 0 => {
+            s.push_str(&format!("; the last {lost} bytes are not readable: {d}"))
+        }
+        Some(d) => s.push_str(&format!("; {d}")),
         None if report.complete => s.push_str("; the file was whole"),
         None => s.push_str("; the file ends without a summary"),
     }
@@ -135,4 +138,71 @@ fn missing(started_ms: &i64, why: &str) -> Outcome {
 /// The file a row names, for callers that have only the database path.
 pub fn file_of(db: &Path, relative: &str) -> Result<PathBuf, catalog::PathRefused> {
     catalog::resolve(&super::recordings_dir(db), relative)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::schemas::hub_channel;
+    use crate::record::writer::{McapFile, RunInfo};
+
+    #[test]
+    fn open_rows_are_recovered_whatever_their_file_looks_like() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("t.db")).unwrap();
+        let rec = dir.path().join("recordings");
+        std::fs::create_dir_all(&rec).unwrap();
+        // A file as a killed server leaves it: two job events in a written chunk, one more in
+        // the chunk that never reached the disk.
+        let info = RunInfo {
+            version: "0".into(),
+            scenario: "builtin:mockup".into(),
+            seed: 1,
+            hardware: "sim".into(),
+            model_version: 1,
+            calibration_id: None,
+        };
+        let mut f = McapFile::create(&rec.join("a.mcap"), &info, 1, 0).unwrap();
+        for (id, t) in [(4, 5_000_000_000u64), (9, 6_000_000_000)] {
+            let e = serde_json::json!({"type": "job_event", "job_id": id, "state": "running"});
+            f.write(&hub_channel("job_event"), t, e.to_string().as_bytes())
+                .unwrap();
+        }
+        f.flush_chunk().unwrap();
+        let e = serde_json::json!({"type": "job_event", "job_id": 11, "state": "running"});
+        f.write(
+            &hub_channel("job_event"),
+            7_000_000_000,
+            e.to_string().as_bytes(),
+        )
+        .unwrap();
+        let on_disk = std::fs::read(rec.join("a.mcap")).unwrap();
+        drop(f);
+        std::fs::write(rec.join("a.mcap"), &on_disk).unwrap();
+        let ids: Vec<i64> = ["a.mcap", "gone.mcap", "../t.db"]
+            .iter()
+            .map(|p| {
+                store
+                    .with_conn(|c| catalog::insert_open(c, p, 1000))
+                    .unwrap()
+            })
+            .collect();
+        let recovered = recover_open_rows(&store, &rec).unwrap();
+        assert_eq!(recovered.len(), 3);
+        let row = |id| store.with_conn(|c| catalog::get(c, id)).unwrap().unwrap();
+        let a = row(ids[0]);
+        assert_eq!(a.state, "recovered");
+        assert_eq!(a.jobs, vec![4, 9], "job 11 was only in the lost chunk");
+        assert_eq!(a.messages, Some(2));
+        assert_eq!(a.ended_ms, Some(6000));
+        assert_eq!(a.size_bytes, Some(on_disk.len() as i64));
+        assert!(a.note.unwrap().contains("1 complete chunks"));
+        let gone = row(ids[1]);
+        assert_eq!(gone.state, "recovered");
+        assert!(gone.note.unwrap().contains("missing"));
+        assert_eq!(gone.ended_ms, Some(1000));
+        let escape = row(ids[2]);
+        assert!(escape.note.unwrap().contains("climbs out"), "never opened");
+        assert!(store.with_conn(catalog::open_rows).unwrap().is_empty());
+    }
 }
