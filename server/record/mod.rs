@@ -19,7 +19,7 @@
 //!   the recordings folder.
 //! - [`player`], [`replay`]: `tubedock replay` — a chunk index (summary, or one scan), seeks
 //!   by binary search, playback paced into a hub of its own behind the same API and stream.
-//! - [`bench`]: `tubedock bench record` and `bench seek`.
+//! - [`bench`](mod@bench): `tubedock bench record` and `bench seek`.
 //!
 //! Times in files are nanoseconds since the Unix epoch (log time = publish time = when the
 //! recorder received the message); times in the table are milliseconds.
