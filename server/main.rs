@@ -46,6 +46,12 @@ enum Command {
     /// API tokens: create (printed once), list, revoke.
     #[command(subcommand)]
     Token(cli::token::TokenCommand),
+    /// Serve the viewer on a recording: its messages through the same stream as live, with
+    /// play, pause, speed and seek; nothing can be commanded.
+    Replay(cli::recording::ReplayArgs),
+    /// MCAP recordings: check and summarise a file.
+    #[command(subcommand)]
+    Recording(cli::recording::RecordingCommand),
     /// Benchmarks (release builds): they print their measured figures.
     #[command(subcommand)]
     Bench(cli::compute::BenchCommand),
@@ -76,11 +82,15 @@ fn main() -> ExitCode {
 }
 
 fn init_logging() {
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env()
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
-    tracing_subscriber::fmt()
-        .with_env_filter(filter)
-        .with_writer(std::io::stderr)
+    // Lines go to stderr and, while a recorder runs, into its file (`/log`, foxglove.Log).
+    tracing_subscriber::registry()
+        .with(filter)
+        .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr))
+        .with(tubedock::record::log::layer())
         .init();
 }
 
@@ -95,6 +105,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(cmd) => cli::compute::bench(cmd),
         Command::Trial(args) => cli::compute::trial(args),
         Command::Token(cmd) => cli::token::run(cmd),
+        Command::Recording(cmd) => cli::recording::run(cmd),
+        Command::Replay(args) => cli::recording::replay(args),
     }
 }
 

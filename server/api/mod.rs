@@ -8,6 +8,7 @@ pub mod error;
 pub mod health;
 pub mod jobs;
 pub mod model;
+pub mod recordings;
 pub mod scene;
 pub mod static_files;
 pub mod stream;
@@ -43,6 +44,7 @@ pub fn app(state: AppState) -> Router {
         .merge(health::router())
         .merge(jobs::router())
         .merge(model::router())
+        .merge(recordings::router())
         .merge(scene::router())
         .merge(stream::router())
         .fallback(api_not_found);

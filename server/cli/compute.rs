@@ -113,6 +113,11 @@ pub enum Polarity {
 
 #[derive(Debug, clap::Subcommand)]
 pub enum BenchCommand {
+    /// Recording cost: joint states at 50 Hz and camera frames at 10 Hz into MCAP, CPU as %
+    /// of one core.
+    Record(super::recording::BenchRecordArgs),
+    /// Seek times in a one-hour recording, through the summary and without one.
+    Seek(super::recording::BenchSeekArgs),
     /// Hole detection on simulator images with known truth (or the detector's own synthetic
     /// generator with --synthetic).
     Vision {
@@ -258,6 +263,8 @@ pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
 
 pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
+        BenchCommand::Record(args) => super::recording::bench(args)?,
+        BenchCommand::Seek(args) => super::recording::bench_seek(args)?,
         BenchCommand::Vision {
             images,
             seed,
