@@ -43,6 +43,7 @@ async fn calibrate_with_prompts_then_autodock_end_to_end() {
         scenario: None,
         seed: 1,
         sim_speed: 500.0,
+        record: Default::default(),
     };
     let server = tubedock::serve::start(&config, false).await.unwrap();
     let (addr, token) = (server.addr, server.initial_admin_token.clone().unwrap());
@@ -128,6 +129,7 @@ async fn docking_params_are_checked_at_submission() {
         scenario: None,
         seed: 1,
         sim_speed: 50.0,
+        record: Default::default(),
     };
     let server = tubedock::serve::start(&config, false).await.unwrap();
     let (addr, token) = (server.addr, server.initial_admin_token.clone().unwrap());

@@ -609,10 +609,7 @@ impl<'a, I: CellIo> Procedure<'a, I> {
     }
 
     /// The plate pose for the site and the approach and docked flange poses.
-    fn insertion_poses(
-        &self,
-        site: &[HoleId; 4],
-    ) -> Result<InsertionPoses, Failure> {
+    fn insertion_poses(&self, site: &[HoleId; 4]) -> Result<InsertionPoses, Failure> {
         let s = self.scenario;
         let ee = &s.end_effector;
         let (x, y, yaw) = plate_for_site(&self.model, ee, site)
