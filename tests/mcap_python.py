@@ -87,12 +87,14 @@ def main():
                 per_topic[channel.topic] += 1
             print("messages per topic:", dict(sorted(per_topic.items())))
             metadata = {m.name: m.metadata for m in reader.iter_metadata()}
+            attachments = [a.name for a in reader.iter_attachments()]
         for name in ("foxglove.FrameTransform", "foxglove.Log", "tubedock.joint_state",
                      "tubedock.job_event", "tubedock.trajectory"):
             assert name in schemas, (name, schemas)
         assert per_topic["/tubedock/joint_state"] > 0
-        # One base->flange transform per joint state, plus the three fixed frames.
-        assert per_topic["/tf"] == per_topic["/tubedock/joint_state"] + 3, per_topic
+        # Per joint state the arm's seven links in their parents, plus the four fixed frames.
+        assert per_topic["/tf"] == 7 * per_topic["/tubedock/joint_state"] + 4, per_topic
+        assert "arm.urdf" in attachments, attachments
         assert summary.statistics.message_count == sum(per_topic.values())
         assert metadata["tubedock"]["scenario"] == "builtin:mockup", metadata
         print(f"ok: {files[0].name} read by the Python mcap reader "

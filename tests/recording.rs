@@ -156,31 +156,56 @@ async fn a_run_is_read_back_message_for_message() {
         assert_eq!(values.len(), recorded[topic].len(), "{topic}");
         assert_eq!(values, &recorded[topic], "{topic}");
     }
-    // Foxglove: one base→flange transform per joint state, by forward kinematics, and the
-    // three fixed frames; one image per camera frame; schemas as Foxglove names them.
+    // Foxglove: per joint state, the arm's link chain (base_link→link1→…→flange), which
+    // composes to the forward kinematics' base_from_flange; the fixed frames; one image per
+    // camera frame; schemas as Foxglove names them.
     let cell = tubedock::setup::load_cell(None).unwrap();
-    let flange: Vec<&Value> = messages
+    let moving: Vec<&Value> = messages
         .iter()
-        .filter(|(t, _, v)| t == "/tf" && v["child_frame_id"] == "flange")
+        .filter(|(t, _, v)| {
+            t == "/tf"
+                && v["parent_frame_id"] != "base"
+                && v["child_frame_id"] != "plate"
+                && v["child_frame_id"] != "camera"
+        })
         .map(|(_, _, v)| v)
         .collect();
-    assert_eq!(flange.len(), joint_states.len());
-    for (tf, js) in flange.iter().zip(&joint_states) {
+    assert_eq!(moving.len(), 7 * joint_states.len());
+    let pose_of = |tf: &Value| {
+        let (t, r) = (&tf["translation"], &tf["rotation"]);
+        let f = |v: &Value| v.as_f64().unwrap();
+        nalgebra::Isometry3::from_parts(
+            nalgebra::Translation3::new(f(&t["x"]), f(&t["y"]), f(&t["z"])),
+            nalgebra::UnitQuaternion::from_quaternion(nalgebra::Quaternion::new(
+                f(&r["w"]),
+                f(&r["x"]),
+                f(&r["y"]),
+                f(&r["z"]),
+            )),
+        )
+    };
+    for (chain, js) in moving.chunks(7).zip(&joint_states) {
         let q: Vec<f64> = js["joints_rad"]
             .as_array()
             .unwrap()
             .iter()
             .map(|x| x.as_f64().unwrap())
             .collect();
-        let pose = cell.arm.forward(&q.try_into().unwrap());
-        let t = &tf["translation"];
-        let d = (t["x"].as_f64().unwrap() - pose.translation.x).abs()
-            + (t["y"].as_f64().unwrap() - pose.translation.y).abs()
-            + (t["z"].as_f64().unwrap() - pose.translation.z).abs();
-        assert!(d < 1e-9, "{tf} vs {pose}");
-        assert_eq!(tf["parent_frame_id"], "base");
+        let expected = cell.arm.forward(&q.try_into().unwrap());
+        let mut frame = "base_link";
+        let mut base_from = nalgebra::Isometry3::identity();
+        for tf in chain {
+            assert_eq!(tf["parent_frame_id"], frame, "{tf}");
+            base_from *= pose_of(tf);
+            frame = tf["child_frame_id"].as_str().unwrap();
+        }
+        assert_eq!(frame, "flange");
+        assert!(
+            (base_from.translation.vector - expected.translation.vector).norm() < 1e-9,
+            "{base_from} vs {expected}"
+        );
     }
-    for child in ["plate", "camera", "tubesheet"] {
+    for child in ["base_link", "plate", "camera", "tubesheet"] {
         assert!(
             messages
                 .iter()
@@ -204,6 +229,7 @@ async fn a_run_is_read_back_message_for_message() {
     ] {
         assert!(names.contains(&name.to_string()), "{names:?}");
     }
+    assert_eq!(report.attachments, vec!["arm.urdf".to_string()]);
     let (meta_name, meta) = &report.metadata[0];
     assert_eq!(meta_name, "tubedock");
     assert_eq!(meta["version"], env!("CARGO_PKG_VERSION"));

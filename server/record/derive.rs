@@ -1,10 +1,12 @@
 //! Foxglove messages derived from hub messages, so recordings open with a 3-D scene, a log and
 //! a camera view in Foxglove-compatible viewers. Pure: values in, JSON bytes out.
 //!
-//! Frames (DESIGN.md): `base` (arm base), `flange`, `plate`, `camera`, `tubesheet`. A
-//! `foxglove.FrameTransform` with parent `a` and child `b` carries `a_from_b`. From each
-//! `joint_state` the arm model's forward kinematics give `base_from_flange`; the end
-//! effector's `flange_from_plate` and `plate_from_camera` and the model's
+//! Frames (DESIGN.md): `base` (arm base), `flange`, `plate`, `camera`, `tubesheet`, and the
+//! arm's URDF links (`base_link`, `link1`..`link6`, `flange`), so a viewer given the URDF can
+//! draw the arm. A `foxglove.FrameTransform` with parent `a` and child `b` carries `a_from_b`.
+//! From each `joint_state` the arm model's forward kinematics give every link in its parent
+//! (`base_link`→`link1`→…→`flange`; composed, `base_from_flange`); `base`→`base_link`
+//! (identity), the end effector's `flange_from_plate` and `plate_from_camera` and the model's
 //! `base_from_tubesheet` are written at the start of every file, and `base_from_tubesheet`
 //! again on every `model_update`.
 
@@ -101,6 +103,8 @@ pub fn transform_json(
 #[derive(Debug, Clone)]
 pub struct Frames {
     arm: ArmModel,
+    /// The URDF link names, root first.
+    links: Vec<String>,
     flange_from_plate: Isometry3<f64>,
     plate_from_camera: Isometry3<f64>,
 }
@@ -108,10 +112,16 @@ pub struct Frames {
 impl Frames {
     pub fn new(arm: ArmModel, end_effector: &EndEffector) -> Frames {
         Frames {
+            links: arm.links().iter().map(|l| l.name.clone()).collect(),
             arm,
             flange_from_plate: end_effector.flange_from_plate,
             plate_from_camera: end_effector.plate_from_camera,
         }
+    }
+
+    /// Transforms written per joint state (one per link below the root).
+    pub fn per_joint_state(&self) -> usize {
+        self.links.len().saturating_sub(1)
     }
 
     /// The transforms that do not follow the joints, stamped `t_ns`.
@@ -120,7 +130,13 @@ impl Frames {
         t_ns: u64,
         base_from_tubesheet: &Isometry3<f64>,
     ) -> Vec<Vec<u8>> {
+        let root = self
+            .links
+            .first()
+            .map(String::as_str)
+            .unwrap_or("base_link");
         vec![
+            transform_json(t_ns, "base", root, &Isometry3::identity()),
             transform_json(t_ns, "flange", "plate", &self.flange_from_plate),
             transform_json(t_ns, "plate", "camera", &self.plate_from_camera),
             transform_json(t_ns, "base", "tubesheet", base_from_tubesheet),
@@ -134,11 +150,22 @@ impl Frames {
         match message["type"].as_str() {
             Some("joint_state") => match joints_of(&message["joints_rad"]) {
                 Some(q) => {
-                    let base_from_flange = self.arm.forward(&q);
-                    vec![(
-                        Derived::Transform,
-                        transform_json(t_ns, "base", "flange", &base_from_flange),
-                    )]
+                    let base_from_link = self.arm.link_poses(&q);
+                    (1..base_from_link.len().min(self.links.len()))
+                        .map(|i| {
+                            let parent_from_child =
+                                base_from_link[i - 1].inverse() * base_from_link[i];
+                            (
+                                Derived::Transform,
+                                transform_json(
+                                    t_ns,
+                                    &self.links[i - 1],
+                                    &self.links[i],
+                                    &parent_from_child,
+                                ),
+                            )
+                        })
+                        .collect()
                 }
                 None => Vec::new(),
             },
@@ -248,24 +275,33 @@ mod tests {
     }
 
     #[test]
-    fn a_joint_state_gives_base_from_flange_by_forward_kinematics() {
+    fn a_joint_states_link_chain_composes_to_forward_kinematics() {
         let f = frames();
         let q = [0.1, -0.5, 1.0, 0.2, 0.9, -0.3];
         let out = f.derive(
             &serde_json::json!({"type": "joint_state", "t_s": 1.0, "joints_rad": q, "moving": true}),
             5_000_000_123,
         );
-        assert_eq!(out.len(), 1);
-        assert_eq!(out[0].0, Derived::Transform);
-        let (parent, child, pose) = parse_transform(&out[0].1).unwrap();
-        assert_eq!((parent.as_str(), child.as_str()), ("base", "flange"));
+        assert_eq!(out.len(), f.per_joint_state());
+        assert_eq!(out.len(), 7, "link1..link6 and the flange");
+        // Walk the chain from the root: each transform's parent is the previous child.
+        let mut frame = "base_link".to_string();
+        let mut base_from = Isometry3::identity();
+        for (which, bytes) in &out {
+            assert_eq!(*which, Derived::Transform);
+            let (parent, child, pose) = parse_transform(bytes).unwrap();
+            assert_eq!(parent, frame);
+            base_from *= pose;
+            frame = child;
+        }
+        assert_eq!(frame, "flange");
         let expected = f.arm.forward(&q);
         assert_relative_eq!(
-            pose.translation.vector,
+            base_from.translation.vector,
             expected.translation.vector,
             epsilon = 1e-12
         );
-        assert!(pose.rotation.angle_to(&expected.rotation) < 1e-9);
+        assert!(base_from.rotation.angle_to(&expected.rotation) < 1e-9);
         let v: Value = serde_json::from_slice(&out[0].1).unwrap();
         assert_eq!(v["timestamp"], serde_json::json!({"sec": 5, "nsec": 123}));
     }

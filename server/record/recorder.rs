@@ -99,8 +99,15 @@ impl Session {
         let model = self.runtime.model();
         self.info.model_version = model.version;
         let mut file = McapFile::create(&path, &self.info, self.part, started_ms)?;
-        // The frames that do not follow the joints, so every file has the whole tree.
+        // The arm model the frames come from, and the frames that do not follow the joints,
+        // so every file has the whole tree.
         let t_ns = now_ns();
+        file.attach(
+            "arm.urdf",
+            "application/xml",
+            t_ns,
+            self.runtime.cell.urdf.as_bytes(),
+        )?;
         for bytes in self
             .frames
             .static_transforms(t_ns, &model.base_from_tubesheet())

@@ -123,6 +123,31 @@ impl McapFile {
         &self.path
     }
 
+    /// Attaches a file (e.g. the arm's URDF) stamped `t_ns`; ends the chunk being built.
+    pub fn attach(
+        &mut self,
+        name: &str,
+        media_type: &str,
+        t_ns: u64,
+        data: &[u8],
+    ) -> Result<(), RecordError> {
+        let attachment = mcap::Attachment {
+            log_time: t_ns,
+            create_time: t_ns,
+            name: name.into(),
+            media_type: media_type.into(),
+            data: std::borrow::Cow::Borrowed(data),
+        };
+        let w = self.writer()?;
+        let result = w.attach(&attachment);
+        result.map_err(|e| self.err(e))?;
+        if self.chunk_started_ns.take().is_some() {
+            self.chunk_bytes = 0;
+            self.chunks += 1;
+        }
+        Ok(())
+    }
+
     fn err(&self, e: impl std::fmt::Display) -> RecordError {
         RecordError::Mcap {
             path: self.path.clone(),
