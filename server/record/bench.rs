@@ -222,7 +222,7 @@ pub fn bench_record(args: BenchRecordArgs) -> anyhow::Result<Value> {
 }
 
 /// `tubedock bench seek`: seek times in a long recording. A file of `hours` of joint states at
-/// 50 Hz (with their `/tf` transforms, cut into chunks as the recorder cuts them) is written
+/// 50 Hz (with their `/tf` link chains, cut into chunks as the recorder cuts them) is written
 /// with synthetic times, then `seeks` random positions are sought through the summary's chunk
 /// index, and again in a copy without its summary (indexed by one scan, then cached).
 pub fn bench_seek(hours: f64, seeks: usize, seed: u64) -> anyhow::Result<Value> {
@@ -267,6 +267,7 @@ pub fn bench_seek(hours: f64, seeks: usize, seed: u64) -> anyhow::Result<Value> 
             file.flush_chunk()?;
         }
     }
+    let messages = file.messages;
     let closed = file.finish()?;
     let write_s = written.elapsed().as_secs_f64();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
@@ -306,7 +307,7 @@ pub fn bench_seek(hours: f64, seeks: usize, seed: u64) -> anyhow::Result<Value> 
     let without_summary = run(&cut)?;
     let _ = std::fs::remove_dir_all(&dir);
     Ok(json!({
-        "hours": hours, "joint_states": n, "messages": n * 2,
+        "hours": hours, "joint_states": n, "messages": messages,
         "file_bytes": closed.size_bytes, "write_s": write_s, "seeks": seeks, "seed": seed,
         "with_summary": with_summary, "without_summary": without_summary,
     }))
