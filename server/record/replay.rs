@@ -329,9 +329,25 @@ impl ReplayServer {
         self.task.await.context("replay server task panicked")?
     }
 
-    /// Serves until SIGINT.
+    /// Serves until SIGINT or SIGTERM.
     pub async fn wait(mut self) -> anyhow::Result<()> {
         let stop = self.stop.take();
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{SignalKind, signal};
+            match signal(SignalKind::terminate()) {
+                Ok(mut term) => {
+                    tokio::select! {
+                        _ = tokio::signal::ctrl_c() => {}
+                        _ = term.recv() => {}
+                    }
+                }
+                Err(_) => {
+                    let _ = tokio::signal::ctrl_c().await;
+                }
+            }
+        }
+        #[cfg(not(unix))]
         let _ = tokio::signal::ctrl_c().await;
         if let Some(stop) = stop {
             let _ = stop.send(());
