@@ -13,6 +13,8 @@ use serde::Deserialize;
 pub const DEFAULT_ADDR: &str = "127.0.0.1:8080";
 /// Default database path (relative to the working directory).
 pub const DEFAULT_DB: &str = "tubedock.db";
+/// Default time the control lease outlives its holder's connection, seconds.
+pub const DEFAULT_LEASE_TIMEOUT_S: f64 = 10.0;
 
 /// Options of `tubedock serve`, as the user gave them (flag or environment).
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -35,6 +37,17 @@ pub struct ServeArgs {
     /// Simulated motion runs this many times faster than real time [default: 1].
     #[arg(long, env = "TUBEDOCK_SIM_SPEED", value_name = "X")]
     pub sim_speed: Option<f64>,
+    /// Seconds the control lease outlives its holder's connection (its last stream closing,
+    /// or its last lease call without a stream) [default: 10].
+    #[arg(long, env = "TUBEDOCK_LEASE_TIMEOUT_S", value_name = "S")]
+    pub lease_timeout_s: Option<f64>,
+    /// Whether a scheduler's jobs wait for the lease holder to accept them [default: true].
+    #[arg(
+        long,
+        env = "TUBEDOCK_SCHEDULER_NEEDS_ACCEPTANCE",
+        value_name = "true|false"
+    )]
+    pub scheduler_needs_acceptance: Option<bool>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -46,6 +59,8 @@ pub struct ConfigFile {
     pub scenario: Option<PathBuf>,
     pub seed: Option<u64>,
     pub sim_speed: Option<f64>,
+    pub lease_timeout_s: Option<f64>,
+    pub scheduler_needs_acceptance: Option<bool>,
 }
 
 /// The resolved configuration the server runs with.
@@ -57,6 +72,10 @@ pub struct ServeConfig {
     pub scenario: Option<PathBuf>,
     pub seed: u64,
     pub sim_speed: f64,
+    /// How long the control lease outlives its holder's connection, seconds.
+    pub lease_timeout_s: f64,
+    /// Whether a scheduler's jobs wait for the lease holder to accept them.
+    pub scheduler_needs_acceptance: bool,
 }
 
 /// A configuration that cannot be used; the message names the source and the field.
@@ -75,6 +94,8 @@ pub enum ConfigError {
     EmptyDb { origin: &'static str },
     #[error("invalid sim_speed {value} (from {origin}): expected a number from 0.01 to 1000")]
     SimSpeed { value: f64, origin: &'static str },
+    #[error("invalid lease_timeout_s {value} (from {origin}): expected seconds from 0.1 to 86400")]
+    LeaseTimeout { value: f64, origin: &'static str },
 }
 
 impl ConfigFile {
@@ -137,12 +158,30 @@ impl ServeConfig {
         }
         let (seed, _) = pick(args.seed, file.seed, 1);
         let scenario = args.scenario.clone().or(file.scenario.clone());
+        let (lease_timeout_s, lease_origin) = pick(
+            args.lease_timeout_s,
+            file.lease_timeout_s,
+            DEFAULT_LEASE_TIMEOUT_S,
+        );
+        if !(0.1..=86_400.0).contains(&lease_timeout_s) {
+            return Err(ConfigError::LeaseTimeout {
+                value: lease_timeout_s,
+                origin: lease_origin,
+            });
+        }
+        let (scheduler_needs_acceptance, _) = pick(
+            args.scheduler_needs_acceptance,
+            file.scheduler_needs_acceptance,
+            true,
+        );
         Ok(ServeConfig {
             addr,
             db,
             scenario,
             seed,
             sim_speed,
+            lease_timeout_s,
+            scheduler_needs_acceptance,
         })
     }
 }
@@ -179,6 +218,26 @@ mod tests {
         let c = ServeConfig::resolve(&args).unwrap();
         assert_eq!(c.addr.port(), 9002);
         assert_eq!(c.db, PathBuf::from("from-file.db"));
+    }
+
+    #[test]
+    fn lease_settings_resolve_and_are_checked() {
+        let c = ServeConfig::resolve(&ServeArgs::default()).unwrap();
+        assert_eq!(c.lease_timeout_s, DEFAULT_LEASE_TIMEOUT_S);
+        assert!(c.scheduler_needs_acceptance);
+        let file = ConfigFile::parse("lease_timeout_s = 2.5\nscheduler_needs_acceptance = false\n")
+            .unwrap();
+        assert_eq!(file.lease_timeout_s, Some(2.5));
+        assert_eq!(file.scheduler_needs_acceptance, Some(false));
+        let args = ServeArgs {
+            lease_timeout_s: Some(0.0),
+            ..Default::default()
+        };
+        let err = ServeConfig::resolve(&args).unwrap_err().to_string();
+        assert!(
+            err.contains("lease_timeout_s") && err.contains("0.1"),
+            "{err}"
+        );
     }
 
     #[test]

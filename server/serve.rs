@@ -148,7 +148,12 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         started: Instant::now(),
         hardware: runtime.hardware.kind,
         runtime,
+        lease: std::sync::Arc::new(api::lease::Lease::new(std::time::Duration::from_secs_f64(
+            config.lease_timeout_s,
+        ))),
+        scheduler_needs_acceptance: config.scheduler_needs_acceptance,
     };
+    let lease_watcher = api::lease::spawn_watcher(state.clone());
     let shutdown_runtime = state.runtime.clone();
     let app = api::app(state);
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
@@ -174,6 +179,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             .await;
         publisher.abort();
         runner.abort();
+        lease_watcher.abort();
         let _ = recorder_stop.send(());
         if recorder.await.is_err() {
             tracing::error!("the recorder task failed; its file may lack a summary");

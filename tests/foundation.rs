@@ -12,6 +12,8 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
         scenario: None,
         seed: 1,
         sim_speed: 1.0,
+        lease_timeout_s: 10.0,
+        scheduler_needs_acceptance: true,
     }
 }
 

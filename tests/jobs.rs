@@ -19,6 +19,8 @@ fn config(
         scenario,
         seed: 1,
         sim_speed,
+        lease_timeout_s: 10.0,
+        scheduler_needs_acceptance: true,
     }
 }
 
@@ -259,7 +261,7 @@ async fn roles_and_tokens_gate_motion() {
         common::http_auth(server.addr, "POST", "/api/v1/jobs", Some(body), &viewer).await;
     assert_eq!(status, 403, "{resp}");
     assert!(
-        resp.contains("wall-screen") && resp.contains("operator"),
+        resp.contains("wall-screen") && resp.contains("scheduler"),
         "{resp}"
     );
     let (status, _) = common::http_auth(server.addr, "POST", "/api/v1/estop", None, &viewer).await;

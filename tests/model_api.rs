@@ -17,6 +17,8 @@ async fn model_versions_holes_and_audit() {
         scenario: None,
         seed: 1,
         sim_speed: 50.0,
+        lease_timeout_s: 10.0,
+        scheduler_needs_acceptance: true,
     };
     // A first run stores version 1; add version 2 (a measured hole) as a vision update
     // would, then restart so the server works from it.

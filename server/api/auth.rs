@@ -25,29 +25,61 @@ impl Caller {
         }
     }
 
-    /// Refuses (403, audited) unless the caller's role is at least `needed`.
+    /// Refuses (403, audited as `action`) unless the caller's role is at least `needed`;
+    /// `what` says in words what was refused.
     pub async fn require(
         &self,
         state: &AppState,
         needed: Role,
         action: &str,
+        what: &str,
     ) -> Result<(), ApiError> {
         if self.role >= needed {
             return Ok(());
         }
         let message = format!(
-            "{} (role {}) may not {action}: it needs role {} or above",
+            "{} (role {}) may not {what}: it needs role {} or above",
             self.name,
             self.role.as_str(),
             needed.as_str()
         );
-        audit_refusal(state, self.actor(), action, "403 forbidden").await;
-        Err(ApiError::new(StatusCode::FORBIDDEN, "forbidden", message))
+        Err(refuse(
+            state,
+            self.actor(),
+            action,
+            ApiError::new(StatusCode::FORBIDDEN, "forbidden", message),
+        )
+        .await)
     }
+}
+
+/// Audits a refused call (`outcome` = status and code, the message in the details) and
+/// returns its error, for `return Err(refuse(..).await)`.
+pub async fn refuse(state: &AppState, actor: Actor, action: &str, error: ApiError) -> ApiError {
+    let outcome = format!("{} {}", error.status.as_u16(), error.code);
+    audit_refusal_with(
+        state,
+        actor,
+        action,
+        &outcome,
+        serde_json::json!({"message": error.message}),
+    )
+    .await;
+    error
 }
 
 /// Writes a refused call to the audit log (its own failure is logged, not returned).
 pub async fn audit_refusal(state: &AppState, actor: Actor, action: &str, outcome: &str) {
+    audit_refusal_with(state, actor, action, outcome, serde_json::json!({})).await;
+}
+
+async fn audit_refusal_with(
+    state: &AppState,
+    actor: Actor,
+    action: &str,
+    outcome: &str,
+    details: serde_json::Value,
+) {
     let action = action.to_string();
     let outcome = outcome.to_string();
     let result = state
@@ -60,7 +92,7 @@ pub async fn audit_refusal(state: &AppState, actor: Actor, action: &str, outcome
                     action: &action,
                     target: None,
                     outcome: &outcome,
-                    details: serde_json::json!({}),
+                    details,
                 },
             )
         })

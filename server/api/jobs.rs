@@ -1,8 +1,14 @@
-//! Jobs and e-stop over REST: `POST /jobs` (202 with the queued job; an `Idempotency-Key`
-//! header returns the first job on a retry), `GET /jobs` (filters, newest first, cursor
-//! pagination), `GET /jobs/{id}` (with its events), `POST /jobs/{id}/cancel`, and
-//! `POST`/`DELETE /estop` (latch and reset). Motion needs the operator role; every change and
-//! every refusal is audited.
+//! Jobs and e-stop over REST: `POST /jobs` (202 with the job; an `Idempotency-Key` header
+//! returns the first job on a retry), `GET /jobs` (filters, newest first, cursor pagination),
+//! `GET /jobs/{id}` (with its events), `POST /jobs/{id}/cancel`, `POST /jobs/{id}/accept`, and
+//! `POST`/`DELETE /estop` (latch and reset).
+//!
+//! Who may do what: schedulers submit and cancel; a scheduler's job waits in
+//! `waiting_for_operator` until an operator holding the control lease accepts it (unless
+//! `scheduler_needs_acceptance` is off: then it is queued at once, but only while an operator
+//! holds the lease). An operator's motion job needs the lease ([`super::lease`]): it takes a
+//! free lease, and is refused 409 when someone else holds it. E-stop is every operator's.
+//! Every change and every refusal is audited.
 
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
@@ -11,7 +17,8 @@ use axum::{Json, Router};
 use serde::Deserialize;
 use serde_json::{Value, json};
 
-use super::auth::Caller;
+use super::auth::{Caller, refuse};
+use super::lease;
 use super::{ApiError, ApiJson, AppState};
 use crate::store::audit::{self, AuditEntry};
 use crate::store::jobs::{self, JobQuery};
@@ -22,6 +29,7 @@ pub fn router() -> Router<AppState> {
         .route("/jobs", post(submit).get(list))
         .route("/jobs/{id}", get(show))
         .route("/jobs/{id}/cancel", post(cancel))
+        .route("/jobs/{id}/accept", post(accept))
         .route("/estop", post(estop).delete(reset_estop))
 }
 
@@ -33,7 +41,7 @@ struct Submit {
     params: Option<Value>,
 }
 
-async fn audit_ok(
+pub(crate) async fn audit_ok(
     state: &AppState,
     caller: &Caller,
     action: &str,
@@ -60,31 +68,36 @@ async fn audit_ok(
     Ok(())
 }
 
+/// Publishes a job's change on the hub as the runner does (`job_event`).
+pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, message: Option<&str>) {
+    state.runtime.hub.publish(json!({"type": "job_event", "job_id": job.id, "kind": job.kind,
+        "state": job.state, "phase": phase, "message": message.unwrap_or(""), "data": {},
+        "progress": if job.state == "queued" || job.state == "waiting_for_operator" { 0.0 } else { 1.0 }}));
+}
+
+fn job_json(job: &jobs::JobRow) -> Result<Json<Value>, ApiError> {
+    Ok(Json(serde_json::to_value(job).map_err(ApiError::internal)?))
+}
+
 async fn submit(
     caller: Caller,
     State(state): State<AppState>,
     headers: HeaderMap,
-    body: ApiJson<Submit>,
+    body: Result<ApiJson<Submit>, ApiError>,
 ) -> Result<(StatusCode, Json<Value>), ApiError> {
-    let ApiJson(req) = body;
-    // Every kind known today moves the arm.
     caller
-        .require(&state, Role::Operator, "submit a job that moves the arm")
+        .require(&state, Role::Scheduler, "job.submit", "submit jobs")
         .await?;
+    let ApiJson(req) = body?;
     let params = req.params.unwrap_or_else(|| json!({}));
     if let Err(message) = crate::docking::jobs::validate(&state.runtime, &req.kind, &params) {
-        super::auth::audit_refusal(
+        return Err(refuse(
             &state,
             caller.actor(),
             "job.submit",
-            &format!("422 {message}"),
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", message),
         )
-        .await;
-        return Err(ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "invalid_field",
-            message,
-        ));
+        .await);
     }
     let key = match headers.get("idempotency-key") {
         Some(v) => Some(
@@ -100,11 +113,58 @@ async fn submit(
         ),
         None => None,
     };
+    // A retry returns the first job, whatever the lease says now.
+    if let Some(k) = key.clone()
+        && let Some(first) = state.store.call(move |c| jobs::find_by_key(c, &k)).await?
+    {
+        return Ok((StatusCode::ACCEPTED, job_json(&first)?));
+    }
+    let gate = state.lease.gate().await;
+    let first_state = if caller.role == Role::Scheduler {
+        if state.scheduler_needs_acceptance {
+            "waiting_for_operator"
+        } else {
+            // Without acceptance a scheduler's job still runs only under an operator's lease.
+            lease::expire_due(&state).await;
+            if state.lease.lock().holder().is_none() {
+                return Err(refuse(
+                    &state,
+                    caller.actor(),
+                    "job.submit",
+                    ApiError::new(
+                        StatusCode::CONFLICT,
+                        "no_lease",
+                        "no operator holds the control lease, so nobody would supervise this job; \
+                         submit it when an operator holds the lease",
+                    ),
+                )
+                .await);
+            }
+            "queued"
+        }
+    } else {
+        if lease::moves_arm(&req.kind) {
+            lease::claim_for_motion(&state, &caller, "job.submit").await?;
+        }
+        "queued"
+    };
     let (kind, who) = (req.kind.clone(), caller.name.clone());
     let p = params.clone();
     let (job, created) = state
         .store
-        .call(move |c| jobs::insert(c, &kind, &p, &who, key.as_deref(), None))
+        .call(move |c| {
+            jobs::insert_in_state(
+                c,
+                &jobs::NewJob {
+                    kind: &kind,
+                    params: &p,
+                    submitted_by: &who,
+                    idempotency_key: key.as_deref(),
+                    scenario_seed: None,
+                    state: first_state,
+                },
+            )
+        })
         .await?;
     if created {
         audit_ok(
@@ -112,15 +172,26 @@ async fn submit(
             &caller,
             "job.submit",
             format!("job/{}", job.id),
-            json!({"kind": job.kind, "params": params}),
+            json!({"kind": job.kind, "params": params, "state": job.state}),
         )
         .await?;
-        state.runtime.enqueue(job.id);
+        if job.state == "queued" {
+            if lease::moves_arm(&job.kind) {
+                state.lease.lock().add_job(job.id);
+            }
+            state.runtime.enqueue(job.id);
+        } else {
+            let message = "waiting for an operator holding the control lease to accept it";
+            let id = job.id;
+            state
+                .store
+                .call(move |c| jobs::add_event(c, id, "submitted", message, &json!({})))
+                .await?;
+            publish_job_event(&state, &job, "submitted", Some(message));
+        }
     }
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(serde_json::to_value(&job).map_err(ApiError::internal)?),
-    ))
+    drop(gate);
+    Ok((StatusCode::ACCEPTED, job_json(&job)?))
 }
 
 #[derive(Debug, Deserialize)]
@@ -207,40 +278,37 @@ async fn cancel(
     State(state): State<AppState>,
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
 ) -> Result<Json<Value>, ApiError> {
-    let Path(id) = id?;
     caller
-        .require(&state, Role::Scheduler, "cancel a job")
+        .require(&state, Role::Scheduler, "job.cancel", "cancel jobs")
         .await?;
+    let Path(id) = id?;
     let Some(job) = state.store.call(move |c| jobs::get(c, id)).await? else {
         return Err(ApiError::not_found(format!("no job {id}")));
     };
-    match job.state.as_str() {
-        "queued" => {
-            let who = caller.name.clone();
-            state
-                .store
-                .call(move |c| {
-                    jobs::finish(
-                        c,
-                        id,
-                        "cancelled",
-                        Some(&format!("cancelled by {who} before it started")),
-                        None,
-                    )?;
-                    jobs::add_event(c, id, "finished", "cancelled before it started", &json!({}))
-                })
-                .await?;
-        }
-        "running" | "waiting_for_operator" => {
-            state.runtime.cancel(id);
-        }
-        other => {
-            return Err(ApiError::new(
+    let who = caller.name.clone();
+    // Not started: cancelled in one statement; running: the runner stops the arm.
+    let cancelled = state
+        .store
+        .call(move |c| {
+            jobs::cancel_unstarted(c, id, &format!("cancelled by {who} before it started"))
+        })
+        .await?;
+    if let Some(done) = &cancelled {
+        publish_job_event(&state, done, "finished", done.reason.as_deref());
+    } else if !state.runtime.cancel(id) {
+        let now = state.store.call(move |c| jobs::get(c, id)).await?;
+        let now_state = now.map(|j| j.state).unwrap_or(job.state.clone());
+        return Err(refuse(
+            &state,
+            caller.actor(),
+            "job.cancel",
+            ApiError::new(
                 StatusCode::CONFLICT,
                 "conflict",
-                format!("job {id} is already {other}"),
-            ));
-        }
+                format!("job {id} is already {now_state}"),
+            ),
+        )
+        .await);
     }
     audit_ok(
         &state,
@@ -250,12 +318,73 @@ async fn cancel(
         json!({"was": job.state}),
     )
     .await?;
-    Ok(Json(json!({"id": id, "cancel": "requested"})))
+    Ok(Json(
+        json!({"id": id, "cancel": if cancelled.is_some() { "done" } else { "requested" }}),
+    ))
+}
+
+async fn accept(
+    caller: Caller,
+    State(state): State<AppState>,
+    id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
+) -> Result<Json<Value>, ApiError> {
+    caller
+        .require(
+            &state,
+            Role::Operator,
+            "job.accept",
+            "accept a scheduler's job",
+        )
+        .await?;
+    let Path(id) = id?;
+    let _gate = state.lease.gate().await;
+    let Some(job) = state.store.call(move |c| jobs::get(c, id)).await? else {
+        return Err(ApiError::not_found(format!("no job {id}")));
+    };
+    let not_waiting = || {
+        ApiError::new(
+            StatusCode::CONFLICT,
+            "conflict",
+            format!(
+                "job {id} is {}: only a scheduler's job waiting for acceptance can be accepted",
+                job.state
+            ),
+        )
+    };
+    if job.state != "waiting_for_operator" || job.started.is_some() {
+        return Err(refuse(&state, caller.actor(), "job.accept", not_waiting()).await);
+    }
+    if lease::moves_arm(&job.kind) {
+        lease::claim_for_motion(&state, &caller, "job.accept").await?;
+    }
+    let who = caller.name.clone();
+    let Some(accepted) = state.store.call(move |c| jobs::accept(c, id, &who)).await? else {
+        return Err(refuse(&state, caller.actor(), "job.accept", not_waiting()).await);
+    };
+    audit_ok(
+        &state,
+        &caller,
+        "job.accept",
+        format!("job/{id}"),
+        json!({"kind": accepted.kind, "submitted_by": accepted.submitted_by}),
+    )
+    .await?;
+    if lease::moves_arm(&accepted.kind) {
+        state.lease.lock().add_job(id);
+    }
+    state.runtime.enqueue(id);
+    publish_job_event(
+        &state,
+        &accepted,
+        "accepted",
+        Some(&format!("accepted by {}", caller.name)),
+    );
+    job_json(&accepted)
 }
 
 async fn estop(caller: Caller, State(state): State<AppState>) -> Result<Json<Value>, ApiError> {
     caller
-        .require(&state, Role::Operator, "press e-stop")
+        .require(&state, Role::Operator, "estop", "press e-stop")
         .await?;
     let job = state.runtime.current_job();
     state.runtime.estop(&caller.name);
@@ -277,8 +406,14 @@ async fn reset_estop(
     State(state): State<AppState>,
 ) -> Result<Json<Value>, ApiError> {
     caller
-        .require(&state, Role::Operator, "reset e-stop")
+        .require(&state, Role::Operator, "estop.reset", "reset the e-stop")
         .await?;
+    // Resetting re-enables motion: not while someone else holds the lease.
+    {
+        let _gate = state.lease.gate().await;
+        lease::expire_due(&state).await;
+    }
+    lease::check_not_held_by_other(&state, &caller, "estop.reset").await?;
     let was = state.runtime.reset_estop(&caller.name);
     audit_ok(
         &state,

@@ -2,10 +2,12 @@
 //! calls on the store (and later the docking layer) and back; each resource module exposes its
 //! own `router()`.
 
+pub mod audit;
 pub mod auth;
 pub mod error;
 pub mod health;
 pub mod jobs;
+pub mod lease;
 pub mod model;
 pub mod scene;
 pub mod static_files;
@@ -33,13 +35,19 @@ pub struct AppState {
     /// `"sim"` or `"serial"`.
     pub hardware: &'static str,
     pub runtime: std::sync::Arc<crate::docking::Runtime>,
+    /// The control lease (who may command motion).
+    pub lease: std::sync::Arc<lease::Lease>,
+    /// Whether a scheduler's jobs wait for the lease holder to accept them.
+    pub scheduler_needs_acceptance: bool,
 }
 
 /// The whole HTTP application.
 pub fn app(state: AppState) -> Router {
     let api = Router::new()
+        .merge(audit::router())
         .merge(health::router())
         .merge(jobs::router())
+        .merge(lease::router())
         .merge(model::router())
         .merge(scene::router())
         .merge(stream::router())

@@ -1,7 +1,7 @@
-//! The tubesheet model and the audit log, read-only: `GET /model` (current version: plane with
+//! The tubesheet model, read-only: `GET /model` (current version: plane with
 //! covariance, hole counts by status), `GET /model/versions` (history, cursor), `GET
 //! /model/holes?status=&rows=&cols=` and `GET /model/holes/{row}/{col}` (estimate, covariance,
-//! status, and the versions that changed it), `GET /audit` (filters, cursor). Viewer role.
+//! status, and the versions that changed it). Viewer role.
 
 use axum::extract::{Path, Query, State};
 use axum::http::StatusCode;
@@ -13,7 +13,6 @@ use serde_json::{Value, json};
 use super::auth::Caller;
 use super::{ApiError, AppState};
 use crate::engine::geometry::HoleId;
-use crate::store::audit::{self, AuditQuery};
 use crate::store::models;
 
 pub fn router() -> Router<AppState> {
@@ -22,7 +21,6 @@ pub fn router() -> Router<AppState> {
         .route("/model/versions", get(versions))
         .route("/model/holes", get(holes))
         .route("/model/holes/{row}/{col}", get(hole))
-        .route("/audit", get(audit_log))
 }
 
 fn invalid(message: String) -> ApiError {
@@ -203,37 +201,4 @@ async fn hole(
     h["history"] = json!(history);
     h["model_version"] = json!(m.version);
     Ok(Json(h))
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct AuditParams {
-    action: Option<String>,
-    actor: Option<String>,
-    since_ms: Option<i64>,
-    until_ms: Option<i64>,
-    cursor: Option<i64>,
-    limit: Option<usize>,
-}
-
-async fn audit_log(
-    _caller: Caller,
-    State(state): State<AppState>,
-    q: Result<Query<AuditParams>, axum::extract::rejection::QueryRejection>,
-) -> Result<Json<Value>, ApiError> {
-    let Query(q) = q?;
-    let limit = page_limit(q.limit)?;
-    let query = AuditQuery {
-        action: q.action,
-        actor: q.actor,
-        since_ms: q.since_ms,
-        until_ms: q.until_ms,
-        after_id: q.cursor,
-        limit,
-    };
-    let rows = state.store.call(move |c| audit::query(c, &query)).await?;
-    let next = (rows.len() == limit)
-        .then(|| rows.last().map(|r| r.id))
-        .flatten();
-    Ok(Json(json!({"entries": rows, "next_cursor": next})))
 }

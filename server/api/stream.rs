@@ -62,9 +62,11 @@ async fn authenticate(socket: &mut WebSocket, state: &AppState) -> Option<super:
 }
 
 async fn serve_client(mut socket: WebSocket, state: AppState) {
-    if authenticate(&mut socket, &state).await.is_none() {
+    let Some(caller) = authenticate(&mut socket, &state).await else {
         return;
-    }
+    };
+    // While this stream is open it is its token's connection (it keeps a lease alive).
+    let _presence = state.lease.presence(&caller.name);
     let runtime = state.runtime.clone();
     let mut rx = runtime.hub.subscribe();
     if socket

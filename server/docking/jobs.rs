@@ -91,6 +91,8 @@ pub struct JobState {
     current: Mutex<Option<(i64, Arc<AtomicBool>)>>,
     /// Who pressed e-stop, while it is latched.
     estop: Mutex<Option<String>>,
+    /// Why the running job was aborted ([`Runtime::abort`]), with its id.
+    abort: Mutex<Option<(i64, String)>>,
     scene: Mutex<Option<(u64, Arc<CollisionScene>)>>,
 }
 
@@ -102,6 +104,7 @@ impl JobState {
             rx: Mutex::new(Some(rx)),
             current: Mutex::new(None),
             estop: Mutex::new(None),
+            abort: Mutex::new(None),
             scene: Mutex::new(None),
         }
     }
@@ -162,6 +165,34 @@ impl Runtime {
             return true;
         }
         false
+    }
+
+    /// Stops job `id` if it is the one running and fails it with `reason`: like a cancel (the
+    /// arm stops at the next control step, no latch), but the job ends `failed`. Returns
+    /// whether it was running. The API's control lease uses it when motion loses its operator.
+    pub fn abort(&self, id: i64, reason: String) -> bool {
+        let current = lock(&self.jobs.current);
+        if let Some((running, flag)) = current.as_ref()
+            && *running == id
+        {
+            *lock(&self.jobs.abort) = Some((id, reason));
+            flag.store(true, Ordering::SeqCst);
+            self.hardware.arm.stop();
+            return true;
+        }
+        false
+    }
+
+    /// The abort reason recorded for job `id`, taken.
+    fn take_abort(&self, id: i64) -> Option<String> {
+        let mut abort = lock(&self.jobs.abort);
+        match abort.take() {
+            Some((job, reason)) if job == id => Some(reason),
+            other => {
+                *abort = other;
+                None
+            }
+        }
     }
 
     /// The collision scene of the current model version (built once per version).
@@ -282,6 +313,10 @@ impl Runtime {
             JobSpec::Move { joints_rad } => self.run_move(store, id, joints_rad, &cancel).await,
         };
         *lock(&self.jobs.current) = None;
+        // A cancel or abort that came after the motion ended still stopped the arm: clear it.
+        if cancel.load(Ordering::SeqCst) && self.estopped_by().is_none() {
+            self.hardware.arm.reset_stop();
+        }
         match outcome {
             Ok(Ok(result)) => {
                 self.finish(store, id, &kind, "succeeded", None, Some(result))
@@ -384,6 +419,16 @@ impl Runtime {
                             joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
                         ),
                     )))
+                } else if let Some(reason) = self.take_abort(id) {
+                    self.hardware.arm.reset_stop();
+                    Ok(Err((
+                        "failed",
+                        format!(
+                            "{reason}; the arm stopped at {:.2} s at {:?} deg",
+                            t_s,
+                            joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
+                        ),
+                    )))
                 } else if cancel.load(Ordering::SeqCst) {
                     self.hardware.arm.reset_stop();
                     Ok(Err((
@@ -396,6 +441,14 @@ impl Runtime {
                         "the arm stopped before the end of the move".to_string(),
                     )))
                 }
+            }
+            // Stopped before the motion began (a cancel or abort during the check).
+            Err(_) if self.estopped_by().is_none() && cancel.load(Ordering::SeqCst) => {
+                self.hardware.arm.reset_stop();
+                Ok(Err(match self.take_abort(id) {
+                    Some(reason) => ("failed", format!("{reason}; the arm did not move")),
+                    None => ("cancelled", "cancelled before the arm moved".to_string()),
+                }))
             }
             Err(e) => Ok(Err(("failed", format!("the arm refused the move: {e}")))),
         }

@@ -1,5 +1,6 @@
 //! The audit log: every state-changing action goes through [`record`], and so does every
-//! refused one (with its outcome). Rows are never updated or deleted.
+//! refused one (with its outcome: `ok`, or the status and code of the refusal, e.g.
+//! `409 lease_held`). Rows are never updated or deleted.
 
 use rusqlite::{Connection, params};
 use serde::Serialize;
@@ -80,9 +81,27 @@ pub struct AuditQuery {
     pub actor: Option<String>,
     pub since_ms: Option<i64>,
     pub until_ms: Option<i64>,
+    /// `Some(true)`: only refused calls (outcome other than `ok`); `Some(false)`: only `ok`.
+    pub refused: Option<bool>,
     /// Only rows with an id greater than this (cursor pagination).
     pub after_id: Option<i64>,
+    /// Only rows with an id at most this (an export's end, fixed when it starts).
+    pub up_to_id: Option<i64>,
     pub limit: usize,
+}
+
+/// The newest entry's id (0 when the log is empty).
+pub fn last_id(conn: &Connection) -> Result<i64, StoreError> {
+    Ok(
+        conn.query_row("SELECT coalesce(max(id), 0) FROM audit_log", [], |r| {
+            r.get(0)
+        })?,
+    )
+}
+
+/// How many entries there are.
+pub fn count(conn: &Connection) -> Result<i64, StoreError> {
+    Ok(conn.query_row("SELECT count(*) FROM audit_log", [], |r| r.get(0))?)
 }
 
 /// Reads entries in id order.
@@ -91,6 +110,7 @@ pub fn query(conn: &Connection, q: &AuditQuery) -> Result<Vec<AuditRow>, StoreEr
         "SELECT id, t_ms, {}, actor, role, action, target, outcome, details FROM audit_log
          WHERE (?1 IS NULL OR action = ?1) AND (?2 IS NULL OR actor = ?2)
            AND (?3 IS NULL OR t_ms >= ?3) AND (?4 IS NULL OR t_ms < ?4) AND (?5 IS NULL OR id > ?5)
+           AND (?7 IS NULL OR (outcome <> 'ok') = ?7) AND (?8 IS NULL OR id <= ?8)
          ORDER BY id LIMIT ?6",
         iso_sql("t_ms")
     );
@@ -102,7 +122,9 @@ pub fn query(conn: &Connection, q: &AuditQuery) -> Result<Vec<AuditRow>, StoreEr
             q.since_ms,
             q.until_ms,
             q.after_id,
-            q.limit as i64
+            q.limit as i64,
+            q.refused,
+            q.up_to_id
         ],
         |r| {
             let details: String = r.get(8)?;

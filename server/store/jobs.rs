@@ -77,30 +77,118 @@ pub fn insert(
     idempotency_key: Option<&str>,
     scenario_seed: Option<i64>,
 ) -> Result<(JobRow, bool), StoreError> {
-    if let Some(key) = idempotency_key
-        && let Some(id) = conn
-            .query_row(
-                "SELECT id FROM jobs WHERE idempotency_key = ?1",
-                [key],
-                |r| r.get::<_, i64>(0),
-            )
-            .optional()?
+    insert_in_state(
+        conn,
+        &NewJob {
+            kind,
+            params,
+            submitted_by,
+            idempotency_key,
+            scenario_seed,
+            state: "queued",
+        },
+    )
+}
+
+/// A job to insert.
+#[derive(Debug, Clone, Copy)]
+pub struct NewJob<'a> {
+    pub kind: &'a str,
+    pub params: &'a serde_json::Value,
+    pub submitted_by: &'a str,
+    pub idempotency_key: Option<&'a str>,
+    pub scenario_seed: Option<i64>,
+    /// `queued`, or `waiting_for_operator` (a scheduler's job waiting for acceptance).
+    pub state: &'a str,
+}
+
+/// Inserts a job in its first state, or returns the existing one with the same idempotency
+/// key (and `false`).
+pub fn insert_in_state(conn: &Connection, job: &NewJob<'_>) -> Result<(JobRow, bool), StoreError> {
+    if let Some(key) = job.idempotency_key
+        && let Some(existing) = find_by_key(conn, key)?
     {
-        return Ok((
-            get(conn, id)?.ok_or_else(|| StoreError::Worker("job vanished".into()))?,
-            false,
-        ));
+        return Ok((existing, false));
     }
     conn.execute(
         "INSERT INTO jobs (kind, state, params, submitted_by, idempotency_key, scenario_seed, created_ms)
-         VALUES (?1, 'queued', ?2, ?3, ?4, ?5, ?6)",
-        params![kind, params.to_string(), submitted_by, idempotency_key, scenario_seed, now_ms()],
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+        params![
+            job.kind,
+            job.state,
+            job.params.to_string(),
+            job.submitted_by,
+            job.idempotency_key,
+            job.scenario_seed,
+            now_ms()
+        ],
     )?;
     let id = conn.last_insert_rowid();
     Ok((
         get(conn, id)?.ok_or_else(|| StoreError::Worker("job vanished".into()))?,
         true,
     ))
+}
+
+/// The job submitted with this idempotency key.
+pub fn find_by_key(conn: &Connection, key: &str) -> Result<Option<JobRow>, StoreError> {
+    let sql = format!("SELECT {} FROM jobs WHERE idempotency_key = ?1", columns());
+    Ok(conn.query_row(&sql, [key], row).optional()?)
+}
+
+/// Cancels a job that has not started (queued, or waiting for acceptance), with the reason as
+/// an event. Returns the cancelled job, or `None` when it was not in such a state (nothing
+/// changed). One statement, so a runner starting it at the same moment cannot be overruled.
+pub fn cancel_unstarted(
+    conn: &Connection,
+    id: i64,
+    reason: &str,
+) -> Result<Option<JobRow>, StoreError> {
+    let changed = conn.execute(
+        "UPDATE jobs SET state = 'cancelled', reason = ?2, finished_ms = ?3
+         WHERE id = ?1 AND state IN ('queued', 'waiting_for_operator') AND started_ms IS NULL",
+        params![id, reason, now_ms()],
+    )?;
+    if changed == 0 {
+        return Ok(None);
+    }
+    add_event(conn, id, "finished", reason, &serde_json::json!({}))?;
+    get(conn, id)
+}
+
+/// Accepts a scheduler's job waiting for an operator: it becomes `queued`, with an event
+/// naming who accepted it. `None` when it was not waiting (nothing changed).
+pub fn accept(conn: &Connection, id: i64, by: &str) -> Result<Option<JobRow>, StoreError> {
+    let changed = conn.execute(
+        "UPDATE jobs SET state = 'queued'
+         WHERE id = ?1 AND state = 'waiting_for_operator' AND started_ms IS NULL",
+        params![id],
+    )?;
+    if changed == 0 {
+        return Ok(None);
+    }
+    add_event(
+        conn,
+        id,
+        "accepted",
+        &format!("accepted by {by}"),
+        &serde_json::json!({"by": by}),
+    )?;
+    get(conn, id)
+}
+
+/// Of `ids`, those queued or running (or waiting), in id order.
+pub fn unfinished(conn: &Connection, ids: &[i64]) -> Result<Vec<i64>, StoreError> {
+    let mut stmt = conn.prepare(
+        "SELECT state FROM jobs WHERE id = ?1 AND state IN ('queued', 'running', 'waiting_for_operator')",
+    )?;
+    let mut out = Vec::new();
+    for &id in ids {
+        if stmt.exists([id])? {
+            out.push(id);
+        }
+    }
+    Ok(out)
 }
 
 pub fn get(conn: &Connection, id: i64) -> Result<Option<JobRow>, StoreError> {

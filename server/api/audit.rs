@@ -1,0 +1,293 @@
+//! The audit log over REST, read-only (viewer role): `GET /audit` (filters by action, actor,
+//! time range and refusal; oldest first; cursor pagination) and `GET /audit/export` (the same
+//! filters, the whole selection as CSV or JSON lines, streamed page by page so a long log never
+//! sits in memory). An export ends at the newest entry that existed when it started.
+
+use axum::body::{Body, Bytes};
+use axum::extract::{Query, State};
+use axum::http::{StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use axum::{Json, Router};
+use serde::{Deserialize, Serialize};
+
+use super::auth::Caller;
+use super::{ApiError, AppState};
+use crate::store::audit::{self, AuditQuery, AuditRow};
+
+pub fn router() -> Router<AppState> {
+    Router::new()
+        .route("/audit", get(list))
+        .route("/audit/export", get(export))
+}
+
+/// Filters shared by the list and the export.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct AuditFilter {
+    /// Only this action, e.g. `job.submit`, `lease.take_over`.
+    pub action: Option<String>,
+    /// Only this actor (a token name, `cli`, `system` or `anonymous`).
+    pub actor: Option<String>,
+    /// Only entries at or after this time, ms since the epoch.
+    pub since_ms: Option<i64>,
+    /// Only entries before this time, ms since the epoch.
+    pub until_ms: Option<i64>,
+    /// `true`: only refused calls; `false`: only the ones that went through.
+    pub refused: Option<bool>,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ListParams {
+    #[serde(flatten)]
+    filter: AuditFilter,
+    /// The previous page's `next_cursor`.
+    cursor: Option<i64>,
+    /// 1..1000, default 100.
+    limit: Option<usize>,
+}
+
+/// A page of the log.
+#[derive(Debug, Serialize)]
+pub struct AuditPage {
+    pub entries: Vec<AuditRow>,
+    /// Pass as `cursor` for the next page; `null` on the last.
+    pub next_cursor: Option<i64>,
+}
+
+fn invalid(message: String) -> ApiError {
+    ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", message)
+}
+
+fn check(filter: &AuditFilter) -> Result<(), ApiError> {
+    if let (Some(a), Some(b)) = (filter.since_ms, filter.until_ms)
+        && a > b
+    {
+        return Err(invalid(format!(
+            "since_ms ({a}) is after until_ms ({b}): the range is empty"
+        )));
+    }
+    Ok(())
+}
+
+fn query(filter: &AuditFilter, after_id: Option<i64>, limit: usize) -> AuditQuery {
+    AuditQuery {
+        action: filter.action.clone(),
+        actor: filter.actor.clone(),
+        since_ms: filter.since_ms,
+        until_ms: filter.until_ms,
+        refused: filter.refused,
+        after_id,
+        up_to_id: None,
+        limit,
+    }
+}
+
+async fn list(
+    _caller: Caller,
+    State(state): State<AppState>,
+    q: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
+) -> Result<Json<AuditPage>, ApiError> {
+    let Query(q) = q?;
+    check(&q.filter)?;
+    let limit = q.limit.unwrap_or(100);
+    if !(1..=1000).contains(&limit) {
+        return Err(invalid(format!("limit: must be 1..1000 (got {limit})")));
+    }
+    let query = query(&q.filter, q.cursor, limit);
+    let entries = state.store.call(move |c| audit::query(c, &query)).await?;
+    let next_cursor = (entries.len() == limit)
+        .then(|| entries.last().map(|r| r.id))
+        .flatten();
+    Ok(Json(AuditPage {
+        entries,
+        next_cursor,
+    }))
+}
+
+/// An export's format.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ExportFormat {
+    /// One JSON object per line, the entries as `GET /audit` gives them.
+    #[default]
+    Jsonl,
+    /// RFC 4180 CSV with a header row; `details` is a JSON text cell.
+    Csv,
+}
+
+#[derive(Debug, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct ExportParams {
+    #[serde(flatten)]
+    filter: AuditFilter,
+    /// `jsonl` (default) or `csv`.
+    #[serde(default)]
+    format: ExportFormat,
+}
+
+/// Entries read per database call while exporting.
+const EXPORT_PAGE: usize = 500;
+
+/// The CSV header row.
+pub const CSV_HEADER: &str = "id,time,t_ms,actor,role,action,target,outcome,details\r\n";
+
+/// One CSV cell: quoted when it holds a comma, quote or line break (quotes doubled).
+fn csv_cell(out: &mut String, text: &str) {
+    if text.contains([',', '"', '\n', '\r']) {
+        out.push('"');
+        out.push_str(&text.replace('"', "\"\""));
+        out.push('"');
+    } else {
+        out.push_str(text);
+    }
+}
+
+/// One entry as a CSV record (CRLF-terminated).
+pub fn csv_row(r: &AuditRow) -> String {
+    let mut out = String::new();
+    let details = r.details.to_string();
+    let cells: [&str; 9] = [
+        &r.id.to_string(),
+        &r.time,
+        &r.t_ms.to_string(),
+        &r.actor,
+        r.role.as_deref().unwrap_or(""),
+        &r.action,
+        r.target.as_deref().unwrap_or(""),
+        &r.outcome,
+        &details,
+    ];
+    for (i, cell) in cells.iter().enumerate() {
+        if i > 0 {
+            out.push(',');
+        }
+        csv_cell(&mut out, cell);
+    }
+    out.push_str("\r\n");
+    out
+}
+
+fn render(format: ExportFormat, rows: &[AuditRow]) -> Result<String, serde_json::Error> {
+    let mut out = String::new();
+    for r in rows {
+        match format {
+            ExportFormat::Csv => out.push_str(&csv_row(r)),
+            ExportFormat::Jsonl => {
+                out.push_str(&serde_json::to_string(r)?);
+                out.push('\n');
+            }
+        }
+    }
+    Ok(out)
+}
+
+async fn export(
+    _caller: Caller,
+    State(state): State<AppState>,
+    q: Result<Query<ExportParams>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let Query(q) = q?;
+    check(&q.filter)?;
+    let format = q.format;
+    let end = state.store.call(audit::last_id).await?;
+    let store = state.store.clone();
+    let filter = q.filter;
+    // (cursor, header sent, finished)
+    let pages = futures_util::stream::unfold(
+        (None::<i64>, false, false),
+        move |(cursor, header_sent, finished)| {
+            let store = store.clone();
+            let filter = filter.clone();
+            async move {
+                if finished {
+                    return None;
+                }
+                if !header_sent && format == ExportFormat::Csv {
+                    return Some((Ok(Bytes::from(CSV_HEADER)), (cursor, true, false)));
+                }
+                let mut query = query(&filter, cursor, EXPORT_PAGE);
+                query.up_to_id = Some(end);
+                let rows = match store.call(move |c| audit::query(c, &query)).await {
+                    Ok(rows) => rows,
+                    Err(e) => {
+                        // The status is sent already: end the body short, and say why in the log.
+                        tracing::error!(error = %e, "audit export stopped by a database error");
+                        return Some((
+                            Err(std::io::Error::other(e.to_string())),
+                            (cursor, true, true),
+                        ));
+                    }
+                };
+                if rows.is_empty() {
+                    return None;
+                }
+                let last = rows.last().map(|r| r.id);
+                let done = rows.len() < EXPORT_PAGE;
+                match render(format, &rows) {
+                    Ok(text) => Some((Ok(Bytes::from(text)), (last, true, done))),
+                    Err(e) => Some((
+                        Err(std::io::Error::other(e.to_string())),
+                        (last, true, true),
+                    )),
+                }
+            }
+        },
+    );
+    let (content_type, name) = match format {
+        ExportFormat::Csv => ("text/csv; charset=utf-8", "audit.csv"),
+        ExportFormat::Jsonl => ("application/jsonl", "audit.jsonl"),
+    };
+    Ok((
+        [
+            (header::CONTENT_TYPE, content_type.to_string()),
+            (
+                header::CONTENT_DISPOSITION,
+                format!("attachment; filename=\"{name}\""),
+            ),
+        ],
+        Body::from_stream(pages),
+    )
+        .into_response())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn row(target: Option<&str>, details: serde_json::Value) -> AuditRow {
+        AuditRow {
+            id: 3,
+            t_ms: 1_700_000_000_000,
+            time: "2023-11-14T22:13:20.000Z".into(),
+            actor: "alice".into(),
+            role: Some("operator".into()),
+            action: "job.submit".into(),
+            target: target.map(str::to_string),
+            outcome: "ok".into(),
+            details,
+        }
+    }
+
+    #[test]
+    fn csv_quotes_only_what_needs_it() {
+        let r = row(
+            Some("job/1"),
+            serde_json::json!({"kind": "move", "note": "a \"b\""}),
+        );
+        assert_eq!(
+            csv_row(&r),
+            "3,2023-11-14T22:13:20.000Z,1700000000000,alice,operator,job.submit,job/1,ok,\
+             \"{\"\"kind\"\":\"\"move\"\",\"\"note\"\":\"\"a \\\"\"b\\\"\"\"\"}\"\r\n"
+        );
+        let plain = row(None, serde_json::json!(1));
+        assert_eq!(
+            csv_row(&plain),
+            "3,2023-11-14T22:13:20.000Z,1700000000000,alice,operator,job.submit,,ok,1\r\n"
+        );
+        let mut cell = String::new();
+        csv_cell(&mut cell, "two\nlines");
+        assert_eq!(cell, "\"two\nlines\"");
+    }
+}
