@@ -37,11 +37,16 @@ pub struct AuditFilter {
     pub refused: Option<bool>,
 }
 
+// The filters are spelled out in each query struct: serde's `flatten` neither denies unknown
+// keys nor parses numbers from a query string.
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ListParams {
-    #[serde(flatten)]
-    filter: AuditFilter,
+    action: Option<String>,
+    actor: Option<String>,
+    since_ms: Option<i64>,
+    until_ms: Option<i64>,
+    refused: Option<bool>,
     /// The previous page's `next_cursor`.
     cursor: Option<i64>,
     /// 1..1000, default 100.
@@ -90,12 +95,19 @@ async fn list(
     q: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Json<AuditPage>, ApiError> {
     let Query(q) = q?;
-    check(&q.filter)?;
+    let filter = AuditFilter {
+        action: q.action,
+        actor: q.actor,
+        since_ms: q.since_ms,
+        until_ms: q.until_ms,
+        refused: q.refused,
+    };
+    check(&filter)?;
     let limit = q.limit.unwrap_or(100);
     if !(1..=1000).contains(&limit) {
         return Err(invalid(format!("limit: must be 1..1000 (got {limit})")));
     }
-    let query = query(&q.filter, q.cursor, limit);
+    let query = query(&filter, q.cursor, limit);
     let entries = state.store.call(move |c| audit::query(c, &query)).await?;
     let next_cursor = (entries.len() == limit)
         .then(|| entries.last().map(|r| r.id))
@@ -120,8 +132,11 @@ pub enum ExportFormat {
 #[derive(Debug, Deserialize)]
 #[serde(deny_unknown_fields)]
 struct ExportParams {
-    #[serde(flatten)]
-    filter: AuditFilter,
+    action: Option<String>,
+    actor: Option<String>,
+    since_ms: Option<i64>,
+    until_ms: Option<i64>,
+    refused: Option<bool>,
     /// `jsonl` (default) or `csv`.
     #[serde(default)]
     format: ExportFormat,
@@ -189,11 +204,17 @@ async fn export(
     q: Result<Query<ExportParams>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
-    check(&q.filter)?;
+    let filter = AuditFilter {
+        action: q.action,
+        actor: q.actor,
+        since_ms: q.since_ms,
+        until_ms: q.until_ms,
+        refused: q.refused,
+    };
+    check(&filter)?;
     let format = q.format;
     let end = state.store.call(audit::last_id).await?;
     let store = state.store.clone();
-    let filter = q.filter;
     // (cursor, header sent, finished)
     let pages = futures_util::stream::unfold(
         (None::<i64>, false, false),

@@ -1,7 +1,7 @@
 //! Jobs and e-stop over REST: `POST /jobs` (202 with the job; an `Idempotency-Key` header
 //! returns the first job on a retry), `GET /jobs` (filters, newest first, cursor pagination),
 //! `GET /jobs/{id}` (with its events), `POST /jobs/{id}/cancel`, `POST /jobs/{id}/accept`, and
-//! `POST`/`DELETE /estop` (latch and reset).
+//! `GET`/`POST`/`DELETE /estop` (state, latch and reset).
 //!
 //! Who may do what: schedulers submit and cancel; a scheduler's job waits in
 //! `waiting_for_operator` until an operator holding the control lease accepts it (unless
@@ -30,7 +30,7 @@ pub fn router() -> Router<AppState> {
         .route("/jobs/{id}", get(show))
         .route("/jobs/{id}/cancel", post(cancel))
         .route("/jobs/{id}/accept", post(accept))
-        .route("/estop", post(estop).delete(reset_estop))
+        .route("/estop", get(estop_state).post(estop).delete(reset_estop))
 }
 
 #[derive(Debug, Deserialize)]
@@ -380,6 +380,11 @@ async fn accept(
         Some(&format!("accepted by {}", caller.name)),
     );
     job_json(&accepted)
+}
+
+async fn estop_state(_caller: Caller, State(state): State<AppState>) -> Json<Value> {
+    let by = state.runtime.estopped_by();
+    Json(json!({"latched": by.is_some(), "by": by}))
 }
 
 async fn estop(caller: Caller, State(state): State<AppState>) -> Result<Json<Value>, ApiError> {
