@@ -115,6 +115,8 @@ const MOVE: &str = r#"{"kind":"move","params":{"joints_deg":[10,-30,60,0,60,0]}}
 fn routes() -> Vec<Route> {
     vec![
         public("/api/v1/health", 200),
+        public("/api/v1/openapi.json", 200),
+        public("/api/v1/docs", 200),
         public("/", 200),
         public("/api/v1/no-such-route", 404),
         read("/api/v1/scene"),
@@ -490,4 +492,32 @@ async fn every_route_for_every_caller_with_the_lease_free() {
 #[tokio::test]
 async fn every_route_for_every_caller_with_the_lease_held_by_another_operator() {
     run_matrix(true).await;
+}
+
+/// The matrix covers every operation of the OpenAPI document (the stream, a WebSocket, is
+/// checked by `stream_answer` instead), and names no route the document lacks.
+#[test]
+fn the_matrix_covers_every_documented_route() {
+    let doc = serde_json::to_value(tubedock::api::openapi::document()).unwrap();
+    let mut documented = std::collections::BTreeSet::new();
+    for (path, item) in doc["paths"].as_object().unwrap() {
+        for method in item.as_object().unwrap().keys() {
+            if path != "/api/v1/stream" {
+                documented.insert(format!("{} {path}", method.to_uppercase()));
+            }
+        }
+    }
+    let in_matrix: std::collections::BTreeSet<String> = routes()
+        .iter()
+        .filter(|r| r.path.starts_with("/api/v1/") && r.path != "/api/v1/no-such-route")
+        .map(|r| {
+            let path = r.path.split('?').next().unwrap();
+            let path = path
+                .replace("{W1}", "{id}")
+                .replace("{W2}", "{id}")
+                .replace("{HOLE}", "{row}/{col}");
+            format!("{} {path}", r.method)
+        })
+        .collect();
+    assert_eq!(in_matrix, documented);
 }

@@ -3,22 +3,25 @@
 //! filters, the whole selection as CSV or JSON lines, streamed page by page so a long log never
 //! sits in memory). An export ends at the newest entry that existed when it started.
 
+use axum::Json;
 use axum::body::{Body, Bytes};
 use axum::extract::{Query, State};
 use axum::http::{StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
-use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::auth::Caller;
+use super::openapi::ErrorBody;
 use super::{ApiError, AppState};
 use crate::store::audit::{self, AuditQuery, AuditRow};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/audit", get(list))
-        .route("/audit/export", get(export))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list))
+        .routes(routes!(export))
 }
 
 /// Filters shared by the list and the export.
@@ -39,22 +42,29 @@ pub struct AuditFilter {
 
 // The filters are spelled out in each query struct: serde's `flatten` neither denies unknown
 // keys nor parses numbers from a query string.
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ListParams {
+    /// Only this action, e.g. `job.submit`, `lease.take_over`.
     action: Option<String>,
+    /// Only this actor (a token name, `cli`, `system` or `anonymous`).
     actor: Option<String>,
+    /// Only entries at or after this time, ms since the epoch.
     since_ms: Option<i64>,
+    /// Only entries before this time, ms since the epoch.
     until_ms: Option<i64>,
+    /// `true`: only refused calls; `false`: only the ones that went through.
     refused: Option<bool>,
     /// The previous page's `next_cursor`.
     cursor: Option<i64>,
-    /// 1..1000, default 100.
+    /// Page size, 1..1000 (default 100).
+    #[param(minimum = 1, maximum = 1000)]
     limit: Option<usize>,
 }
 
 /// A page of the log.
-#[derive(Debug, Serialize)]
+#[derive(Debug, Serialize, ToSchema)]
 pub struct AuditPage {
     pub entries: Vec<AuditRow>,
     /// Pass as `cursor` for the next page; `null` on the last.
@@ -89,6 +99,20 @@ fn query(filter: &AuditFilter, after_id: Option<i64>, limit: usize) -> AuditQuer
     }
 }
 
+/// The audit log, oldest first, with filters and cursor pagination.
+#[utoipa::path(
+    get,
+    path = "/audit",
+    operation_id = "list_audit",
+    tag = "audit",
+    params(ListParams),
+    responses(
+        (status = 200, description = "A page of entries", body = AuditPage),
+        (status = 400, description = "An unknown or unreadable query parameter", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 422, description = "An empty time range or a limit out of range", body = ErrorBody),
+    )
+)]
 async fn list(
     _caller: Caller,
     State(state): State<AppState>,
@@ -119,7 +143,7 @@ async fn list(
 }
 
 /// An export's format.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
 pub enum ExportFormat {
     /// One JSON object per line, the entries as `GET /audit` gives them.
@@ -129,17 +153,24 @@ pub enum ExportFormat {
     Csv,
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ExportParams {
+    /// Only this action.
     action: Option<String>,
+    /// Only this actor.
     actor: Option<String>,
+    /// Only entries at or after this time, ms since the epoch.
     since_ms: Option<i64>,
+    /// Only entries before this time, ms since the epoch.
     until_ms: Option<i64>,
+    /// `true`: only refused calls; `false`: only the ones that went through.
     refused: Option<bool>,
     /// `jsonl` (default) or `csv`.
     #[serde(default)]
-    format: ExportFormat,
+    #[param(inline)]
+    format: Option<ExportFormat>,
 }
 
 /// Entries read per database call while exporting.
@@ -198,6 +229,24 @@ fn render(format: ExportFormat, rows: &[AuditRow]) -> Result<String, serde_json:
     Ok(out)
 }
 
+/// The audit log with the same filters, whole, as JSON lines (the entries of `GET /audit`) or
+/// CSV, streamed. It ends at the newest entry when it started.
+#[utoipa::path(
+    get,
+    path = "/audit/export",
+    operation_id = "export_audit",
+    tag = "audit",
+    params(ExportParams),
+    responses(
+        (status = 200, description = "The entries", content(
+            (String = "application/jsonl"),
+            (String = "text/csv"),
+        )),
+        (status = 400, description = "An unknown or unreadable query parameter (or format)", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 422, description = "An empty time range", body = ErrorBody),
+    )
+)]
 async fn export(
     _caller: Caller,
     State(state): State<AppState>,
@@ -212,7 +261,7 @@ async fn export(
         refused: q.refused,
     };
     check(&filter)?;
-    let format = q.format;
+    let format = q.format.unwrap_or_default();
     let end = state.store.call(audit::last_id).await?;
     let store = state.store.clone();
     // (cursor, header sent, finished)

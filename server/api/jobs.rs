@@ -10,35 +10,104 @@
 //! free lease, and is refused 409 when someone else holds it. E-stop is every operator's.
 //! Every change and every refusal is audited.
 
+use axum::Json;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
-use axum::routing::{get, post};
-use axum::{Json, Router};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::auth::{Caller, refuse};
 use super::lease;
+use super::openapi::ErrorBody;
 use super::{ApiError, ApiJson, AppState};
 use crate::store::audit::{self, AuditEntry};
-use crate::store::jobs::{self, JobQuery};
+use crate::store::jobs::{self, EventRow, JobQuery, JobRow};
 use crate::store::tokens::Role;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/jobs", post(submit).get(list))
-        .route("/jobs/{id}", get(show))
-        .route("/jobs/{id}/cancel", post(cancel))
-        .route("/jobs/{id}/accept", post(accept))
-        .route("/estop", get(estop_state).post(estop).delete(reset_estop))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(submit, list))
+        .routes(routes!(show))
+        .routes(routes!(cancel))
+        .routes(routes!(accept))
+        .routes(routes!(estop_state, estop, reset_estop))
 }
 
-#[derive(Debug, Deserialize)]
+/// A job to run.
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-struct Submit {
-    kind: String,
+pub struct Submit {
+    /// The job kind (the runner's kinds).
+    #[schema(schema_with = kind_schema)]
+    pub kind: String,
+    /// The kind's parameters; for `move` exactly one of `joints_deg` or `joints_rad` (6 values
+    /// inside the joint limits). Omitted or null: the kind's defaults.
     #[serde(default)]
-    params: Option<Value>,
+    #[schema(value_type = Option<Object>, example = json!({"joints_deg": [10, -30, 60, 0, 60, 0]}))]
+    pub params: Option<Value>,
+}
+
+/// `kind`: a string, one of the runner's kinds (read from the runner, so never out of date).
+fn kind_schema() -> utoipa::openapi::schema::Object {
+    utoipa::openapi::schema::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some(crate::docking::jobs::KINDS.iter().copied()))
+        .description(Some("The job kind; unknown kinds are refused 422"))
+        .build()
+}
+
+/// A page of jobs, newest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobList {
+    pub jobs: Vec<JobRow>,
+    /// Pass as `cursor` for the next page; `null` on the last.
+    pub next_cursor: Option<i64>,
+}
+
+/// A job with every event so far.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobDetail {
+    #[serde(flatten)]
+    pub job: JobRow,
+    pub events: Vec<EventRow>,
+}
+
+/// What a cancel did.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CancelAnswer {
+    pub id: i64,
+    /// `done` (it had not started: it is cancelled) or `requested` (it runs: the arm stops at
+    /// the next control step and the job ends `cancelled`).
+    pub cancel: String,
+}
+
+/// The e-stop latch.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstopState {
+    pub latched: bool,
+    /// Who latched it.
+    pub by: Option<String>,
+}
+
+/// An e-stop pressed.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstopPressed {
+    /// `latched`.
+    pub estop: String,
+    pub by: String,
+    /// The job that was running (it fails with the reason).
+    pub running_job: Option<i64>,
+}
+
+/// An e-stop reset.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstopCleared {
+    /// `clear`.
+    pub estop: String,
+    pub was_latched: bool,
 }
 
 pub(crate) async fn audit_ok(
@@ -75,22 +144,47 @@ pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, mess
         "progress": if job.state == "queued" || job.state == "waiting_for_operator" { 0.0 } else { 1.0 }}));
 }
 
-fn job_json(job: &jobs::JobRow) -> Result<Json<Value>, ApiError> {
-    Ok(Json(serde_json::to_value(job).map_err(ApiError::internal)?))
-}
-
+/// Submits a job. An operator's motion job takes the control lease when it is free and is
+/// refused 409 when someone else holds it; a scheduler's job waits (`waiting_for_operator`)
+/// for the lease holder to accept it.
+#[utoipa::path(
+    post,
+    path = "/jobs",
+    operation_id = "submit_job",
+    tag = "jobs",
+    request_body = Submit,
+    params(("Idempotency-Key" = Option<String>, Header,
+        description = "1 to 200 visible ASCII characters: a retry with the same key returns the first job")),
+    responses(
+        (status = 202, description = "Accepted: the job, queued or waiting for acceptance", body = JobRow),
+        (status = 400, description = "Malformed JSON or a bad Idempotency-Key", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the scheduler role", body = ErrorBody),
+        (status = 409, description = "The control lease is held by someone else (or, for a scheduler without acceptance, by nobody)", body = ErrorBody),
+        (status = 413, description = "Body over 1 MiB", body = ErrorBody),
+        (status = 415, description = "Body not JSON", body = ErrorBody),
+        (status = 422, description = "Unknown kind, unknown field, wrong type or value out of range, named", body = ErrorBody),
+    )
+)]
 async fn submit(
     caller: Caller,
     State(state): State<AppState>,
     headers: HeaderMap,
     body: Result<ApiJson<Submit>, ApiError>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
+) -> Result<(StatusCode, Json<JobRow>), ApiError> {
     caller
         .require(&state, Role::Scheduler, "job.submit", "submit jobs")
         .await?;
     let ApiJson(req) = body?;
     let params = req.params.unwrap_or_else(|| json!({}));
-    if let Err(message) = crate::docking::jobs::validate(&state.runtime, &req.kind, &params) {
+    // An object only: serde would read a struct from an array too, and the stored job's
+    // `params` is documented as an object.
+    let checked = if params.is_object() {
+        crate::docking::jobs::validate(&state.runtime, &req.kind, &params).map(|_| ())
+    } else {
+        Err(format!("params: must be an object (got {params})"))
+    };
+    if let Err(message) = checked {
         return Err(refuse(
             &state,
             caller.actor(),
@@ -117,7 +211,7 @@ async fn submit(
     if let Some(k) = key.clone()
         && let Some(first) = state.store.call(move |c| jobs::find_by_key(c, &k)).await?
     {
-        return Ok((StatusCode::ACCEPTED, job_json(&first)?));
+        return Ok((StatusCode::ACCEPTED, Json(first)));
     }
     let gate = state.lease.gate().await;
     let first_state = if caller.role == Role::Scheduler {
@@ -191,19 +285,26 @@ async fn submit(
         }
     }
     drop(gate);
-    Ok((StatusCode::ACCEPTED, job_json(&job)?))
+    Ok((StatusCode::ACCEPTED, Json(job)))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ListQuery {
+    /// Only jobs in this state (`queued`, `running`, `waiting_for_operator`, `succeeded`,
+    /// `failed`, `cancelled`, `interrupted`).
     state: Option<String>,
+    /// Only jobs of this kind.
     kind: Option<String>,
     /// Only jobs created at or after this time, ms since the epoch.
     since_ms: Option<i64>,
+    /// Only jobs created before this time, ms since the epoch.
     until_ms: Option<i64>,
     /// Cursor from a previous page's `next_cursor`.
     cursor: Option<i64>,
+    /// Page size, 1..500 (default 50).
+    #[param(minimum = 1, maximum = 500)]
     limit: Option<usize>,
 }
 
@@ -217,11 +318,25 @@ const STATES: &[&str] = &[
     "interrupted",
 ];
 
+/// Lists jobs, newest first, with filters and cursor pagination.
+#[utoipa::path(
+    get,
+    path = "/jobs",
+    operation_id = "list_jobs",
+    tag = "jobs",
+    params(ListQuery),
+    responses(
+        (status = 200, description = "A page of jobs", body = JobList),
+        (status = 400, description = "An unknown or unreadable query parameter", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 422, description = "An unknown state or a limit out of range", body = ErrorBody),
+    )
+)]
 async fn list(
     _caller: Caller,
     State(state): State<AppState>,
     q: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobList>, ApiError> {
     let Query(q) = q?;
     if let Some(s) = &q.state
         && !STATES.contains(&s.as_str())
@@ -252,14 +367,31 @@ async fn list(
     let next = (rows.len() == limit)
         .then(|| rows.last().map(|r| r.id))
         .flatten();
-    Ok(Json(json!({"jobs": rows, "next_cursor": next})))
+    Ok(Json(JobList {
+        jobs: rows,
+        next_cursor: next,
+    }))
 }
 
+/// One job with its reason, model version and every event.
+#[utoipa::path(
+    get,
+    path = "/jobs/{id}",
+    operation_id = "show_job",
+    tag = "jobs",
+    params(("id" = i64, Path, description = "The job's id", example = 1)),
+    responses(
+        (status = 200, description = "The job", body = JobDetail),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 404, description = "No such job", body = ErrorBody),
+    )
+)]
 async fn show(
     _caller: Caller,
     State(state): State<AppState>,
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobDetail>, ApiError> {
     let Path(id) = id?;
     let found = state
         .store
@@ -268,16 +400,34 @@ async fn show(
     let Some((job, events)) = found else {
         return Err(ApiError::not_found(format!("no job {id}")));
     };
-    let mut v = serde_json::to_value(&job).map_err(ApiError::internal)?;
-    v["events"] = serde_json::to_value(events?).map_err(ApiError::internal)?;
-    Ok(Json(v))
+    Ok(Json(JobDetail {
+        job,
+        events: events?,
+    }))
 }
 
+/// Cancels a job: one not started is cancelled now; a running one stops the arm at the next
+/// control step. Any scheduler or operator may cancel, lease or not (stopping is always safe).
+#[utoipa::path(
+    post,
+    path = "/jobs/{id}/cancel",
+    operation_id = "cancel_job",
+    tag = "jobs",
+    params(("id" = i64, Path, description = "The job's id", example = 1)),
+    responses(
+        (status = 200, description = "Cancelled, or the stop requested", body = CancelAnswer),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the scheduler role", body = ErrorBody),
+        (status = 404, description = "No such job", body = ErrorBody),
+        (status = 409, description = "The job has ended already", body = ErrorBody),
+    )
+)]
 async fn cancel(
     caller: Caller,
     State(state): State<AppState>,
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<CancelAnswer>, ApiError> {
     caller
         .require(&state, Role::Scheduler, "job.cancel", "cancel jobs")
         .await?;
@@ -318,16 +468,39 @@ async fn cancel(
         json!({"was": job.state}),
     )
     .await?;
-    Ok(Json(
-        json!({"id": id, "cancel": if cancelled.is_some() { "done" } else { "requested" }}),
-    ))
+    Ok(Json(CancelAnswer {
+        id,
+        cancel: if cancelled.is_some() {
+            "done"
+        } else {
+            "requested"
+        }
+        .to_string(),
+    }))
 }
 
+/// Accepts a scheduler's job waiting for an operator: it is queued under the caller's control
+/// lease (taken if free; 409 if someone else holds it).
+#[utoipa::path(
+    post,
+    path = "/jobs/{id}/accept",
+    operation_id = "accept_job",
+    tag = "jobs",
+    params(("id" = i64, Path, description = "The job's id", example = 1)),
+    responses(
+        (status = 200, description = "Accepted: the job, queued", body = JobRow),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+        (status = 404, description = "No such job", body = ErrorBody),
+        (status = 409, description = "The job is not waiting for acceptance, or someone else holds the lease", body = ErrorBody),
+    )
+)]
 async fn accept(
     caller: Caller,
     State(state): State<AppState>,
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobRow>, ApiError> {
     caller
         .require(
             &state,
@@ -379,15 +552,43 @@ async fn accept(
         "accepted",
         Some(&format!("accepted by {}", caller.name)),
     );
-    job_json(&accepted)
+    Ok(Json(accepted))
 }
 
-async fn estop_state(_caller: Caller, State(state): State<AppState>) -> Json<Value> {
+/// Whether the e-stop is latched, and by whom.
+#[utoipa::path(
+    get,
+    path = "/estop",
+    tag = "jobs",
+    responses(
+        (status = 200, description = "The latch", body = EstopState),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+    )
+)]
+async fn estop_state(_caller: Caller, State(state): State<AppState>) -> Json<EstopState> {
     let by = state.runtime.estopped_by();
-    Json(json!({"latched": by.is_some(), "by": by}))
+    Json(EstopState {
+        latched: by.is_some(),
+        by,
+    })
 }
 
-async fn estop(caller: Caller, State(state): State<AppState>) -> Result<Json<Value>, ApiError> {
+/// E-stop: the arm stops now, the running job fails with the reason, and motion is refused
+/// until an operator resets it. Every operator may press it, lease or not.
+#[utoipa::path(
+    post,
+    path = "/estop",
+    tag = "jobs",
+    responses(
+        (status = 200, description = "Latched", body = EstopPressed),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+    )
+)]
+async fn estop(
+    caller: Caller,
+    State(state): State<AppState>,
+) -> Result<Json<EstopPressed>, ApiError> {
     caller
         .require(&state, Role::Operator, "estop", "press e-stop")
         .await?;
@@ -401,15 +602,30 @@ async fn estop(caller: Caller, State(state): State<AppState>) -> Result<Json<Val
         json!({"running_job": job}),
     )
     .await?;
-    Ok(Json(
-        json!({"estop": "latched", "by": caller.name, "running_job": job}),
-    ))
+    Ok(Json(EstopPressed {
+        estop: "latched".into(),
+        by: caller.name,
+        running_job: job,
+    }))
 }
 
+/// Resets the e-stop so that motion is accepted again; refused while someone else holds the
+/// control lease.
+#[utoipa::path(
+    delete,
+    path = "/estop",
+    tag = "jobs",
+    responses(
+        (status = 200, description = "Clear", body = EstopCleared),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+        (status = 409, description = "Someone else holds the control lease", body = ErrorBody),
+    )
+)]
 async fn reset_estop(
     caller: Caller,
     State(state): State<AppState>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<EstopCleared>, ApiError> {
     caller
         .require(&state, Role::Operator, "estop.reset", "reset the e-stop")
         .await?;
@@ -428,5 +644,8 @@ async fn reset_estop(
         json!({"was_latched": was}),
     )
     .await?;
-    Ok(Json(json!({"estop": "clear", "was_latched": was})))
+    Ok(Json(EstopCleared {
+        estop: "clear".into(),
+        was_latched: was,
+    }))
 }

@@ -28,15 +28,18 @@ use std::collections::{BTreeSet, HashMap};
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
+use axum::Json;
 use axum::body::Bytes;
 use axum::extract::State;
 use axum::http::{HeaderMap, StatusCode};
-use axum::routing::get;
-use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
+use utoipa::ToSchema;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::auth::{Caller, refuse};
+use super::openapi::ErrorBody;
 use super::{ApiError, AppState};
 use crate::store::audit::{self, Actor, AuditEntry};
 use crate::store::jobs;
@@ -243,7 +246,7 @@ impl Lease {
             held: s.holder().is_some(),
             holder: s.holder().map(|h| LeaseHolder {
                 name: h.name.clone(),
-                role: h.role,
+                role: h.role.as_str().to_string(),
                 since_ms: h.since_ms,
                 connected: s.is_connected(&h.name),
                 expires_in_s: s.expires_in(now).map(|d| d.as_secs_f64()),
@@ -268,7 +271,7 @@ impl Drop for StreamPresence {
 }
 
 /// `GET /lease`.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct LeaseView {
     /// Whether an operator holds the lease.
     pub held: bool,
@@ -278,11 +281,12 @@ pub struct LeaseView {
 }
 
 /// The holder of the lease.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct LeaseHolder {
     /// The holder's token name.
     pub name: String,
-    pub role: Role,
+    /// `operator` or `admin`.
+    pub role: String,
     /// When it took the lease, ms since the epoch.
     pub since_ms: i64,
     /// Whether the holder has a stream open.
@@ -294,7 +298,7 @@ pub struct LeaseHolder {
 }
 
 /// `POST /lease`'s optional body.
-#[derive(Debug, Default, Deserialize)]
+#[derive(Debug, Default, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct LeaseRequest {
     /// Take the lease from another operator (audited). Default false.
@@ -302,8 +306,8 @@ pub struct LeaseRequest {
     pub take_over: bool,
 }
 
-pub fn router() -> Router<AppState> {
-    Router::new().route("/lease", get(show).post(take).delete(release))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(show, take, release))
 }
 
 /// The kinds that do not move the arm (no lease needed). Every kind the runner knows today
@@ -487,6 +491,17 @@ pub async fn check_not_held_by_other(
     }
 }
 
+/// Who holds the control lease, whether it is connected, and when it would expire.
+#[utoipa::path(
+    get,
+    path = "/lease",
+    operation_id = "show_lease",
+    tag = "lease",
+    responses(
+        (status = 200, description = "The lease", body = LeaseView),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+    )
+)]
 async fn show(_caller: Caller, State(state): State<AppState>) -> Json<LeaseView> {
     let _gate = state.lease.gate().await;
     expire_due(&state).await;
@@ -517,23 +532,46 @@ pub fn optional_json<T: serde::de::DeserializeOwned + Default>(
             "a body must be JSON: send `Content-Type: application/json`",
         ));
     }
-    serde_json::from_slice(&bytes).map_err(|e| {
-        use serde_json::error::Category;
-        match e.classify() {
-            Category::Data => ApiError::new(
-                StatusCode::UNPROCESSABLE_ENTITY,
-                "invalid_field",
-                format!("body: {e}"),
-            ),
-            _ => ApiError::new(
-                StatusCode::BAD_REQUEST,
-                "malformed_json",
-                format!("body is not valid JSON: {e}"),
-            ),
-        }
-    })
+    // `null` is the defaults too (the document allows it).
+    serde_json::from_slice::<Option<T>>(&bytes)
+        .map(Option::unwrap_or_default)
+        .map_err(|e| {
+            use serde_json::error::Category;
+            match e.classify() {
+                Category::Data => ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "invalid_field",
+                    format!("body: {e}"),
+                ),
+                _ => ApiError::new(
+                    StatusCode::BAD_REQUEST,
+                    "malformed_json",
+                    format!("body is not valid JSON: {e}"),
+                ),
+            }
+        })
 }
 
+/// Takes the control lease, or renews it (a REST-only holder renews it more often than the
+/// timeout). With `{"take_over": true}`, takes it from another operator: the jobs queued under
+/// the old lease are cancelled and the one running is stopped (audited `lease.take_over`).
+#[utoipa::path(
+    post,
+    path = "/lease",
+    operation_id = "take_lease",
+    tag = "lease",
+    request_body(content = Option<LeaseRequest>, description = "Optional; empty means `{\"take_over\": false}`"),
+    responses(
+        (status = 200, description = "The caller holds the lease", body = LeaseView),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+        (status = 409, description = "Someone else holds it (send take_over)", body = ErrorBody),
+        (status = 413, description = "Body over 1 MiB", body = ErrorBody),
+        (status = 415, description = "A body that is not JSON", body = ErrorBody),
+        (status = 422, description = "An unknown field or a wrong type, named", body = ErrorBody),
+    )
+)]
 async fn take(
     caller: Caller,
     State(state): State<AppState>,
@@ -589,12 +627,25 @@ async fn take(
 }
 
 /// `DELETE /lease`'s answer.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, ToSchema)]
 pub struct Released {
     /// Whether the caller held the lease (false: nobody did).
     pub released: bool,
 }
 
+/// Gives the control lease back; refused while jobs are queued or running under it.
+#[utoipa::path(
+    delete,
+    path = "/lease",
+    operation_id = "release_lease",
+    tag = "lease",
+    responses(
+        (status = 200, description = "Released (or nobody held it)", body = Released),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+        (status = 409, description = "Someone else holds it, or its jobs are unfinished", body = ErrorBody),
+    )
+)]
 async fn release(
     caller: Caller,
     State(state): State<AppState>,

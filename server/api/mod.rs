@@ -9,6 +9,7 @@ pub mod health;
 pub mod jobs;
 pub mod lease;
 pub mod model;
+pub mod openapi;
 pub mod scene;
 pub mod static_files;
 pub mod stream;
@@ -41,20 +42,26 @@ pub struct AppState {
     pub scheduler_needs_acceptance: bool,
 }
 
-/// The whole HTTP application.
-pub fn app(state: AppState) -> Router {
-    let api = Router::new()
+/// Every `/api/v1` route, each with its OpenAPI description (see [`openapi`]).
+pub fn api_router() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa::OpenApi;
+    let v1 = utoipa_axum::router::OpenApiRouter::new()
         .merge(audit::router())
         .merge(health::router())
         .merge(jobs::router())
         .merge(lease::router())
         .merge(model::router())
+        .merge(openapi::router())
         .merge(scene::router())
-        .merge(stream::router())
-        .fallback(api_not_found);
-    Router::new()
-        .nest("/api/v1", api)
-        .fallback(fallback)
+        .merge(stream::router());
+    utoipa_axum::router::OpenApiRouter::with_openapi(openapi::ApiDoc::openapi()).nest("/api/v1", v1)
+}
+
+/// The whole HTTP application.
+pub fn app(state: AppState) -> Router {
+    let (api, _document) = api_router().split_for_parts();
+    api.fallback(fallback)
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(
             TraceLayer::new_for_http()
@@ -62,6 +69,20 @@ pub fn app(state: AppState) -> Router {
                 .on_response(DefaultOnResponse::new().level(Level::INFO)),
         )
         .with_state(state)
+}
+
+async fn method_not_allowed(
+    method: axum::http::Method,
+    axum::extract::OriginalUri(uri): axum::extract::OriginalUri,
+) -> ApiError {
+    ApiError::new(
+        axum::http::StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!(
+            "{method} is not served on {} (see /api/v1/openapi.json)",
+            uri.path()
+        ),
+    )
 }
 
 /// Outside `/api/v1`: API-looking paths get the JSON 404, everything else is the viewer.

@@ -11,24 +11,47 @@ use crate::engine::geometry::{Scenario, TubesheetModel};
 use crate::engine::kinematics::ArmModel;
 use crate::sim::world::TrueWorld;
 
+use axum::Json;
 use axum::extract::State;
 use axum::http::header;
 use axum::response::IntoResponse;
-use axum::routing::get;
-use axum::{Json, Router};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::AppState;
+use super::openapi::ErrorBody;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/scene", get(get_scene))
-        .route("/arm.urdf", get(get_urdf))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(get_scene))
+        .routes(routes!(get_urdf))
 }
 
+/// The viewer's scene: tubesheet model, channel head, end effector, arm, and in simulation the
+/// truth (base frame, metres, radians).
+#[utoipa::path(
+    get,
+    path = "/scene",
+    tag = "viewer",
+    responses(
+        (status = 200, description = "The scene document (see web/PROTOCOL.md)", body = serde_json::Value),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+    )
+)]
 async fn get_scene(_caller: super::auth::Caller, State(state): State<AppState>) -> Json<Value> {
     Json(state.runtime.scene())
 }
 
+/// The arm's URDF, the same file the server's kinematics read.
+#[utoipa::path(
+    get,
+    path = "/arm.urdf",
+    tag = "viewer",
+    responses(
+        (status = 200, description = "URDF (XML)", body = String, content_type = "application/xml"),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+    )
+)]
 async fn get_urdf(
     _caller: super::auth::Caller,
     State(state): State<AppState>,

@@ -4,21 +4,48 @@
 //! message as a JSON text frame. A client that falls behind skips what it missed and is sent a
 //! fresh snapshot to resynchronise; it never slows the server or other clients.
 
-use axum::Router;
 use axum::extract::State;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::ws::{Message, WebSocket, WebSocketUpgrade};
 use axum::response::Response;
-use axum::routing::get;
 use tokio::sync::broadcast::error::RecvError;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use super::AppState;
+use super::openapi::ErrorBody;
+use super::{ApiError, AppState};
 
-pub fn router() -> Router<AppState> {
-    Router::new().route("/stream", get(upgrade))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new().routes(routes!(upgrade))
 }
 
-async fn upgrade(State(state): State<AppState>, ws: WebSocketUpgrade) -> Response {
-    ws.on_upgrade(move |socket| serve_client(socket, state))
+/// The live stream (WebSocket): send `{"type":"auth","token":"..."}` first; then a `snapshot`
+/// and every message of web/PROTOCOL.md. A client without a valid token is closed with 4401.
+/// An open stream is its token's connection for the control lease.
+#[utoipa::path(
+    get,
+    path = "/stream",
+    operation_id = "stream",
+    tag = "viewer",
+    security(()),
+    responses(
+        (status = 101, description = "Switching to the WebSocket protocol"),
+        (status = 400, description = "Not a WebSocket upgrade request", body = ErrorBody),
+        (status = 426, description = "The connection cannot be upgraded", body = ErrorBody),
+    )
+)]
+async fn upgrade(
+    State(state): State<AppState>,
+    ws: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
+    let ws = ws.map_err(|r| {
+        ApiError::new(
+            r.status(),
+            "not_a_websocket",
+            format!("{} (this route is a WebSocket)", r.body_text()),
+        )
+    })?;
+    Ok(ws.on_upgrade(move |socket| serve_client(socket, state)))
 }
 
 /// How long a new stream client has to send its token.

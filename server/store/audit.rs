@@ -44,15 +44,22 @@ pub struct AuditEntry<'a> {
 }
 
 /// An audit row as read back.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct AuditRow {
     pub id: i64,
+    /// When, ms since the epoch.
     pub t_ms: i64,
+    /// When, ISO-8601 UTC.
     pub time: String,
+    /// A token name, `cli`, `system` or `anonymous`.
     pub actor: String,
+    /// The actor's role, when it has one.
     pub role: Option<String>,
+    /// e.g. `job.submit`, `lease.take_over`, or `METHOD /path` for a call refused 401.
     pub action: String,
+    /// What it acted on, e.g. `job/12`.
     pub target: Option<String>,
+    /// `ok`, or the refusal's status and code, e.g. `409 lease_held`.
     pub outcome: String,
     pub details: serde_json::Value,
 }

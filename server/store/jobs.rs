@@ -8,30 +8,43 @@ use serde::Serialize;
 use super::{StoreError, iso_sql, now_ms};
 
 /// A job as read back.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct JobRow {
     pub id: i64,
+    /// `move`, ... (see `POST /jobs`).
     pub kind: String,
+    /// `queued`, `running`, `waiting_for_operator`, `succeeded`, `failed`, `cancelled` or
+    /// `interrupted`.
     pub state: String,
+    /// The parameters as submitted.
+    #[schema(value_type = Object)]
     pub params: serde_json::Value,
+    /// Why it did not succeed.
     pub reason: Option<String>,
+    /// A summary on success.
+    #[schema(value_type = Option<Object>)]
     pub result: Option<serde_json::Value>,
+    /// The token name that submitted it.
     pub submitted_by: String,
+    /// The model version it worked with.
     pub model_version: Option<i64>,
     pub calibration_id: Option<i64>,
     pub scenario_seed: Option<i64>,
+    /// ISO-8601 UTC.
     pub created: String,
     pub started: Option<String>,
     pub finished: Option<String>,
 }
 
 /// One step of a job.
-#[derive(Debug, Clone, PartialEq, Serialize)]
+#[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
 pub struct EventRow {
     pub id: i64,
+    /// ISO-8601 UTC.
     pub time: String,
     pub phase: String,
     pub message: String,
+    /// The step's details.
     pub data: serde_json::Value,
 }
 
