@@ -257,7 +257,7 @@ fn audit_since(f: &Fixture, after_id: i64) -> Vec<(String, Option<String>, Strin
 fn last_audit_id(f: &Fixture) -> i64 {
     f.server
         .store
-        .with_conn(|c| tubedock::store::audit::last_id(c))
+        .with_conn(tubedock::store::audit::last_id)
         .unwrap()
 }
 

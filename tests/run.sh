@@ -18,5 +18,8 @@ RUSTDOCFLAGS="-D warnings" cargo doc --no-deps --locked --quiet
 step "tests (cargo test)"
 cargo test --locked
 
+step "API fuzzing against the OpenAPI document (tests/fuzz_api.sh)"
+TUBEDOCK_BIN="${CARGO_TARGET_DIR:-$(pwd)/target}/debug/tubedock" bash tests/fuzz_api.sh
+
 step "viewer: rebuild check and browser tests (web/test.sh)"
 TUBEDOCK_BIN="${CARGO_TARGET_DIR:-$(pwd)/target}/debug/tubedock" bash web/test.sh
