@@ -4,7 +4,8 @@
 #  1. installs what is missing: a Python venv under the target dir with schemathesis and
 #     openapi-spec-validator (pinned, from PyPI);
 #  2. starts a real `tubedock serve` on a free port with a fresh database and an admin token;
-#  3. validates /api/v1/openapi.json (openapi-spec-validator), then runs schemathesis against
+#  3. validates /api/v1/openapi.json (openapi-spec-validator), checks that the docs page renders
+#     every operation of it (tests/docs_page.mjs, node), then runs schemathesis against
 #     it with that token: every operation, positive and negative inputs, and fails on any 5xx,
 #     any status the document does not list, and any response that breaks its schema.
 # FUZZ_MAX_EXAMPLES (default 60) bounds the cases per operation; FUZZ_SEED fixes the run.
@@ -40,8 +41,12 @@ cleanup() {
 }
 trap cleanup EXIT
 
-token="$("$bin" token create --role admin --name fuzz --db "$work/fuzz.db" --json \
-  | "$venv/bin/python" -c 'import json,sys; print(json.load(sys.stdin)["token"])')"
+new_token() {
+  "$bin" token create --role "$1" --name "fuzz-$1" --db "$work/fuzz.db" --json \
+    | "$venv/bin/python" -c 'import json,sys; print(json.load(sys.stdin)["token"])'
+}
+token="$(new_token admin)"
+viewer_token="$(new_token viewer)"
 RUST_LOG=warn "$bin" serve --addr 127.0.0.1:0 --db "$work/fuzz.db" --sim-speed 100 \
   >"$work/serve.out" 2>"$work/serve.err" &
 server_pid=$!
@@ -68,6 +73,8 @@ ops = sum(1 for item in doc["paths"].values() for m in item if m in ("get", "pos
 print(f"openapi.json: OpenAPI {doc['openapi']} document valid, {len(doc['paths'])} paths, {ops} operations")
 EOF
 
+node tests/docs_page.mjs server/api/docs.html "${url}api/v1/openapi.json"
+
 # Some data for the read routes to return (job 1 exists for the documented example id).
 "$venv/bin/python" - "$url" "$token" <<'EOF'
 import json, sys, time, urllib.request
@@ -87,19 +94,27 @@ for _ in range(200):
 print("seeded jobs", ids, [call("GET", f"/api/v1/jobs/{i}")["state"] for i in ids])
 EOF
 
-echo "==> schemathesis $SCHEMATHESIS"
+# As an admin (everything is allowed, so the handlers' own checks are reached), then as a
+# viewer (every command is refused: the refusals must match the document too).
 cd "$work"
 status=0
-"$venv/bin/schemathesis" run "${url}api/v1/openapi.json" \
-  --header "Authorization: Bearer $token" \
-  --checks not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance \
-  --phases examples,coverage,fuzzing \
-  --max-examples "${FUZZ_MAX_EXAMPLES:-60}" \
-  ${FUZZ_SEED:+--seed "$FUZZ_SEED"} \
-  --workers 1 \
-  --request-timeout 20 \
-  --generation-database none \
-  --no-color || status=$?
+fuzz() {
+  local who="$1" bearer="$2" examples="$3"
+  echo "==> schemathesis $SCHEMATHESIS as $who ($examples cases per operation and phase at most)"
+  "$venv/bin/schemathesis" run "${url}api/v1/openapi.json" \
+    --header "Authorization: Bearer $bearer" \
+    --checks not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance \
+    --phases examples,coverage,fuzzing \
+    --max-examples "$examples" \
+    ${FUZZ_SEED:+--seed "$FUZZ_SEED"} \
+    --workers 1 \
+    --request-timeout 20 \
+    --generation-database none \
+    --no-color || status=$?
+}
+max="${FUZZ_MAX_EXAMPLES:-60}"
+fuzz admin "$token" "$max"
+fuzz viewer "$viewer_token" "$(( (max + 2) / 3 ))"
 if grep -q "panicked" "$work/serve.err"; then
   echo "the server panicked during the run:" >&2
   grep -A3 "panicked" "$work/serve.err" >&2
