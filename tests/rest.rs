@@ -733,7 +733,12 @@ async fn the_job_cursor_walks_ten_thousand_jobs_each_once_in_order() {
             }
         }
     }
+    let started = std::time::Instant::now();
     let (walked, pages) = walk(addr, &wall, "").await;
+    println!(
+        "walked 10,000 jobs in {pages} pages of 500 in {:.2} s (debug build)",
+        started.elapsed().as_secs_f64()
+    );
     let mut expected = inserted.clone();
     expected.reverse();
     assert_eq!(walked.len(), 10_000);

@@ -1,6 +1,8 @@
 //! HTTP: the `/api/v1` JSON routes and the embedded viewer. Handlers only translate HTTP to
-//! calls on the store (and later the docking layer) and back; each resource module exposes its
-//! own `router()`.
+//! calls on the store and the docking runtime and back; the one piece of state this layer owns
+//! is the control lease ([`lease`]). Each resource module exposes its own `router()`, an
+//! `OpenApiRouter`: a route is served only together with its entry in the OpenAPI document
+//! ([`openapi`]).
 
 pub mod audit;
 pub mod auth;
