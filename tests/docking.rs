@@ -43,6 +43,8 @@ async fn calibrate_with_prompts_then_autodock_end_to_end() {
         scenario: None,
         seed: 1,
         sim_speed: 500.0,
+        lease_timeout_s: 600.0,
+        scheduler_needs_acceptance: true,
         record: Default::default(),
     };
     let server = tubedock::serve::start(&config, false).await.unwrap();
@@ -129,6 +131,8 @@ async fn docking_params_are_checked_at_submission() {
         scenario: None,
         seed: 1,
         sim_speed: 50.0,
+        lease_timeout_s: 600.0,
+        scheduler_needs_acceptance: true,
         record: Default::default(),
     };
     let server = tubedock::serve::start(&config, false).await.unwrap();

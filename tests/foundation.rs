@@ -13,6 +13,8 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
         seed: 1,
         sim_speed: 1.0,
         record: Default::default(),
+        lease_timeout_s: 10.0,
+        scheduler_needs_acceptance: true,
     }
 }
 

@@ -18,6 +18,8 @@ async fn model_versions_holes_and_audit() {
         seed: 1,
         sim_speed: 50.0,
         record: Default::default(),
+        lease_timeout_s: 10.0,
+        scheduler_needs_acceptance: true,
     };
     // A first run stores version 1; add version 2 (a measured hole) as a vision update
     // would, then restart so the server works from it.

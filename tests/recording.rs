@@ -24,6 +24,8 @@ fn config(dir: &tempfile::TempDir, record: RecordConfig) -> ServeConfig {
         scenario: None,
         seed: 1,
         sim_speed: 50.0,
+        lease_timeout_s: 10.0,
+        scheduler_needs_acceptance: true,
         record,
     }
 }

@@ -31,6 +31,8 @@ if ! "$venv/bin/python" -c "import mcap" 2>/dev/null; then
   "$venv/bin/pip" install --quiet --disable-pip-version-check "mcap>=1.2,<2"
 fi
 "$venv/bin/python" tests/mcap_python.py "$target/debug/tubedock"
+step "API fuzzing against the OpenAPI document (tests/fuzz_api.sh)"
+TUBEDOCK_BIN="${CARGO_TARGET_DIR:-$(pwd)/target}/debug/tubedock" bash tests/fuzz_api.sh
 
 step "viewer: rebuild check and browser tests (web/test.sh)"
 TUBEDOCK_BIN="${CARGO_TARGET_DIR:-$(pwd)/target}/debug/tubedock" bash web/test.sh

@@ -1,40 +1,117 @@
-//! Jobs and e-stop over REST: `POST /jobs` (202 with the queued job; an `Idempotency-Key`
-//! header returns the first job on a retry), `GET /jobs` (filters, newest first, cursor
-//! pagination), `GET /jobs/{id}` (with its events), `POST /jobs/{id}/cancel`, and
-//! `POST`/`DELETE /estop` (latch and reset). Motion needs the operator role; every change and
-//! every refusal is audited.
+//! Jobs and e-stop over REST: `POST /jobs` (202 with the job; an `Idempotency-Key` header
+//! returns the first job on a retry), `GET /jobs` (filters, newest first, cursor pagination),
+//! `GET /jobs/{id}` (with its events), `POST /jobs/{id}/cancel`, `POST /jobs/{id}/accept`, and
+//! `GET`/`POST`/`DELETE /estop` (state, latch and reset).
+//!
+//! Who may do what: schedulers submit and cancel; a scheduler's job waits in
+//! `waiting_for_operator` until an operator holding the control lease accepts it (unless
+//! `scheduler_needs_acceptance` is off: then it is queued at once, but only while an operator
+//! holds the lease). An operator's motion job needs the lease ([`super::lease`]): it takes a
+//! free lease, and is refused 409 when someone else holds it. E-stop is every operator's.
+//! Every change and every refusal is audited.
 
+use axum::Json;
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderMap, StatusCode};
-use axum::routing::{get, post};
-use axum::{Json, Router};
-use serde::Deserialize;
+use serde::{Deserialize, Serialize};
 use serde_json::{Value, json};
+use utoipa::{IntoParams, ToSchema};
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
-use super::auth::Caller;
+use super::auth::{Caller, refuse};
+use super::lease;
+use super::openapi::ErrorBody;
 use super::{ApiError, ApiJson, AppState};
 use crate::store::audit::{self, AuditEntry};
-use crate::store::jobs::{self, JobQuery};
+use crate::store::jobs::{self, EventRow, JobQuery, JobRow};
 use crate::store::tokens::Role;
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/jobs", post(submit).get(list))
-        .route("/jobs/{id}", get(show))
-        .route("/jobs/{id}/cancel", post(cancel))
-        .route("/jobs/{id}/answer", post(answer))
-        .route("/estop", post(estop).delete(reset_estop))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(submit, list))
+        .routes(routes!(show))
+        .routes(routes!(cancel))
+        .routes(routes!(accept))
+        .routes(routes!(answer))
+        .routes(routes!(estop_state, estop, reset_estop))
 }
 
-#[derive(Debug, Deserialize)]
+/// A job to run.
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-struct Submit {
-    kind: String,
+pub struct Submit {
+    /// The job kind (the runner's kinds).
+    #[schema(schema_with = kind_schema)]
+    pub kind: String,
+    /// The kind's parameters; for `move` exactly one of `joints_deg` or `joints_rad` (6 values
+    /// inside the joint limits). Omitted or null: the kind's defaults.
     #[serde(default)]
-    params: Option<Value>,
+    #[schema(value_type = Option<Object>, example = json!({"joints_deg": [10, -30, 60, 0, 60, 0]}))]
+    pub params: Option<Value>,
 }
 
-async fn audit_ok(
+/// `kind`: a string, one of the runner's kinds (read from the runner, so never out of date).
+fn kind_schema() -> utoipa::openapi::schema::Object {
+    utoipa::openapi::schema::ObjectBuilder::new()
+        .schema_type(utoipa::openapi::schema::Type::String)
+        .enum_values(Some(crate::docking::jobs::KINDS.iter().copied()))
+        .description(Some("The job kind; unknown kinds are refused 422"))
+        .build()
+}
+
+/// A page of jobs, newest first.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobList {
+    pub jobs: Vec<JobRow>,
+    /// Pass as `cursor` for the next page; `null` on the last.
+    pub next_cursor: Option<i64>,
+}
+
+/// A job with every event so far.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct JobDetail {
+    #[serde(flatten)]
+    pub job: JobRow,
+    pub events: Vec<EventRow>,
+}
+
+/// What a cancel did.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct CancelAnswer {
+    pub id: i64,
+    /// `done` (it had not started: it is cancelled) or `requested` (it runs: the arm stops at
+    /// the next control step and the job ends `cancelled`).
+    pub cancel: String,
+}
+
+/// The e-stop latch.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstopState {
+    pub latched: bool,
+    /// Who latched it.
+    pub by: Option<String>,
+}
+
+/// An e-stop pressed.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstopPressed {
+    /// `latched`.
+    pub estop: String,
+    pub by: String,
+    /// The job that was running (it fails with the reason).
+    pub running_job: Option<i64>,
+}
+
+/// An e-stop reset.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct EstopCleared {
+    /// `clear`.
+    pub estop: String,
+    pub was_latched: bool,
+}
+
+pub(crate) async fn audit_ok(
     state: &AppState,
     caller: &Caller,
     action: &str,
@@ -61,31 +138,61 @@ async fn audit_ok(
     Ok(())
 }
 
+/// Publishes a job's change on the hub as the runner does (`job_event`).
+pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, message: Option<&str>) {
+    state.runtime.hub.publish(json!({"type": "job_event", "job_id": job.id, "kind": job.kind,
+        "state": job.state, "phase": phase, "message": message.unwrap_or(""), "data": {},
+        "progress": if job.state == "queued" || job.state == "waiting_for_operator" { 0.0 } else { 1.0 }}));
+}
+
+/// Submits a job. An operator's motion job takes the control lease when it is free and is
+/// refused 409 when someone else holds it; a scheduler's job waits (`waiting_for_operator`)
+/// for the lease holder to accept it.
+#[utoipa::path(
+    post,
+    path = "/jobs",
+    operation_id = "submit_job",
+    tag = "jobs",
+    request_body = Submit,
+    params(("Idempotency-Key" = Option<String>, Header,
+        description = "1 to 200 visible ASCII characters: a retry with the same key returns the first job")),
+    responses(
+        (status = 202, description = "Accepted: the job, queued or waiting for acceptance", body = JobRow),
+        (status = 400, description = "Malformed JSON or a bad Idempotency-Key", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the scheduler role", body = ErrorBody),
+        (status = 409, description = "The control lease is held by someone else (or, for a scheduler without acceptance, by nobody)", body = ErrorBody),
+        (status = 413, description = "Body over 1 MiB", body = ErrorBody),
+        (status = 415, description = "Body not JSON", body = ErrorBody),
+        (status = 422, description = "Unknown kind, unknown field, wrong type or value out of range, named", body = ErrorBody),
+    )
+)]
 async fn submit(
     caller: Caller,
     State(state): State<AppState>,
     headers: HeaderMap,
-    body: ApiJson<Submit>,
-) -> Result<(StatusCode, Json<Value>), ApiError> {
-    let ApiJson(req) = body;
-    // Every kind known today moves the arm.
+    body: Result<ApiJson<Submit>, ApiError>,
+) -> Result<(StatusCode, Json<JobRow>), ApiError> {
     caller
-        .require(&state, Role::Operator, "submit a job that moves the arm")
+        .require(&state, Role::Scheduler, "job.submit", "submit jobs")
         .await?;
+    let ApiJson(req) = body?;
     let params = req.params.unwrap_or_else(|| json!({}));
-    if let Err(message) = crate::docking::jobs::validate(&state.runtime, &req.kind, &params) {
-        super::auth::audit_refusal(
+    // An object only: serde would read a struct from an array too, and the stored job's
+    // `params` is documented as an object.
+    let checked = if params.is_object() {
+        crate::docking::jobs::validate(&state.runtime, &req.kind, &params).map(|_| ())
+    } else {
+        Err(format!("params: must be an object (got {params})"))
+    };
+    if let Err(message) = checked {
+        return Err(refuse(
             &state,
             caller.actor(),
             "job.submit",
-            &format!("422 {message}"),
+            ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", message),
         )
-        .await;
-        return Err(ApiError::new(
-            StatusCode::UNPROCESSABLE_ENTITY,
-            "invalid_field",
-            message,
-        ));
+        .await);
     }
     let key = match headers.get("idempotency-key") {
         Some(v) => Some(
@@ -101,11 +208,58 @@ async fn submit(
         ),
         None => None,
     };
+    // A retry returns the first job, whatever the lease says now.
+    if let Some(k) = key.clone()
+        && let Some(first) = state.store.call(move |c| jobs::find_by_key(c, &k)).await?
+    {
+        return Ok((StatusCode::ACCEPTED, Json(first)));
+    }
+    let gate = state.lease.gate().await;
+    let first_state = if caller.role == Role::Scheduler {
+        if state.scheduler_needs_acceptance {
+            "waiting_for_operator"
+        } else {
+            // Without acceptance a scheduler's job still runs only under an operator's lease.
+            lease::expire_due(&state).await;
+            if state.lease.lock().holder().is_none() {
+                return Err(refuse(
+                    &state,
+                    caller.actor(),
+                    "job.submit",
+                    ApiError::new(
+                        StatusCode::CONFLICT,
+                        "no_lease",
+                        "no operator holds the control lease, so nobody would supervise this job; \
+                         submit it when an operator holds the lease",
+                    ),
+                )
+                .await);
+            }
+            "queued"
+        }
+    } else {
+        if lease::moves_arm(&req.kind) {
+            lease::claim_for_motion(&state, &caller, "job.submit").await?;
+        }
+        "queued"
+    };
     let (kind, who) = (req.kind.clone(), caller.name.clone());
     let p = params.clone();
     let (job, created) = state
         .store
-        .call(move |c| jobs::insert(c, &kind, &p, &who, key.as_deref(), None))
+        .call(move |c| {
+            jobs::insert_in_state(
+                c,
+                &jobs::NewJob {
+                    kind: &kind,
+                    params: &p,
+                    submitted_by: &who,
+                    idempotency_key: key.as_deref(),
+                    scenario_seed: None,
+                    state: first_state,
+                },
+            )
+        })
         .await?;
     if created {
         audit_ok(
@@ -113,27 +267,45 @@ async fn submit(
             &caller,
             "job.submit",
             format!("job/{}", job.id),
-            json!({"kind": job.kind, "params": params}),
+            json!({"kind": job.kind, "params": params, "state": job.state}),
         )
         .await?;
-        state.runtime.enqueue(job.id);
+        if job.state == "queued" {
+            if lease::moves_arm(&job.kind) {
+                state.lease.lock().add_job(job.id);
+            }
+            state.runtime.enqueue(job.id);
+        } else {
+            let message = "waiting for an operator holding the control lease to accept it";
+            let id = job.id;
+            state
+                .store
+                .call(move |c| jobs::add_event(c, id, "submitted", message, &json!({})))
+                .await?;
+            publish_job_event(&state, &job, "submitted", Some(message));
+        }
     }
-    Ok((
-        StatusCode::ACCEPTED,
-        Json(serde_json::to_value(&job).map_err(ApiError::internal)?),
-    ))
+    drop(gate);
+    Ok((StatusCode::ACCEPTED, Json(job)))
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ListQuery {
+    /// Only jobs in this state (`queued`, `running`, `waiting_for_operator`, `succeeded`,
+    /// `failed`, `cancelled`, `interrupted`).
     state: Option<String>,
+    /// Only jobs of this kind.
     kind: Option<String>,
     /// Only jobs created at or after this time, ms since the epoch.
     since_ms: Option<i64>,
+    /// Only jobs created before this time, ms since the epoch.
     until_ms: Option<i64>,
     /// Cursor from a previous page's `next_cursor`.
     cursor: Option<i64>,
+    /// Page size, 1..500 (default 50).
+    #[param(minimum = 1, maximum = 500)]
     limit: Option<usize>,
 }
 
@@ -147,11 +319,25 @@ const STATES: &[&str] = &[
     "interrupted",
 ];
 
+/// Lists jobs, newest first, with filters and cursor pagination.
+#[utoipa::path(
+    get,
+    path = "/jobs",
+    operation_id = "list_jobs",
+    tag = "jobs",
+    params(ListQuery),
+    responses(
+        (status = 200, description = "A page of jobs", body = JobList),
+        (status = 400, description = "An unknown or unreadable query parameter", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 422, description = "An unknown state or a limit out of range", body = ErrorBody),
+    )
+)]
 async fn list(
     _caller: Caller,
     State(state): State<AppState>,
     q: Result<Query<ListQuery>, axum::extract::rejection::QueryRejection>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobList>, ApiError> {
     let Query(q) = q?;
     if let Some(s) = &q.state
         && !STATES.contains(&s.as_str())
@@ -182,14 +368,31 @@ async fn list(
     let next = (rows.len() == limit)
         .then(|| rows.last().map(|r| r.id))
         .flatten();
-    Ok(Json(json!({"jobs": rows, "next_cursor": next})))
+    Ok(Json(JobList {
+        jobs: rows,
+        next_cursor: next,
+    }))
 }
 
+/// One job with its reason, model version and every event.
+#[utoipa::path(
+    get,
+    path = "/jobs/{id}",
+    operation_id = "show_job",
+    tag = "jobs",
+    params(("id" = i64, Path, description = "The job's id", example = 1)),
+    responses(
+        (status = 200, description = "The job", body = JobDetail),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 404, description = "No such job", body = ErrorBody),
+    )
+)]
 async fn show(
     _caller: Caller,
     State(state): State<AppState>,
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<JobDetail>, ApiError> {
     let Path(id) = id?;
     let found = state
         .store
@@ -198,50 +401,65 @@ async fn show(
     let Some((job, events)) = found else {
         return Err(ApiError::not_found(format!("no job {id}")));
     };
-    let mut v = serde_json::to_value(&job).map_err(ApiError::internal)?;
-    v["events"] = serde_json::to_value(events?).map_err(ApiError::internal)?;
-    Ok(Json(v))
+    Ok(Json(JobDetail {
+        job,
+        events: events?,
+    }))
 }
 
+/// Cancels a job: one not started is cancelled now; a running one stops the arm at the next
+/// control step. Any scheduler or operator may cancel, lease or not (stopping is always safe).
+#[utoipa::path(
+    post,
+    path = "/jobs/{id}/cancel",
+    operation_id = "cancel_job",
+    tag = "jobs",
+    params(("id" = i64, Path, description = "The job's id", example = 1)),
+    responses(
+        (status = 200, description = "Cancelled, or the stop requested", body = CancelAnswer),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the scheduler role", body = ErrorBody),
+        (status = 404, description = "No such job", body = ErrorBody),
+        (status = 409, description = "The job has ended already", body = ErrorBody),
+    )
+)]
 async fn cancel(
     caller: Caller,
     State(state): State<AppState>,
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
-) -> Result<Json<Value>, ApiError> {
-    let Path(id) = id?;
+) -> Result<Json<CancelAnswer>, ApiError> {
     caller
-        .require(&state, Role::Scheduler, "cancel a job")
+        .require(&state, Role::Scheduler, "job.cancel", "cancel jobs")
         .await?;
+    let Path(id) = id?;
     let Some(job) = state.store.call(move |c| jobs::get(c, id)).await? else {
         return Err(ApiError::not_found(format!("no job {id}")));
     };
-    match job.state.as_str() {
-        "queued" => {
-            let who = caller.name.clone();
-            state
-                .store
-                .call(move |c| {
-                    jobs::finish(
-                        c,
-                        id,
-                        "cancelled",
-                        Some(&format!("cancelled by {who} before it started")),
-                        None,
-                    )?;
-                    jobs::add_event(c, id, "finished", "cancelled before it started", &json!({}))
-                })
-                .await?;
-        }
-        "running" | "waiting_for_operator" => {
-            state.runtime.cancel(id);
-        }
-        other => {
-            return Err(ApiError::new(
+    let who = caller.name.clone();
+    // Not started: cancelled in one statement; running: the runner stops the arm.
+    let cancelled = state
+        .store
+        .call(move |c| {
+            jobs::cancel_unstarted(c, id, &format!("cancelled by {who} before it started"))
+        })
+        .await?;
+    if let Some(done) = &cancelled {
+        publish_job_event(&state, done, "finished", done.reason.as_deref());
+    } else if !state.runtime.cancel(id) {
+        let now = state.store.call(move |c| jobs::get(c, id)).await?;
+        let now_state = now.map(|j| j.state).unwrap_or(job.state.clone());
+        return Err(refuse(
+            &state,
+            caller.actor(),
+            "job.cancel",
+            ApiError::new(
                 StatusCode::CONFLICT,
                 "conflict",
-                format!("job {id} is already {other}"),
-            ));
-        }
+                format!("job {id} is already {now_state}"),
+            ),
+        )
+        .await);
     }
     audit_ok(
         &state,
@@ -251,12 +469,129 @@ async fn cancel(
         json!({"was": job.state}),
     )
     .await?;
-    Ok(Json(json!({"id": id, "cancel": "requested"})))
+    Ok(Json(CancelAnswer {
+        id,
+        cancel: if cancelled.is_some() {
+            "done"
+        } else {
+            "requested"
+        }
+        .to_string(),
+    }))
 }
 
-async fn estop(caller: Caller, State(state): State<AppState>) -> Result<Json<Value>, ApiError> {
+/// Accepts a scheduler's job waiting for an operator: it is queued under the caller's control
+/// lease (taken if free; 409 if someone else holds it).
+#[utoipa::path(
+    post,
+    path = "/jobs/{id}/accept",
+    operation_id = "accept_job",
+    tag = "jobs",
+    params(("id" = i64, Path, description = "The job's id", example = 1)),
+    responses(
+        (status = 200, description = "Accepted: the job, queued", body = JobRow),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+        (status = 404, description = "No such job", body = ErrorBody),
+        (status = 409, description = "The job is not waiting for acceptance, or someone else holds the lease", body = ErrorBody),
+    )
+)]
+async fn accept(
+    caller: Caller,
+    State(state): State<AppState>,
+    id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
+) -> Result<Json<JobRow>, ApiError> {
     caller
-        .require(&state, Role::Operator, "press e-stop")
+        .require(
+            &state,
+            Role::Operator,
+            "job.accept",
+            "accept a scheduler's job",
+        )
+        .await?;
+    let Path(id) = id?;
+    let _gate = state.lease.gate().await;
+    let Some(job) = state.store.call(move |c| jobs::get(c, id)).await? else {
+        return Err(ApiError::not_found(format!("no job {id}")));
+    };
+    let not_waiting = || {
+        ApiError::new(
+            StatusCode::CONFLICT,
+            "conflict",
+            format!(
+                "job {id} is {}: only a scheduler's job waiting for acceptance can be accepted",
+                job.state
+            ),
+        )
+    };
+    if job.state != "waiting_for_operator" || job.started.is_some() {
+        return Err(refuse(&state, caller.actor(), "job.accept", not_waiting()).await);
+    }
+    if lease::moves_arm(&job.kind) {
+        lease::claim_for_motion(&state, &caller, "job.accept").await?;
+    }
+    let who = caller.name.clone();
+    let Some(accepted) = state.store.call(move |c| jobs::accept(c, id, &who)).await? else {
+        return Err(refuse(&state, caller.actor(), "job.accept", not_waiting()).await);
+    };
+    audit_ok(
+        &state,
+        &caller,
+        "job.accept",
+        format!("job/{id}"),
+        json!({"kind": accepted.kind, "submitted_by": accepted.submitted_by}),
+    )
+    .await?;
+    if lease::moves_arm(&accepted.kind) {
+        state.lease.lock().add_job(id);
+    }
+    state.runtime.enqueue(id);
+    publish_job_event(
+        &state,
+        &accepted,
+        "accepted",
+        Some(&format!("accepted by {}", caller.name)),
+    );
+    Ok(Json(accepted))
+}
+
+/// Whether the e-stop is latched, and by whom.
+#[utoipa::path(
+    get,
+    path = "/estop",
+    tag = "jobs",
+    responses(
+        (status = 200, description = "The latch", body = EstopState),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+    )
+)]
+async fn estop_state(_caller: Caller, State(state): State<AppState>) -> Json<EstopState> {
+    let by = state.runtime.estopped_by();
+    Json(EstopState {
+        latched: by.is_some(),
+        by,
+    })
+}
+
+/// E-stop: the arm stops now, the running job fails with the reason, and motion is refused
+/// until an operator resets it. Every operator may press it, lease or not.
+#[utoipa::path(
+    post,
+    path = "/estop",
+    tag = "jobs",
+    responses(
+        (status = 200, description = "Latched", body = EstopPressed),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+    )
+)]
+async fn estop(
+    caller: Caller,
+    State(state): State<AppState>,
+) -> Result<Json<EstopPressed>, ApiError> {
+    caller
+        .require(&state, Role::Operator, "estop", "press e-stop")
         .await?;
     let job = state.runtime.current_job();
     state.runtime.estop(&caller.name);
@@ -268,18 +603,39 @@ async fn estop(caller: Caller, State(state): State<AppState>) -> Result<Json<Val
         json!({"running_job": job}),
     )
     .await?;
-    Ok(Json(
-        json!({"estop": "latched", "by": caller.name, "running_job": job}),
-    ))
+    Ok(Json(EstopPressed {
+        estop: "latched".into(),
+        by: caller.name,
+        running_job: job,
+    }))
 }
 
+/// Resets the e-stop so that motion is accepted again; refused while someone else holds the
+/// control lease.
+#[utoipa::path(
+    delete,
+    path = "/estop",
+    tag = "jobs",
+    responses(
+        (status = 200, description = "Clear", body = EstopCleared),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+        (status = 409, description = "Someone else holds the control lease", body = ErrorBody),
+    )
+)]
 async fn reset_estop(
     caller: Caller,
     State(state): State<AppState>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<EstopCleared>, ApiError> {
     caller
-        .require(&state, Role::Operator, "reset e-stop")
+        .require(&state, Role::Operator, "estop.reset", "reset the e-stop")
         .await?;
+    // Resetting re-enables motion: not while someone else holds the lease.
+    {
+        let _gate = state.lease.gate().await;
+        lease::expire_due(&state).await;
+    }
+    lease::check_not_held_by_other(&state, &caller, "estop.reset").await?;
     let was = state.runtime.reset_estop(&caller.name);
     audit_ok(
         &state,
@@ -289,34 +645,70 @@ async fn reset_estop(
         json!({"was_latched": was}),
     )
     .await?;
-    Ok(Json(json!({"estop": "clear", "was_latched": was})))
+    Ok(Json(EstopCleared {
+        estop: "clear".into(),
+        was_latched: was,
+    }))
 }
 
-#[derive(Debug, Deserialize)]
+/// A reply to a job's prompt.
+#[derive(Debug, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
-struct Answer {
+pub struct Answer {
     /// `true` accepts the prompt, `false` rejects it.
-    accept: bool,
+    pub accept: bool,
 }
 
-/// `POST /jobs/{id}/answer`: replies to the job's open operator prompt (operator role).
+/// What an answer did.
+#[derive(Debug, Serialize, ToSchema)]
+pub struct AnswerResult {
+    pub id: i64,
+    pub accepted: bool,
+}
+
+/// Replies to the job's open operator prompt (a running job in `waiting_for_operator`, e.g.
+/// the calibrate job's "start?" and "accept the result?").
+#[utoipa::path(
+    post,
+    path = "/jobs/{id}/answer",
+    operation_id = "answer_job_prompt",
+    tag = "jobs",
+    params(("id" = i64, Path, description = "The job's id", example = 1)),
+    request_body = Answer,
+    responses(
+        (status = 200, description = "The answer reached the job", body = AnswerResult),
+        (status = 400, description = "The id is not an integer, or the body is not JSON", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "Below the operator role", body = ErrorBody),
+        (status = 409, description = "The job has no open prompt", body = ErrorBody),
+        (status = 413, description = "The body is too large", body = ErrorBody),
+        (status = 415, description = "The body is not JSON", body = ErrorBody),
+        (status = 422, description = "A field of the wrong type, missing or unknown", body = ErrorBody),
+    )
+)]
 async fn answer(
     caller: Caller,
     State(state): State<AppState>,
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
     body: ApiJson<Answer>,
-) -> Result<Json<Value>, ApiError> {
+) -> Result<Json<AnswerResult>, ApiError> {
     let Path(id) = id?;
     let ApiJson(a) = body;
     caller
-        .require(&state, Role::Operator, "answer a job's prompt")
+        .require(
+            &state,
+            Role::Operator,
+            "job.answer",
+            "answer a job's prompt",
+        )
         .await?;
     if !state.runtime.answer_prompt(id, a.accept) {
-        return Err(ApiError::new(
+        let e = ApiError::new(
             StatusCode::CONFLICT,
             "conflict",
             format!("job {id} has no open prompt"),
-        ));
+        );
+        return Err(refuse(&state, caller.actor(), "job.answer", e).await);
     }
     audit_ok(
         &state,
@@ -326,5 +718,8 @@ async fn answer(
         json!({"accept": a.accept}),
     )
     .await?;
-    Ok(Json(json!({"id": id, "accepted": a.accept})))
+    Ok(Json(AnswerResult {
+        id,
+        accepted: a.accept,
+    }))
 }

@@ -1,13 +1,18 @@
 //! HTTP: the `/api/v1` JSON routes and the embedded viewer. Handlers only translate HTTP to
-//! calls on the store (and later the docking layer) and back; each resource module exposes its
-//! own `router()`.
+//! calls on the store and the docking runtime and back; the one piece of state this layer owns
+//! is the control lease ([`lease`]). Each resource module exposes its own `router()`, an
+//! `OpenApiRouter`: a route is served only together with its entry in the OpenAPI document
+//! ([`openapi`]).
 
+pub mod audit;
 pub mod auth;
 pub mod calibrations;
 pub mod error;
 pub mod health;
 pub mod jobs;
+pub mod lease;
 pub mod model;
+pub mod openapi;
 pub mod recordings;
 pub mod scene;
 pub mod static_files;
@@ -35,22 +40,34 @@ pub struct AppState {
     /// `"sim"` or `"serial"`.
     pub hardware: &'static str,
     pub runtime: std::sync::Arc<crate::docking::Runtime>,
+    /// The control lease (who may command motion).
+    pub lease: std::sync::Arc<lease::Lease>,
+    /// Whether a scheduler's jobs wait for the lease holder to accept them.
+    pub scheduler_needs_acceptance: bool,
+}
+
+/// Every `/api/v1` route, each with its OpenAPI description (see [`openapi`]).
+pub fn api_router() -> utoipa_axum::router::OpenApiRouter<AppState> {
+    use utoipa::OpenApi;
+    let v1 = utoipa_axum::router::OpenApiRouter::new()
+        .merge(audit::router())
+        .merge(calibrations::router())
+        .merge(health::router())
+        .merge(jobs::router())
+        .merge(lease::router())
+        .merge(model::router())
+        .merge(openapi::router())
+        .merge(recordings::router())
+        .merge(scene::router())
+        .merge(stream::router());
+    utoipa_axum::router::OpenApiRouter::with_openapi(openapi::ApiDoc::openapi()).nest("/api/v1", v1)
 }
 
 /// The whole HTTP application.
 pub fn app(state: AppState) -> Router {
-    let api = Router::new()
-        .merge(calibrations::router())
-        .merge(health::router())
-        .merge(jobs::router())
-        .merge(model::router())
-        .merge(recordings::router())
-        .merge(scene::router())
-        .merge(stream::router())
-        .fallback(api_not_found);
-    Router::new()
-        .nest("/api/v1", api)
-        .fallback(fallback)
+    let (api, _document) = api_router().split_for_parts();
+    api.fallback(fallback)
+        .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
         .layer(
             TraceLayer::new_for_http()
@@ -58,6 +75,20 @@ pub fn app(state: AppState) -> Router {
                 .on_response(DefaultOnResponse::new().level(Level::INFO)),
         )
         .with_state(state)
+}
+
+async fn method_not_allowed(
+    method: axum::http::Method,
+    axum::extract::OriginalUri(uri): axum::extract::OriginalUri,
+) -> ApiError {
+    ApiError::new(
+        axum::http::StatusCode::METHOD_NOT_ALLOWED,
+        "method_not_allowed",
+        format!(
+            "{method} is not served on {} (see /api/v1/openapi.json)",
+            uri.path()
+        ),
+    )
 }
 
 /// Outside `/api/v1`: API-looking paths get the JSON 404, everything else is the viewer.

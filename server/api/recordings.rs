@@ -4,25 +4,27 @@
 //! the table are relative to the recordings folder beside the database; one that would lead
 //! outside it is refused (403), never opened.
 
-use axum::Router;
 use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query, State};
 use axum::http::{HeaderValue, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use axum::routing::get;
 use serde::Deserialize;
 use serde_json::{Value, json};
 use tokio::io::AsyncReadExt;
+use utoipa::IntoParams;
+use utoipa_axum::router::OpenApiRouter;
+use utoipa_axum::routes;
 
 use super::auth::Caller;
+use super::openapi::{ErrorBody, JsonObject};
 use super::{ApiError, AppState};
 use crate::record::catalog::{self, ListQuery, RecordingRow};
 
-pub fn router() -> Router<AppState> {
-    Router::new()
-        .route("/recordings", get(list))
-        .route("/recordings/{id}", get(one))
-        .route("/recordings/{id}/file", get(download))
+pub fn router() -> OpenApiRouter<AppState> {
+    OpenApiRouter::new()
+        .routes(routes!(list))
+        .routes(routes!(one))
+        .routes(routes!(download))
 }
 
 fn invalid(message: String) -> ApiError {
@@ -39,8 +41,9 @@ fn row_json(r: &RecordingRow) -> Value {
     })
 }
 
-#[derive(Debug, Deserialize)]
+#[derive(Debug, Deserialize, IntoParams)]
 #[serde(deny_unknown_fields)]
+#[into_params(parameter_in = Query)]
 struct ListParams {
     since_ms: Option<i64>,
     until_ms: Option<i64>,
@@ -50,11 +53,26 @@ struct ListParams {
     limit: Option<usize>,
 }
 
+/// Recordings, newest first: `{"recordings":[{id, path, state, started_ms, ended_ms,
+/// size_bytes, sha256, jobs, messages, note, file_url}], "next_cursor"}`.
+#[utoipa::path(
+    get,
+    path = "/recordings",
+    operation_id = "list_recordings",
+    tag = "recordings",
+    params(ListParams),
+    responses(
+        (status = 200, description = "A page of recordings", body = JsonObject),
+        (status = 400, description = "An unknown or unreadable query parameter", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 422, description = "A limit, state or time range out of range", body = ErrorBody),
+    )
+)]
 async fn list(
     _caller: Caller,
     State(state): State<AppState>,
     q: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
-) -> Result<axum::Json<Value>, ApiError> {
+) -> Result<axum::Json<JsonObject>, ApiError> {
     let Query(q) = q?;
     let limit = q.limit.unwrap_or(100);
     if !(1..=1000).contains(&limit) {
@@ -84,10 +102,10 @@ async fn list(
     let next = (rows.len() == limit)
         .then(|| rows.last().map(|r| r.id))
         .flatten();
-    Ok(axum::Json(json!({
+    Ok(axum::Json(JsonObject(json!({
         "recordings": rows.iter().map(row_json).collect::<Vec<_>>(),
         "next_cursor": next,
-    })))
+    }))))
 }
 
 async fn find(state: &AppState, id: i64) -> Result<RecordingRow, ApiError> {
@@ -98,15 +116,45 @@ async fn find(state: &AppState, id: i64) -> Result<RecordingRow, ApiError> {
         .ok_or_else(|| ApiError::not_found(format!("no recording {id}")))
 }
 
+/// One recording (the fields of the list's entries).
+#[utoipa::path(
+    get,
+    path = "/recordings/{id}",
+    operation_id = "show_recording",
+    tag = "recordings",
+    params(("id" = i64, Path, description = "The recording's id", example = 1)),
+    responses(
+        (status = 200, description = "The recording", body = JsonObject),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 404, description = "No such recording", body = ErrorBody),
+    )
+)]
 async fn one(
     _caller: Caller,
     State(state): State<AppState>,
     p: Result<Path<i64>, axum::extract::rejection::PathRejection>,
-) -> Result<axum::Json<Value>, ApiError> {
+) -> Result<axum::Json<JsonObject>, ApiError> {
     let Path(id) = p?;
-    Ok(axum::Json(row_json(&find(&state, id).await?)))
+    Ok(axum::Json(JsonObject(row_json(&find(&state, id).await?))))
 }
 
+/// The MCAP file, streamed.
+#[utoipa::path(
+    get,
+    path = "/recordings/{id}/file",
+    operation_id = "download_recording",
+    tag = "recordings",
+    params(("id" = i64, Path, description = "The recording's id", example = 1)),
+    responses(
+        (status = 200, description = "The MCAP file", content_type = "application/x-mcap"),
+        (status = 400, description = "The id is not an integer", body = ErrorBody),
+        (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "The stored path would leave the recordings folder", body = ErrorBody),
+        (status = 404, description = "No such recording", body = ErrorBody),
+        (status = 410, description = "The file is no longer on disk", body = ErrorBody),
+    )
+)]
 async fn download(
     _caller: Caller,
     State(state): State<AppState>,

@@ -194,6 +194,8 @@ pub struct JobState {
     current: Mutex<Option<(i64, Arc<AtomicBool>)>>,
     /// Who pressed e-stop, while it is latched.
     estop: Mutex<Option<String>>,
+    /// Why the running job was aborted ([`Runtime::abort`]), with its id.
+    abort: Mutex<Option<(i64, String)>>,
     scene: Mutex<Option<(u64, Arc<CollisionScene>)>>,
     /// Open operator prompts: job id → where the answer goes.
     prompts: Mutex<HashMap<i64, std::sync::mpsc::Sender<bool>>>,
@@ -207,6 +209,7 @@ impl JobState {
             rx: Mutex::new(Some(rx)),
             current: Mutex::new(None),
             estop: Mutex::new(None),
+            abort: Mutex::new(None),
             scene: Mutex::new(None),
             prompts: Mutex::new(HashMap::new()),
         }
@@ -287,6 +290,34 @@ impl Runtime {
         match lock(&self.jobs.prompts).remove(&id) {
             Some(tx) => tx.send(accept).is_ok(),
             None => false,
+        }
+    }
+
+    /// Stops job `id` if it is the one running and fails it with `reason`: like a cancel (the
+    /// arm stops at the next control step, no latch), but the job ends `failed`. Returns
+    /// whether it was running. The API's control lease uses it when motion loses its operator.
+    pub fn abort(&self, id: i64, reason: String) -> bool {
+        let current = lock(&self.jobs.current);
+        if let Some((running, flag)) = current.as_ref()
+            && *running == id
+        {
+            *lock(&self.jobs.abort) = Some((id, reason));
+            flag.store(true, Ordering::SeqCst);
+            self.hardware.arm.stop();
+            return true;
+        }
+        false
+    }
+
+    /// The abort reason recorded for job `id`, taken.
+    fn take_abort(&self, id: i64) -> Option<String> {
+        let mut abort = lock(&self.jobs.abort);
+        match abort.take() {
+            Some((job, reason)) if job == id => Some(reason),
+            other => {
+                *abort = other;
+                None
+            }
         }
     }
 
@@ -416,6 +447,10 @@ impl Runtime {
             }
         };
         *lock(&self.jobs.current) = None;
+        // A cancel or abort that came after the motion ended still stopped the arm: clear it.
+        if cancel.load(Ordering::SeqCst) && self.estopped_by().is_none() {
+            self.hardware.arm.reset_stop();
+        }
         match outcome {
             Ok(Ok(result)) => {
                 self.finish(store, id, &kind, "succeeded", None, Some(result))
@@ -485,6 +520,11 @@ impl Runtime {
         .map_err(|e| crate::store::StoreError::Worker(e.to_string()))?;
         if self.hardware.arm.state().moving {
             self.hardware.arm.stop();
+        }
+        // An abort (the control lease lost) also raised the cancel flag: it fails the job.
+        if let Some(reason) = self.take_abort(id) {
+            self.hardware.arm.reset_stop();
+            return Ok(Err(("failed", reason)));
         }
         Ok(match joined {
             Ok(v) => Ok(v),
@@ -680,6 +720,16 @@ impl Runtime {
                             joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
                         ),
                     )))
+                } else if let Some(reason) = self.take_abort(id) {
+                    self.hardware.arm.reset_stop();
+                    Ok(Err((
+                        "failed",
+                        format!(
+                            "{reason}; the arm stopped at {:.2} s at {:?} deg",
+                            t_s,
+                            joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
+                        ),
+                    )))
                 } else if cancel.load(Ordering::SeqCst) {
                     self.hardware.arm.reset_stop();
                     Ok(Err((
@@ -692,6 +742,14 @@ impl Runtime {
                         "the arm stopped before the end of the move".to_string(),
                     )))
                 }
+            }
+            // Stopped before the motion began (a cancel or abort during the check).
+            Err(_) if self.estopped_by().is_none() && cancel.load(Ordering::SeqCst) => {
+                self.hardware.arm.reset_stop();
+                Ok(Err(match self.take_abort(id) {
+                    Some(reason) => ("failed", format!("{reason}; the arm did not move")),
+                    None => ("cancelled", "cancelled before the arm moved".to_string()),
+                }))
             }
             Err(e) => Ok(Err(("failed", format!("the arm refused the move: {e}")))),
         }

@@ -402,6 +402,11 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         started: Instant::now(),
         hardware: "replay",
         runtime: runtime.clone(),
+        // Replay commands nothing (every command is refused below); the lease is never taken.
+        lease: Arc::new(crate::api::lease::Lease::new(
+            std::time::Duration::from_secs(10),
+        )),
+        scheduler_needs_acceptance: true,
     };
     let timeline: Timeline = Arc::new(Mutex::new(None));
     let (fill, timeline_path) = (timeline.clone(), index.path.clone());
