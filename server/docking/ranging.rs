@@ -42,18 +42,27 @@
 //! they do not average out: every sensor pose is off by nearly the same rigid motion `E`
 //! (`true = E · nominal` in the base frame), and the readings are those of the face moved by
 //! `E⁻¹`. Added per reading as extra noise they would shrink as `1/√N` and lie. They are
-//! modelled as what they are, a systematic error: its covariance
-//! `J_E Σ_cal J_Eᵀ` (`Σ_cal` from [`ArmCalibration`], `J_E` the plane's sensitivity to each
-//! calibration parameter at the phase's central configuration, by central differences
-//! through [`ArmModel::with_errors`]) is added to the filter's covariance in the result
-//! ("consider" covariance, Schmidt 1966). The result also gives both parts apart: docking
-//! with the same arm at nearly the same configuration inherits the same `E`, so the random
-//! part is what limits docking, and the stop rule's arm floor is the repeatability.
+//! modelled as what they are, a systematic error: the filter's *consider* parameters
+//! (Schmidt 1966; [`crate::engine::range::filter`]), `c` = the six joint zero offsets and
+//! every URDF segment's length error, `Σ_c` from [`ArmCalibration`]. Each reading's beams
+//! carry their analytic sensitivity to `c` at the joints of that reading
+//! ([`calibration_jacobian_at_point`]: a zero offset moves a sensor as its joint does, a
+//! segment's length moves everything beyond it along the segment), and the filter carries
+//! the estimate's sensitivity `S = ∂x̂/∂c` through its own gains, reading by reading. The
+//! result's calibration covariance is `J S Σ_c Sᵀ Jᵀ` (`J` the site plane's Jacobian), the
+//! random one `J P Jᵀ`. (An earlier version took the plane's sensitivity to the rigid error
+//! `E` at one configuration, the first reading's: `E` changes over the poses and ±60° of
+//! yaw the readings span, and the estimate, a weighted mean over them, averages part of it
+//! out; it was conservative: `nees_mean` of `tubedock bench range` 2.80–2.96 on four of
+//! flat seeds 1–5, against 3.015 now over seeds 1–15, README.) The result also gives both
+//! parts apart: docking with the same arm at nearly the same configuration inherits the same
+//! `E`, so the random part is what limits docking, and the stop rule's arm floor is the
+//! repeatability.
 //!
 //! Frames and units: base frame (z up), tubesheet frame for plate poses and holes; metres and
 //! radians.
 
-use nalgebra::{Matrix3, Matrix3x6, Point2, Point3, SMatrix, SVector, Vector2, Vector3};
+use nalgebra::{Matrix3, Matrix3x6, Matrix3xX, Point2, Point3, SMatrix, SVector, Vector2, Vector3};
 use serde::Serialize;
 
 use crate::engine::geometry::frames::{rot_z, rpy_from_normal};
@@ -94,6 +103,59 @@ impl ArmCalibration {
             segment_length_sigma_m: 0.3e-3 / 3f64.sqrt(),
         }
     }
+
+    /// σ of each calibration parameter of `arm`, in the order of
+    /// [`calibration_jacobian_at_point`]: the six zero offsets, then one length per segment.
+    pub fn sigmas(&self, arm: &ArmModel) -> Vec<f64> {
+        let mut s = vec![self.joint_zero_sigma_rad; JOINT_COUNT];
+        s.resize(
+            calibration_parameter_count(arm),
+            self.segment_length_sigma_m,
+        );
+        s
+    }
+}
+
+/// Number of calibration parameters of `arm`: six joint zero offsets and one length per URDF
+/// segment (joint origin), as [`ArmModel::with_errors`] takes them.
+pub fn calibration_parameter_count(arm: &ArmModel) -> usize {
+    JOINT_COUNT + arm.links().len().saturating_sub(1)
+}
+
+/// Sensitivity of a point rigidly attached to the tip (`point_in_tip`, tip coordinates) and
+/// of a unit direction attached to it (`direction_in_base` at `q`) to the arm's calibration
+/// parameters, at joints `q`: `(∂point/∂c, ∂direction/∂c)`, each
+/// 3 × [`calibration_parameter_count`], base frame. Columns: the six joint zero offsets
+/// (rad; [`ArmModel::with_errors`] turns joint k's zero, so the arm stands at
+/// `q_k + offset`: the column is the manipulator Jacobian's, `ω_k × (p − p_k)` and
+/// `ω_k × u`), then each segment's length (m; the segment's offset from its parent lengthens
+/// along itself, moving everything beyond it by that unit vector — in the base frame
+/// `(o_{k+1} − o_k)/|o_{k+1} − o_k|` from the link origins at `q` — and turning nothing). A
+/// segment with no offset (under 1e-9 m, which `with_errors` leaves alone) has zero columns.
+/// Exact to first order; tested against central differences of `with_errors`.
+pub fn calibration_jacobian_at_point(
+    arm: &ArmModel,
+    q: &Joints,
+    point_in_tip: &Point3<f64>,
+    direction_in_base: &Vector3<f64>,
+) -> (Matrix3xX<f64>, Matrix3xX<f64>) {
+    let n = calibration_parameter_count(arm);
+    let mut d_point = Matrix3xX::zeros(n);
+    let mut d_direction = Matrix3xX::zeros(n);
+    let j = arm.jacobian_at_point(q, point_in_tip);
+    for k in 0..JOINT_COUNT {
+        let w: Vector3<f64> = j.fixed_view::<3, 1>(3, k).into_owned();
+        d_point.set_column(k, &j.fixed_view::<3, 1>(0, k));
+        d_direction.set_column(k, &w.cross(direction_in_base));
+    }
+    let poses = arm.link_poses(q);
+    for (k, pair) in poses.windows(2).enumerate() {
+        let offset = pair[1].translation.vector - pair[0].translation.vector;
+        if let Some(dir) = offset.try_normalize(1e-9) {
+            d_point.set_column(JOINT_COUNT + k, &dir);
+        }
+    }
+    (d_point, d_direction)
 }
 
 /// Tuning of the phase; [`RangeConfig::default`] gives the documented values.
@@ -275,7 +337,8 @@ pub struct RangeResult {
     pub plane: PlaneEstimate,
     /// The filter's part of the covariance (range noise, repeatability, prior).
     pub covariance_random: Matrix3<f64>,
-    /// The arm-calibration part (zero when [`RangeConfig::arm_calibration`] is `None`).
+    /// The arm-calibration part, `J S Σ_c Sᵀ Jᵀ` (module docs; zero when
+    /// [`RangeConfig::arm_calibration`] is `None`).
     pub covariance_arm_calibration: Matrix3<f64>,
     /// Apply to the model.
     pub change: ModelChange,
@@ -283,7 +346,12 @@ pub struct RangeResult {
     pub stop_reason: StopReason,
     /// The filter's final state `(h, roll, pitch, k_uu, k_uv, k_vv)` (its convention).
     pub filter_state: [f64; STATE_DIM],
-    /// Joints of the first fused reading, where the calibration term was evaluated.
+    /// `∂(h, roll, pitch)/∂c` of the result (model convention), 3 × the arm's calibration
+    /// parameters in the order of [`calibration_jacobian_at_point`] (no columns when
+    /// [`RangeConfig::arm_calibration`] is `None`): the estimate's error due to calibration
+    /// errors `c` is this times `c`, to first order.
+    pub calibration_sensitivity: Matrix3xX<f64>,
+    /// Joints of the first fused reading.
     pub calibration_joints: Option<Joints>,
 }
 
@@ -419,77 +487,16 @@ pub fn site_plane_and_jacobian(
     Some((g, j))
 }
 
-/// The model-convention plane `(h, roll, pitch)` seen through a rigid error `E` of every
-/// sensor pose (`true = E·nominal`): the readings are those of the plane moved by `E⁻¹`.
-pub fn plane_through_error(
-    plane_model: &Vector3<f64>,
-    base_from_base_error: &nalgebra::Isometry3<f64>,
-    reference_xy_m: [f64; 2],
-) -> Option<Vector3<f64>> {
-    let [bx, by] = reference_xy_m;
-    let n = crate::engine::geometry::frames::normal_from_rpy(plane_model[1], plane_model[2]);
-    let p = Point3::new(bx, by, plane_model[0]);
-    let inv = base_from_base_error.inverse();
-    let n2 = inv * n;
-    let p2 = inv * p;
-    let (roll, pitch) = rpy_from_normal(&n2)?;
-    let h = p2.z - (n2.x * (bx - p2.x) + n2.y * (by - p2.y)) / n2.z;
-    Some(Vector3::new(h, roll, pitch))
-}
-
-/// Covariance (model convention) of the plane error due to the arm's calibration errors at
-/// configuration `q` (module docs): `Σ_k σ_k² j_k j_kᵀ`, `j_k` by central differences of
-/// [`plane_through_error`] over each zero offset and each segment length.
-pub fn arm_calibration_covariance(
-    arm: &ArmModel,
-    q: &Joints,
-    plane_model: &Vector3<f64>,
-    reference_xy_m: [f64; 2],
-    calibration: &ArmCalibration,
-) -> Result<Matrix3<f64>, RangePhaseError> {
-    let nominal = arm.forward(q);
-    let segments = arm.links().len();
-    let mut cov = Matrix3::zeros();
-    let params = JOINT_COUNT + segments;
-    for k in 0..params {
-        let (step, sigma) = if k < JOINT_COUNT {
-            (1e-6, calibration.joint_zero_sigma_rad)
-        } else {
-            (1e-6, calibration.segment_length_sigma_m)
-        };
-        if sigma == 0.0 {
-            continue;
-        }
-        let mut side = [Vector3::zeros(); 2];
-        for (s, sign) in [1.0, -1.0].into_iter().enumerate() {
-            let mut zeros = [0.0; JOINT_COUNT];
-            let mut lengths = vec![0.0; segments];
-            if k < JOINT_COUNT {
-                zeros[k] = sign * step;
-            } else {
-                lengths[k - JOINT_COUNT] = sign * step;
-            }
-            let perturbed = arm
-                .with_errors(&zeros, &lengths)
-                .map_err(|e| RangePhaseError::Kinematics(e.to_string()))?;
-            let e = perturbed.forward(q) * nominal.inverse();
-            side[s] = plane_through_error(plane_model, &e, reference_xy_m).ok_or_else(|| {
-                RangePhaseError::Kinematics("plane too steep under calibration errors".into())
-            })?;
-        }
-        let j = (side[0] - side[1]) / (2.0 * step);
-        cov += j * j.transpose() * (sigma * sigma);
-    }
-    Ok(cov)
-}
-
-/// The beams of the triad at joints `q` by the NOMINAL arm, with the repeatability σ.
+/// The beams of the triad at joints `q` by the NOMINAL arm, with the repeatability σ; with
+/// `with_calibration`, each beam also carries its sensitivity to the arm's calibration
+/// parameters ([`calibration_jacobian_at_point`]) for the filter's consider parameters.
 pub fn triad_pose(
     arm: &ArmModel,
     ee: &EndEffector,
     q: &Joints,
     range_sigma_m: f64,
     joint_sigma_rad: f64,
+    with_calibration: bool,
 ) -> TriadPose {
     let base_from_flange = arm.forward(q);
     let beams = [0usize, 1, 2].map(|i| {
@@ -497,20 +504,22 @@ pub fn triad_pose(
         let base_from_range = base_from_flange * flange_from_range;
         let origin = base_from_range * Point3::origin();
         let dir = (base_from_range * Vector3::z()).normalize();
-        let j = arm.jacobian_at_point(q, &Point3::from(flange_from_range.translation.vector));
+        let origin_in_tip = Point3::from(flange_from_range.translation.vector);
+        let j = arm.jacobian_at_point(q, &origin_in_tip);
         let jo: Matrix3x6<f64> = j.fixed_view::<3, 6>(0, 0).into_owned();
         let mut ju = Matrix3x6::zeros();
         for k in 0..JOINT_COUNT {
             let w: Vector3<f64> = j.fixed_view::<3, 1>(3, k).into_owned();
             ju.set_column(k, &w.cross(&dir));
         }
-        SensorBeam {
-            origin_in_base: origin,
-            direction_in_base: dir,
-            origin_jacobian: jo,
-            direction_jacobian: ju,
-            range_sigma_m,
+        let mut beam = SensorBeam::without_consider(origin, dir, jo, ju, range_sigma_m);
+        if with_calibration {
+            let (d_origin, d_direction) =
+                calibration_jacobian_at_point(arm, q, &origin_in_tip, &dir);
+            beam.consider_origin_jacobian = d_origin;
+            beam.consider_direction_jacobian = d_direction;
         }
+        beam
     });
     TriadPose {
         beams,
@@ -548,7 +557,7 @@ pub struct RangePhase {
     hole_sigma_m: f64,
     rule: StopRule,
     q_last: Joints,
-    /// Joints of the first reading: where the calibration error is evaluated.
+    /// Joints of the first fused reading.
     q_central: Option<Joints>,
     next_candidate: usize,
     readings: usize,
@@ -642,12 +651,29 @@ impl RangePhase {
         let mut fconfig = FilterConfig::new(site_xy_in_base);
         fconfig.beam_half_angle_rad = scenario.range.beam_rad / 2.0;
         fconfig.footprint_overlap_limit = scenario.range.gross_overlap;
-        let filter = RangeFilter::with_plane_covariance(
+        let mut filter = RangeFilter::with_plane_covariance(
             &plane_f,
             &cov_f,
             config.curvature_sigma_per_m,
             fconfig,
         )?;
+        if let Some(cal) = &config.arm_calibration {
+            for (field, v) in [
+                (
+                    "arm_calibration.joint_zero_sigma_rad",
+                    cal.joint_zero_sigma_rad,
+                ),
+                (
+                    "arm_calibration.segment_length_sigma_m",
+                    cal.segment_length_sigma_m,
+                ),
+            ] {
+                if !(v.is_finite() && v >= 0.0) {
+                    return Err(RangePhaseError::BadConfig { field, value: v });
+                }
+            }
+            filter = filter.with_consider_parameters(&cal.sigmas(arm))?;
+        }
 
         let grid = &model.grid;
         let mut hole_radius_m: f64 = grid.spec.hole_diameter_m / 2.0;
@@ -807,6 +833,7 @@ impl RangePhase {
             q,
             self.range_sigma_m,
             self.joint_sigma_rad,
+            self.config.arm_calibration.is_some(),
         )
     }
 
@@ -903,12 +930,9 @@ impl RangePhase {
         })?;
         let cov_random = j * p * j.transpose();
         let cov_random = (cov_random + cov_random.transpose()) * 0.5;
-        let cov_cal = match (&self.config.arm_calibration, &self.q_central) {
-            (Some(cal), Some(q)) => {
-                arm_calibration_covariance(&self.arm, q, &g, self.reference_xy_m, cal)?
-            }
-            _ => Matrix3::zeros(),
-        };
+        let calibration_sensitivity: Matrix3xX<f64> = j * self.filter.consider_sensitivity();
+        let cov_cal = j * self.filter.consider_covariance() * j.transpose();
+        let cov_cal = (cov_cal + cov_cal.transpose()) * 0.5;
         let plane = PlaneEstimate {
             height_m: g[0],
             roll_rad: g[1],
@@ -931,6 +955,7 @@ impl RangePhase {
             readings: self.readings,
             stop_reason,
             filter_state,
+            calibration_sensitivity,
             calibration_joints: self.q_central,
         })
     }
@@ -1152,6 +1177,151 @@ mod tests {
                 Some(r.truth)
             }
             _ => None,
+        }
+    }
+
+    #[test]
+    fn calibration_jacobian_matches_finite_differences_of_with_errors() {
+        let cell = cell();
+        let arm = &cell.arm;
+        let n = calibration_parameter_count(arm);
+        assert_eq!(n, JOINT_COUNT + arm.links().len() - 1);
+        let point = Point3::from(
+            cell.scenario
+                .end_effector
+                .flange_from_range(1)
+                .translation
+                .vector,
+        );
+        let home = cell.scenario.arm.home_rad;
+        let mut other = home;
+        for (k, q) in other.iter_mut().enumerate() {
+            *q += 0.1 * (k as f64 + 1.0).sin();
+        }
+        let step = 1e-6;
+        let mut nonzero_lengths = 0;
+        for q in [home, other] {
+            let pose = arm.forward(&q);
+            let dir = pose * Vector3::z();
+            let (dp, du) = calibration_jacobian_at_point(arm, &q, &point, &dir);
+            assert_eq!((dp.ncols(), du.ncols()), (n, n));
+            for k in 0..n {
+                let at = |sign: f64| {
+                    let mut zeros = [0.0; JOINT_COUNT];
+                    let mut lengths = vec![0.0; n - JOINT_COUNT];
+                    if k < JOINT_COUNT {
+                        zeros[k] = sign * step;
+                    } else {
+                        lengths[k - JOINT_COUNT] = sign * step;
+                    }
+                    let f = arm.with_errors(&zeros, &lengths).unwrap().forward(&q);
+                    (f * point, f * Vector3::z())
+                };
+                let ((pp, up), (pm, um)) = (at(1.0), at(-1.0));
+                let fd_p = (pp - pm) / (2.0 * step);
+                let fd_u = (up - um) / (2.0 * step);
+                assert_relative_eq!(dp.column(k).into_owned(), fd_p, epsilon = 1e-7);
+                assert_relative_eq!(du.column(k).into_owned(), fd_u, epsilon = 1e-7);
+                if k >= JOINT_COUNT && fd_p.norm() > 0.5 {
+                    nonzero_lengths += 1;
+                }
+            }
+        }
+        assert!(
+            nonzero_lengths >= 4,
+            "only {nonzero_lengths} length columns move the sensor"
+        );
+    }
+
+    /// The phase's calibration sensitivity against central differences of the whole phase:
+    /// the same trial (same triad noise, no repeatability noise) on a true arm with
+    /// calibration errors `±ε·c`, `c` one σ of every parameter with alternating signs.
+    /// Returns (finite differences, analytic `S c`, calibration σ) of `(h, roll, pitch)`.
+    fn phase_sensitivity_check(cell: &Cell) -> (Vector3<f64>, Vector3<f64>, Vector3<f64>) {
+        let world = flat_world(cell, 21);
+        let cal = ArmCalibration::calibrated_industrial();
+        let sigmas = cal.sigmas(&cell.arm);
+        let c: Vec<f64> = sigmas
+            .iter()
+            .enumerate()
+            .map(|(k, s)| if k % 3 == 1 { -s } else { *s })
+            .collect();
+        let run = |scale: f64| {
+            let mut w = world.clone();
+            let zeros: Vec<f64> = c[..JOINT_COUNT].iter().map(|v| v * scale).collect();
+            let lengths: Vec<f64> = c[JOINT_COUNT..].iter().map(|v| v * scale).collect();
+            w.arm = cell
+                .arm
+                .with_errors(&zeros.try_into().unwrap(), &lengths)
+                .unwrap();
+            let mut p = phase(cell, RangeConfig::default());
+            let mut k = 0;
+            while answer(&mut p, &w, 500 + k).is_some() {
+                k += 1;
+            }
+            let Request::Done(r) = p.next() else {
+                panic!("{:?}", p.next())
+            };
+            let events = p.events().len();
+            (
+                Vector3::new(r.plane.height_m, r.plane.roll_rad, r.plane.pitch_rad),
+                r,
+                events,
+            )
+        };
+        let eps = 0.01;
+        let (plus, r_plus, events_plus) = run(eps);
+        let (minus, _, events_minus) = run(-eps);
+        let (_, r0, events0) = run(0.0);
+        // The same decisions in all three runs, so the difference is the estimate's own.
+        assert_eq!((events_plus, events_minus), (events0, events0));
+        // The sensitivity hardly moves with the errors themselves (first order holds).
+        assert!(
+            (&r_plus.calibration_sensitivity - &r0.calibration_sensitivity).amax()
+                < 1e-3 * r0.calibration_sensitivity.amax()
+        );
+        // Its covariance is S Σ_c Sᵀ.
+        let s = &r0.calibration_sensitivity;
+        let sigma_c = nalgebra::DMatrix::from_diagonal(&nalgebra::DVector::from_iterator(
+            sigmas.len(),
+            sigmas.iter().map(|v| v * v),
+        ));
+        assert_relative_eq!(
+            s * sigma_c * s.transpose(),
+            r0.covariance_arm_calibration,
+            max_relative = 1e-9
+        );
+        (
+            (plus - minus) / (2.0 * eps),
+            s * nalgebra::DVector::from_column_slice(&c),
+            r0.covariance_arm_calibration.diagonal().map(f64::sqrt),
+        )
+    }
+
+    #[test]
+    fn calibration_sensitivity_matches_finite_differences_of_the_phase() {
+        // A nearly noiseless triad: the estimate is the truth, where the filter evaluates
+        // each reading's sensitivity, so S is the phase's derivative.
+        let mut quiet = cell();
+        let mut scenario = (*quiet.scenario).clone();
+        scenario.range.sigma_m = 1e-6;
+        quiet.scenario = std::sync::Arc::new(scenario);
+        let (fd, analytic, sigma) = phase_sensitivity_check(&quiet);
+        for i in 0..3 {
+            assert!(
+                (fd[i] - analytic[i]).abs() < 1e-3 * sigma[i],
+                "component {i}: finite differences {fd} analytic {analytic} σ {sigma}"
+            );
+        }
+        // The report's sensors: the sensitivity is evaluated at the estimate, whose own
+        // error (chiefly the bow states' noise, ~0.01 1/m, tilting the modelled face by
+        // ~1e-3 under the outer footprints) enters it; about 1 % of σ here.
+        let (fd, analytic, sigma) = phase_sensitivity_check(&cell());
+        for i in 0..3 {
+            assert!(
+                (fd[i] - analytic[i]).abs() < 0.03 * sigma[i],
+                "component {i}: finite differences {fd} analytic {analytic} σ {sigma}"
+            );
         }
     }
 

@@ -281,13 +281,7 @@ impl RangeTruth for SimpleTruth {
             let a = std::f64::consts::FRAC_PI_2 + i as f64 * std::f64::consts::TAU / 3.0;
             let o = centre + rot * Vector3::new(a.cos(), a.sin(), 0.0) * SENSOR_CIRCUMRADIUS_M;
             let (jo, ju) = jacobians(&axes, &o, &tool);
-            SensorBeam {
-                origin_in_base: o,
-                direction_in_base: tool,
-                origin_jacobian: jo,
-                direction_jacobian: ju,
-                range_sigma_m: RANGE_SIGMA_DEFAULT_M,
-            }
+            SensorBeam::without_consider(o, tool, jo, ju, RANGE_SIGMA_DEFAULT_M)
         });
         TriadPose {
             beams,

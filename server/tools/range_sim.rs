@@ -13,13 +13,28 @@
 //! ([`TrueWorld::local_plane_at_site`], model convention). Gross beams are the simulator's own
 //! (footprints on open holes: no echo or an echo from inside the tube): `gross_injected` counts
 //! them, `gross_accepted` those the filter fused. JSON in mm and degrees, as named.
+//!
+//! The error split (`diagnostics.error_split`): each trial runs a second time on the same
+//! world with the same noise but the arm as the model says it is; the difference of the two
+//! estimates is the arm calibration's whole effect, judged against the result's calibration
+//! covariance, and the second run's error is the random part, judged against the random
+//! covariance. Where the two runs decide differently (a beam gated or a reading more — about
+//! one trial in ten takes a different number of readings) the difference also carries that
+//! reading's noise, which is the random part's; so the sharper test of the calibration model
+//! is the error less its first-order calibration part (the result's calibration sensitivity
+//! times the true arm's errors) against the random covariance (`random_first_order`). The
+//! earlier single-configuration model is there to compare.
 
-use nalgebra::{Matrix3, Vector3};
+use nalgebra::{DVector, Isometry3, Matrix3, Point3, Vector3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde_json::{Value, json};
 
-use crate::docking::ranging::{RangeConfig, RangeEvent, RangePhase, Request, plane_through_error};
+use crate::docking::ranging::{
+    ArmCalibration, RangeConfig, RangeEvent, RangePhase, RangeResult, Request,
+};
+use crate::engine::geometry::frames::{normal_from_rpy, rpy_from_normal};
+use crate::engine::kinematics::{ArmModel, JOINT_COUNT, Joints};
 use crate::engine::range::{BeamOutcome, GrossReason, StopReason};
 use crate::setup::Cell;
 use crate::sim::triad::{BeamTruth, read_triad};
@@ -50,31 +65,119 @@ pub struct SimTrial {
     pub error: Vector3<f64>,
     pub covariance: Matrix3<f64>,
     pub covariance_random: Matrix3<f64>,
-    /// Estimate − the truth moved by the arm's calibration error (see `run_sim_trial`).
-    pub error_in_arm_frame: Option<Vector3<f64>>,
     pub covariance_arm_calibration: Matrix3<f64>,
+    /// The error split by a second run of the same trial (same world, same noise) with the
+    /// arm as the model says it is (see [`run_sim_trial`]); `None` when the split was not
+    /// asked for or the second run failed.
+    pub split: Option<ErrorSplit>,
+}
+
+/// The error of one trial split into the arm calibration's part and the rest.
+#[derive(Debug, Clone)]
+pub struct ErrorSplit {
+    /// Estimate − the estimate of the same trial on an arm without calibration errors: the
+    /// calibration's whole effect (nonlinear, and through every decision of the phase).
+    pub calibration: Vector3<f64>,
+    /// That second estimate − truth: the random part.
+    pub random: Vector3<f64>,
+    /// The first-order prediction of `calibration`: the result's calibration sensitivity
+    /// times the true arm's calibration errors.
+    pub calibration_linear: Vector3<f64>,
+    /// Both runs took the same number of readings.
+    pub same_readings: bool,
+    /// The calibration covariance of the earlier single-configuration model
+    /// (every reading taken to see the rigid error at the first fused reading's joints).
+    pub covariance_single_configuration: Option<Matrix3<f64>>,
 }
 
 fn nees(e: &Vector3<f64>, p: &Matrix3<f64>) -> Option<f64> {
     p.cholesky().map(|c| e.dot(&c.solve(e)))
 }
 
-/// Runs one phase on the world drawn from `seed` (`bow_deg` overrides the scenario's bow).
-pub fn run_sim_trial(
+/// The true arm's calibration errors `c` in the order of
+/// [`crate::docking::ranging::calibration_jacobian_at_point`]: its joint zero offsets, then
+/// each segment's length error (the segment offsets' lengths differ by exactly that, and a
+/// zero offset does not change them).
+pub fn true_calibration_errors(world: &TrueWorld, nominal: &ArmModel) -> DVector<f64> {
+    let q = [0.0; JOINT_COUNT];
+    let (t, n) = (world.arm.link_poses(&q), nominal.link_poses(&q));
+    let mut c = world.joint_zero_offsets_rad.to_vec();
+    for (a, b) in t.windows(2).zip(n.windows(2)) {
+        let lt = (a[1].translation.vector - a[0].translation.vector).norm();
+        let ln = (b[1].translation.vector - b[0].translation.vector).norm();
+        c.push(lt - ln);
+    }
+    DVector::from_vec(c)
+}
+
+/// The model-convention plane `(h, roll, pitch)` seen through a rigid error `E` of every
+/// sensor pose (`true = E·nominal`): the readings are those of the plane moved by `E⁻¹`.
+fn plane_through_error(
+    plane_model: &Vector3<f64>,
+    base_from_base_error: &Isometry3<f64>,
+    reference_xy_m: [f64; 2],
+) -> Option<Vector3<f64>> {
+    let [bx, by] = reference_xy_m;
+    let n = normal_from_rpy(plane_model[1], plane_model[2]);
+    let p = Point3::new(bx, by, plane_model[0]);
+    let inv = base_from_base_error.inverse();
+    let n2 = inv * n;
+    let p2 = inv * p;
+    let (roll, pitch) = rpy_from_normal(&n2)?;
+    let h = p2.z - (n2.x * (bx - p2.x) + n2.y * (by - p2.y)) / n2.z;
+    Some(Vector3::new(h, roll, pitch))
+}
+
+/// The earlier model of the calibration covariance, kept here to compare against: every
+/// reading taken to see the same rigid error `E` as the one at joints `q`, so the plane is
+/// off by [`plane_through_error`]; `Σ_k σ_k² j_k j_kᵀ`, `j_k` by central differences over each
+/// zero offset and each segment length.
+fn single_configuration_covariance(
+    arm: &ArmModel,
+    q: &Joints,
+    plane_model: &Vector3<f64>,
+    reference_xy_m: [f64; 2],
+    calibration: &ArmCalibration,
+) -> Result<Matrix3<f64>, String> {
+    let nominal = arm.forward(q);
+    let sigmas = calibration.sigmas(arm);
+    let segments = sigmas.len() - JOINT_COUNT;
+    let step = 1e-6;
+    let mut cov = Matrix3::zeros();
+    for (k, sigma) in sigmas.iter().enumerate() {
+        let mut side = [Vector3::zeros(); 2];
+        for (s, sign) in [1.0, -1.0].into_iter().enumerate() {
+            let mut zeros = [0.0; JOINT_COUNT];
+            let mut lengths = vec![0.0; segments];
+            if k < JOINT_COUNT {
+                zeros[k] = sign * step;
+            } else {
+                lengths[k - JOINT_COUNT] = sign * step;
+            }
+            let perturbed = arm
+                .with_errors(&zeros, &lengths)
+                .map_err(|e| e.to_string())?;
+            let e = perturbed.forward(q) * nominal.inverse();
+            side[s] = plane_through_error(plane_model, &e, reference_xy_m)
+                .ok_or("plane too steep under calibration errors")?;
+        }
+        let j = (side[0] - side[1]) / (2.0 * step);
+        cov += j * j.transpose() * (sigma * sigma);
+    }
+    Ok(cov)
+}
+
+/// One phase on `world`: its result, log and the simulator's beam truths per reading.
+fn run_phase(
     cell: &Cell,
+    world: &TrueWorld,
     seed: u64,
-    bow_deg: Option<f64>,
     config: RangeConfig,
-) -> Result<SimTrial, String> {
+) -> Result<(RangeResult, RangePhase, Vec<[BeamTruth; 3]>), String> {
     let s = &cell.scenario;
-    let world = TrueWorld::draw(s.clone(), &cell.arm, seed, bow_deg).map_err(|e| e.to_string())?;
-    let site = s.docking.site;
-    let (th, tr, tp) = world
-        .local_plane_at_site(&site)
-        .ok_or("the true face has no local plane at the docking site")?;
     let model = s.nominal_model();
     let mut phase =
-        RangePhase::new(s, &cell.arm, &model, site, config).map_err(|e| e.to_string())?;
+        RangePhase::new(s, &cell.arm, &model, s.docking.site, config).map_err(|e| e.to_string())?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7261_6e67_6573_696d);
     let sigma = s.arm.joint_repeatability_rad;
     let mut truths = Vec::new();
@@ -86,43 +189,85 @@ pub fn run_sim_trial(
                     *q += sigma * gaussian(&mut rng);
                 }
                 let flange = world.base_from_flange(&physical);
-                let reading = read_triad(&world, &flange, rng.random());
+                let reading = read_triad(world, &flange, rng.random());
                 truths.push(reading.truth);
                 phase
                     .feed(&joints, reading.ranges_m)
                     .map_err(|e| e.to_string())?;
             }
-            Request::Done(r) => break r,
+            Request::Done(r) => break *r,
             Request::Failed(reason) => return Err(reason),
         }
     };
-    // The truth as the nominal arm sees it: the face moved by E⁻¹, E the true arm's pose
-    // error at the calibration joints (diagnostic of the filter alone).
-    let truth_in_arm_frame = result.calibration_joints.and_then(|q| {
-        let e = world.arm.forward(&q) * cell.arm.forward(&q).inverse();
-        plane_through_error(
-            &Vector3::new(th, tr, tp),
-            &e,
-            s.placement.reference_base_xy_m,
-        )
-    });
-    let estimate = Vector3::new(
-        result.plane.height_m,
-        result.plane.roll_rad,
-        result.plane.pitch_rad,
-    );
+    Ok((result, phase, truths))
+}
+
+fn plane_vector(r: &RangeResult) -> Vector3<f64> {
+    Vector3::new(r.plane.height_m, r.plane.roll_rad, r.plane.pitch_rad)
+}
+
+/// Runs one phase on the world drawn from `seed` (`bow_deg` overrides the scenario's bow).
+/// With `split`, runs the same trial again — same world, same repeatability and range noise —
+/// on the arm as the model says it is, to split the error into the calibration's part and the
+/// rest ([`ErrorSplit`]).
+pub fn run_sim_trial(
+    cell: &Cell,
+    seed: u64,
+    bow_deg: Option<f64>,
+    config: RangeConfig,
+    split: bool,
+) -> Result<SimTrial, String> {
+    let s = &cell.scenario;
+    let world = TrueWorld::draw(s.clone(), &cell.arm, seed, bow_deg).map_err(|e| e.to_string())?;
+    let site = s.docking.site;
+    let (th, tr, tp) = world
+        .local_plane_at_site(&site)
+        .ok_or("the true face has no local plane at the docking site")?;
+    let truth = Vector3::new(th, tr, tp);
+    let calibration = config.arm_calibration;
+    let (result, phase, truths) = run_phase(cell, &world, seed, config.clone())?;
+    let estimate = plane_vector(&result);
+    let split = if split {
+        let mut ideal = world.clone();
+        ideal.arm = cell.arm.clone();
+        run_phase(cell, &ideal, seed, config).ok().map(|(r0, ..)| {
+            let c = true_calibration_errors(&world, &cell.arm);
+            let calibration_linear = if result.calibration_sensitivity.ncols() == c.len() {
+                &result.calibration_sensitivity * &c
+            } else {
+                Vector3::zeros()
+            };
+            let covariance_single_configuration = calibration
+                .zip(result.calibration_joints)
+                .and_then(|(cal, q)| {
+                    single_configuration_covariance(
+                        &cell.arm,
+                        &q,
+                        &estimate,
+                        s.placement.reference_base_xy_m,
+                        &cal,
+                    )
+                    .ok()
+                });
+            ErrorSplit {
+                calibration: estimate - plane_vector(&r0),
+                random: plane_vector(&r0) - truth,
+                calibration_linear,
+                same_readings: r0.readings == result.readings,
+                covariance_single_configuration,
+            }
+        })
+    } else {
+        None
+    };
     let mut t = SimTrial {
-        error_in_arm_frame: truth_in_arm_frame.map(|v| estimate - v),
         readings: result.readings,
         stop: Some(result.stop_reason),
-        error: Vector3::new(
-            result.plane.height_m - th,
-            result.plane.roll_rad - tr,
-            result.plane.pitch_rad - tp,
-        ),
+        error: estimate - truth,
         covariance: result.plane.covariance,
         covariance_random: result.covariance_random,
         covariance_arm_calibration: result.covariance_arm_calibration,
+        split,
         ..SimTrial::default()
     };
     let mut k = 0;
@@ -183,8 +328,57 @@ pub fn run_sim_trial(
     Ok(t)
 }
 
+/// Sums over trials of one error part against one predicted covariance.
+#[derive(Debug, Clone, Default)]
+struct PartStats {
+    trials: usize,
+    sq: Vector3<f64>,
+    var: Vector3<f64>,
+    nees_sum: f64,
+    nees_trials: usize,
+}
+
+impl PartStats {
+    fn add(&mut self, e: &Vector3<f64>, p: Option<&Matrix3<f64>>) {
+        self.trials += 1;
+        self.sq += e.component_mul(e);
+        if let Some(p) = p {
+            self.var += p.diagonal();
+            if let Some(n) = nees(e, p) {
+                self.nees_sum += n;
+                self.nees_trials += 1;
+            }
+        }
+    }
+
+    /// RMSE and predicted σ (mm, °, °) and the mean NEES.
+    fn json(&self) -> Value {
+        let n = self.trials.max(1) as f64;
+        let deg = 180.0 / std::f64::consts::PI;
+        let scale = [1e3, deg, deg];
+        let rms = |i: usize| (self.sq[i] / n).sqrt() * scale[i];
+        let pred = |i: usize| (self.var[i] / n).sqrt() * scale[i];
+        json!({
+            "trials": self.trials,
+            "height_rmse_mm": rms(0),
+            "roll_rmse_deg": rms(1),
+            "pitch_rmse_deg": rms(2),
+            "predicted_height_sigma_mm": pred(0),
+            "predicted_roll_sigma_deg": pred(1),
+            "predicted_pitch_sigma_deg": pred(2),
+            "nees_mean": if self.nees_trials > 0 {
+                self.nees_sum / self.nees_trials as f64
+            } else {
+                f64::NAN
+            },
+        })
+    }
+}
+
 /// The benchmark: `trials` seeded simulator worlds with the face bowed `bow_deg` (degrees),
-/// one JSON object with the fields plus diagnostics.
+/// one JSON object with the fields plus diagnostics. Each trial runs twice (the
+/// second time on an arm without calibration errors) for the error split in
+/// `diagnostics.error_split`.
 pub fn bench_range_sim(
     cell: &Cell,
     trials: usize,
@@ -202,29 +396,47 @@ pub fn bench_range_sim(
     let mut var = Vector3::<f64>::zeros();
     let mut var_random = Vector3::<f64>::zeros();
     let (mut nees_sum, mut nees_random_sum) = (0.0, 0.0);
-    let (mut nees_arm_sum, mut sq_arm, mut n_arm) = (0.0, Vector3::<f64>::zeros(), 0usize);
-    let mut nees_cal_sum = 0.0;
+    let mut random_part = PartStats::default();
+    let mut calibration_part = PartStats::default();
+    let mut calibration_single = PartStats::default();
+    let mut linear_residual = PartStats::default();
+    let mut random_first_order = PartStats::default();
+    let mut calibration_first_order = PartStats::default();
+    let mut split_missing = 0usize;
+    let mut readings_differ = 0usize;
     let mut sum = SimTrial::default();
     let mut stops = [0usize; 4];
+    let mut per_trial_nees = Vec::with_capacity(trials);
     for k in 0..trials {
         let trial_seed = seed
             .wrapping_mul(1_000_003)
             .wrapping_add(k as u64)
             .wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let t = run_sim_trial(cell, trial_seed, Some(bow_deg), config.clone())
+        let t = run_sim_trial(cell, trial_seed, Some(bow_deg), config.clone(), true)
             .map_err(|e| format!("trial {k} (world seed {trial_seed}): {e}"))?;
         let n = nees(&t.error, &t.covariance)
             .ok_or_else(|| format!("trial {k}: final covariance not positive definite"))?;
         nees_sum += n;
+        per_trial_nees.push((n, k, trial_seed));
         nees_random_sum += nees(&t.error, &t.covariance_random).unwrap_or(f64::NAN);
-        if let Some(e) = t.error_in_arm_frame {
-            nees_arm_sum += nees(&e, &t.covariance_random).unwrap_or(f64::NAN);
-            let systematic = t.error - e;
-            nees_cal_sum += nees(&systematic, &t.covariance_arm_calibration).unwrap_or(f64::NAN);
-            for i in 0..3 {
-                sq_arm[i] += e[i] * e[i];
+        match &t.split {
+            Some(sp) => {
+                random_part.add(&sp.random, Some(&t.covariance_random));
+                calibration_part.add(&sp.calibration, Some(&t.covariance_arm_calibration));
+                calibration_single
+                    .add(&sp.calibration, sp.covariance_single_configuration.as_ref());
+                linear_residual.add(&(sp.calibration - sp.calibration_linear), None);
+                calibration_first_order
+                    .add(&sp.calibration_linear, Some(&t.covariance_arm_calibration));
+                random_first_order.add(
+                    &(t.error - sp.calibration_linear),
+                    Some(&t.covariance_random),
+                );
+                if !sp.same_readings {
+                    readings_differ += 1;
+                }
             }
-            n_arm += 1;
+            None => split_missing += 1,
         }
         for i in 0..3 {
             sq[i] += t.error[i] * t.error[i];
@@ -255,6 +467,22 @@ pub fn bench_range_sim(
     let pred = |i: usize| (var[i] / n).sqrt();
     let pred_random = |i: usize| (var_random[i] / n).sqrt();
     let half = 1.96 * (6.0 / n).sqrt();
+    let linear = linear_residual.json();
+    per_trial_nees.sort_by(|a, b| a.0.total_cmp(&b.0));
+    let quantile = |f: f64| per_trial_nees[((trials - 1) as f64 * f).round() as usize].0;
+    let nees_mean = nees_sum / n;
+    let nees_sd = (per_trial_nees
+        .iter()
+        .map(|t| (t.0 - nees_mean).powi(2))
+        .sum::<f64>()
+        / (n - 1.0).max(1.0))
+    .sqrt();
+    let worst: Vec<Value> = per_trial_nees
+        .iter()
+        .rev()
+        .take(5)
+        .map(|(n, k, s)| json!({"trial": k, "world_seed": s, "nees": n}))
+        .collect();
     Ok(json!({
         "trials": trials,
         "readings_mean": sum.readings as f64 / n,
@@ -264,7 +492,7 @@ pub fn bench_range_sim(
         "predicted_height_sigma_mm": pred(0) * 1e3,
         "predicted_roll_sigma_deg": pred(1) * deg,
         "predicted_pitch_sigma_deg": pred(2) * deg,
-        "nees_mean": nees_sum / n,
+        "nees_mean": nees_mean,
         "gross_injected": sum.gross_injected,
         "gross_rejected": sum.gross_rejected,
         "gross_accepted": sum.gross_accepted,
@@ -273,6 +501,11 @@ pub fn bench_range_sim(
             "seed": seed,
             "bow_deg": bow_deg,
             "nees_95_interval": [3.0 - half, 3.0 + half],
+            // χ²(3): median 2.37, 99th percentile 11.34.
+            "nees_median": quantile(0.5),
+            "nees_sd": nees_sd,
+            "nees_p99": quantile(0.99),
+            "worst_trials": worst,
             "arm_calibration_modelled": config.arm_calibration.is_some(),
             "predicted_random_only": {
                 "height_sigma_mm": pred_random(0) * 1e3,
@@ -280,15 +513,28 @@ pub fn bench_range_sim(
                 "pitch_sigma_deg": pred_random(2) * deg,
                 "nees_mean": nees_random_sum / n,
             },
-            "against_truth_in_arm_frame": {
-                "trials": n_arm,
-                "height_rmse_mm": (sq_arm[0] / n_arm as f64).sqrt() * 1e3,
-                "roll_rmse_deg": (sq_arm[1] / n_arm as f64).sqrt() * deg,
-                "pitch_rmse_deg": (sq_arm[2] / n_arm as f64).sqrt() * deg,
-                "nees_mean_random_covariance": nees_arm_sum / n_arm as f64,
-                // The arm's own error (truth in its frame − truth) against the modelled
-                // calibration covariance.
-                "arm_error_nees_mean": nees_cal_sum / n_arm as f64,
+            // Each trial again on an arm without calibration errors (same world and noise):
+            // `random` = that estimate − truth against the random covariance, `calibration`
+            // = the difference of the two estimates against the calibration covariance.
+            "error_split": {
+                "trials_without_split": split_missing,
+                "trials_with_different_reading_counts": readings_differ,
+                "random": random_part.json(),
+                // This run's error less its first-order calibration part (sensitivity × the
+                // true arm's errors), against the random covariance.
+                "random_first_order": random_first_order.json(),
+                "calibration": calibration_part.json(),
+                // Sensitivity × the true arm's errors, against the calibration covariance.
+                "calibration_first_order": calibration_first_order.json(),
+                // The same calibration error against the earlier model: the plane's
+                // sensitivity to the rigid error at the first reading's joints alone.
+                "calibration_single_configuration_model": calibration_single.json(),
+                // calibration − (result's calibration sensitivity × the true arm's errors).
+                "calibration_first_order_residual_rms": {
+                    "height_mm": linear["height_rmse_mm"],
+                    "roll_deg": linear["roll_rmse_deg"],
+                    "pitch_deg": linear["pitch_rmse_deg"],
+                },
             },
             "planner_calls": sum.planner_calls,
             "moves_to_planned_configurations": sum.moves_planned,
@@ -324,10 +570,31 @@ mod tests {
         let v = bench_range_sim(&cell, 40, 2, 0.0, &RangeConfig::default()).unwrap();
         let nees = num(&v, "nees_mean");
         assert!((2.2..=3.8).contains(&nees), "{v}");
+        // The error less its first-order calibration part is the random part: without the
+        // calibration sensitivity it would be ~20 against the random covariance.
+        let split = &v["diagnostics"]["error_split"];
+        let random = num(&split["random_first_order"], "nees_mean");
+        assert!((2.2..=3.8).contains(&random), "{split}");
         assert!(num(&v, "readings_mean") >= 3.0);
         assert!(num(&v, "gross_injected") > 0.0, "{v}");
         assert_eq!(num(&v, "gross_accepted"), 0.0, "{v}");
         assert_eq!(num(&v, "gross_injected"), num(&v, "gross_rejected"));
+    }
+
+    #[test]
+    fn true_calibration_errors_rebuild_the_true_arm() {
+        let cell = load_cell(None).unwrap();
+        let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, 4, Some(0.0)).unwrap();
+        let c = true_calibration_errors(&world, &cell.arm);
+        let zeros: [f64; JOINT_COUNT] = c.as_slice()[..JOINT_COUNT].try_into().unwrap();
+        let rebuilt = cell
+            .arm
+            .with_errors(&zeros, &c.as_slice()[JOINT_COUNT..])
+            .unwrap();
+        let q = cell.scenario.arm.home_rad;
+        let d = rebuilt.forward(&q).inverse() * world.arm.forward(&q);
+        assert!(d.translation.vector.norm() < 1e-12 && d.rotation.angle() < 1e-12);
+        assert!(c.iter().any(|v| *v != 0.0));
     }
 
     #[test]

@@ -20,6 +20,34 @@
 //! optional `c·d²` term (d = footprint distance from the docking site) stands for shape
 //! beyond second order; 0 by default.
 //!
+//! # Consider parameters (Schmidt 1966)
+//! Errors that are the same at every reading — the arm's calibration: joint zero offsets,
+//! segment lengths — do not average out, so they cannot be measurement noise (which would
+//! shrink as `1/√N` and lie), and they are not estimated either (ranges of one face cannot
+//! tell a lifted face from a lowered arm). They are *considered*: with `p` such parameters
+//! `c ~ (0, Σ_c = diag(σ_c²))` ([`RangeFilter::with_consider_parameters`]) and each beam's
+//! `∂origin/∂c`, `∂direction/∂c` ([`super::SensorBeam::consider_origin_jacobian`]), a range
+//! reads `z = t(x) + A c + v`, `A_i = ∂t_i/∂o_i·∂o_i/∂c + ∂t_i/∂u_i·∂u_i/∂c`. The estimate is
+//! a linear function of the readings, so to first order its error is `e = e_r + S c` with
+//! `S = ∂x̂/∂c = Σ_T W_T A_T` over the fused triads `T`, `W_T = ∂x̂/∂z_T` the weight the
+//! filter itself gave them: `K` at the triad's update, then `(I − K H)` of every later one
+//! (`K`, `H` of each update's last iteration; at convergence the iterated update's estimate
+//! moves with its readings by `K` and with its prior by `I − K H`). `A_T` is evaluated at
+//! the *current* estimate, not where the estimate was when `T` was read: the readings move
+//! with `c` as the true face dictates, and the estimate now is the best stand-in for it
+//! (after a first step of 14 mm and 2° from the prior, `A` at the first triad's estimate put
+//! 4 % of error into `S`; tested against finite differences of whole runs). The filter's
+//! own covariance `P` ([`RangeFilter::covariance`]) stays the random part (prior, ranges,
+//! repeatability) and drives the gain and the stop rule; the error's covariance is
+//! `P + S Σ_c Sᵀ` ([`RangeFilter::total_covariance`]). The gain is the usual one — the
+//! estimate is what it would be without them, given the same beams — but the χ² gates test a
+//! range against its prediction's whole uncertainty: the innovation is
+//! `ν = −H e_r + B c + v` with `B = A − H S`, so its covariance is `H P Hᵀ + R + B Σ_c Bᵀ`.
+//! The a-priori footprint test keeps to the random part: the calibration error moves a
+//! footprint sideways by a few tenths of a millimetre, as it moves every hole position the
+//! model learnt through the same arm (vision), so relative to the hole map it largely
+//! cancels.
+//!
 //! Why a curvature state rather than only inflating far readings' variance: a bowed face
 //! is offset from the local plane by `≈ κd²/2` on the *same side* everywhere (a sphere
 //! bowed 2° over 0.5 m is 0.8 mm off at 0.15 m, three times the sensors' σ), so readings
@@ -31,9 +59,12 @@ use super::plane::PlaneState;
 pub use super::surface::STATE_DIM;
 use super::surface::{BeamPrediction, predict_range};
 use super::{
-    BEAM_HALF_ANGLE_DEFAULT_RAD, RangeError, SENSOR_COUNT, TriadPose, TriadReading, check_positive,
+    BEAM_HALF_ANGLE_DEFAULT_RAD, RangeError, SENSOR_COUNT, SensorBeam, TriadPose, TriadReading,
+    check_positive,
 };
-use nalgebra::{DMatrix, DVector, Dyn, Matrix2, Matrix3, OMatrix, Point2, SMatrix, SVector, U6};
+use nalgebra::{
+    Cholesky, DMatrix, DVector, Dyn, Matrix2, Matrix3, OMatrix, Point2, SMatrix, SVector, U6,
+};
 use serde::Serialize;
 
 type Vec6 = SVector<f64, STATE_DIM>;
@@ -180,6 +211,8 @@ pub(crate) struct BeamPlan {
     pub prediction: BeamPrediction,
     /// ∂t/∂q (1×6).
     pub joint_row: SVector<f64, 6>,
+    /// ∂t/∂c at fixed state (p): the range's sensitivity to the consider parameters.
+    pub consider_row: DVector<f64>,
     pub footprint: Option<FootprintCheck>,
     pub footprint_clear: bool,
 }
@@ -188,8 +221,28 @@ pub(crate) struct BeamPlan {
 #[derive(Debug, Clone, PartialEq)]
 pub struct RangeFilter {
     x: Vec6,
+    /// Covariance of the random part of the error (module docs).
     p: Mat6,
     config: FilterConfig,
+    /// 1-σ of each consider parameter (module docs); empty when there are none.
+    consider_sigma: DVector<f64>,
+    /// Every fused triad's beams and weight in the estimate (empty without consider
+    /// parameters).
+    considered: Vec<ConsideredTriad>,
+    /// `S = ∂x̂/∂c` (6×p) at the current estimate.
+    sensitivity: OMatrix<f64, U6, Dyn>,
+}
+
+/// The linearised measurement of some beams of one triad.
+struct LinearModel {
+    /// ∂t/∂x (m×6).
+    h: OMatrix<f64, Dyn, U6>,
+    /// Random measurement covariance (m×m): ranges and repeatability.
+    r: DMatrix<f64>,
+    /// Predicted ranges (m).
+    t: DVector<f64>,
+    /// ∂t/∂c at fixed state (m×p).
+    a: DMatrix<f64>,
 }
 
 impl RangeFilter {
@@ -243,7 +296,14 @@ impl RangeFilter {
             k2,
             k2,
         ]));
-        Ok(Self { x, p, config })
+        Ok(Self {
+            x,
+            p,
+            config,
+            consider_sigma: DVector::zeros(0),
+            considered: Vec::new(),
+            sensitivity: OMatrix::<f64, U6, Dyn>::zeros(0),
+        })
     }
 
     /// A filter whose `(h, roll, pitch)` prior has a full 3×3 covariance (e.g. the model's
@@ -278,8 +338,82 @@ impl RangeFilter {
         Ok(f)
     }
 
+    /// This filter with `sigmas.len()` consider parameters of these 1-σ values (module docs),
+    /// replacing any it had. Their sensitivity starts at zero — the prior does not depend on
+    /// them — so set them before the first update. Errors: a σ that is negative or not
+    /// finite (named by index); zero is allowed (that parameter then adds nothing).
+    pub fn with_consider_parameters(mut self, sigmas: &[f64]) -> Result<Self, RangeError> {
+        for (k, s) in sigmas.iter().enumerate() {
+            if !(s.is_finite() && *s >= 0.0) {
+                return Err(RangeError::NotPositive {
+                    field: format!("consider sigma[{k}] (must be ≥ 0)"),
+                    value: *s,
+                });
+            }
+        }
+        self.consider_sigma = DVector::from_column_slice(sigmas);
+        self.sensitivity = OMatrix::<f64, U6, Dyn>::zeros(sigmas.len());
+        self.considered.clear();
+        Ok(self)
+    }
+
     pub fn config(&self) -> &FilterConfig {
         &self.config
+    }
+
+    /// Number of consider parameters.
+    pub fn consider_count(&self) -> usize {
+        self.consider_sigma.len()
+    }
+
+    /// 1-σ of each consider parameter.
+    pub fn consider_sigma(&self) -> &DVector<f64> {
+        &self.consider_sigma
+    }
+
+    /// `S = ∂x̂/∂c` (6×p): how the estimate moves with the consider parameters.
+    pub fn consider_sensitivity(&self) -> &OMatrix<f64, U6, Dyn> {
+        &self.sensitivity
+    }
+
+    /// `S Σ_c Sᵀ`: the consider parameters' part of the error's covariance (zero without
+    /// consider parameters).
+    pub fn consider_covariance(&self) -> Mat6 {
+        let ss = self.sensitivity_scaled();
+        let c: Mat6 = &ss * ss.transpose();
+        (c + c.transpose()) * 0.5
+    }
+
+    /// `P + S Σ_c Sᵀ`: the covariance of the estimate's whole error.
+    pub fn total_covariance(&self) -> Mat6 {
+        self.p + self.consider_covariance()
+    }
+
+    /// `S · diag(σ_c)`.
+    fn sensitivity_scaled(&self) -> OMatrix<f64, U6, Dyn> {
+        let mut ss = self.sensitivity.clone();
+        for (k, mut col) in ss.column_iter_mut().enumerate() {
+            col *= self.consider_sigma[k];
+        }
+        ss
+    }
+
+    /// Every beam's consider Jacobians have as many columns as the filter has parameters.
+    fn check_consider(&self, pose: &TriadPose) -> Result<(), RangeError> {
+        for (i, b) in pose.beams.iter().enumerate() {
+            let expected = self.consider_count();
+            if b.consider_origin_jacobian.ncols() != expected
+                || b.consider_direction_jacobian.ncols() != expected
+            {
+                return Err(RangeError::ConsiderMismatch {
+                    sensor: i,
+                    origin_columns: b.consider_origin_jacobian.ncols(),
+                    direction_columns: b.consider_direction_jacobian.ncols(),
+                    expected,
+                });
+            }
+        }
+        Ok(())
     }
 
     /// The full state `(h, roll, pitch, k_uu, k_uv, k_vv)`.
@@ -326,6 +460,10 @@ impl RangeFilter {
             let joint_row = (pred.d_range_d_origin * beam.origin_jacobian
                 + pred.d_range_d_direction * beam.direction_jacobian)
                 .transpose();
+            let consider_row: DVector<f64> = (pred.d_range_d_origin
+                * &beam.consider_origin_jacobian
+                + pred.d_range_d_direction * &beam.consider_direction_jacobian)
+                .transpose();
             let (footprint, clear) = match holes {
                 None => (None, true),
                 Some(holes) => {
@@ -334,6 +472,7 @@ impl RangeFilter {
                     let var_t_joint = joint_row.component_mul(&joint_row).dot(&sigma_q2);
                     let u = beam.direction_in_base;
                     // Footprint X = o + t u moved by the joints: J_X = J_o + t J_u + u ∂t/∂q.
+                    // The consider parameters are left out here (module docs).
                     let j_x = beam.origin_jacobian
                         + beam.direction_jacobian * pred.range_m
                         + u * joint_row.transpose();
@@ -362,6 +501,7 @@ impl RangeFilter {
             plans.push(BeamPlan {
                 prediction: pred,
                 joint_row,
+                consider_row,
                 footprint,
                 footprint_clear: clear,
             });
@@ -369,18 +509,14 @@ impl RangeFilter {
         Ok(plans)
     }
 
-    /// `H` (m×6) and `R` (m×m) of the beams `idx` of `plans`.
-    fn linear_model(
-        &self,
-        plans: &[BeamPlan],
-        pose: &TriadPose,
-        idx: &[usize],
-    ) -> (OMatrix<f64, Dyn, U6>, DMatrix<f64>, DVector<f64>) {
+    /// The linearised measurement of the beams `idx` of `plans`.
+    fn linear_model(&self, plans: &[BeamPlan], pose: &TriadPose, idx: &[usize]) -> LinearModel {
         let m = idx.len();
         let mut h = OMatrix::<f64, Dyn, U6>::zeros(m);
         let mut g = DMatrix::<f64>::zeros(m, 6);
         let mut r = DMatrix::<f64>::zeros(m, m);
         let mut t = DVector::<f64>::zeros(m);
+        let mut a = DMatrix::<f64>::zeros(m, self.consider_count());
         let c = self.config.unmodelled_shape_sigma_per_m;
         for (row, &i) in idx.iter().enumerate() {
             let pl = &plans[i];
@@ -391,21 +527,30 @@ impl RangeFilter {
             let d2 = pl.prediction.distance_from_site_m.powi(2);
             r[(row, row)] = pose.beams[i].range_sigma_m.powi(2) + (c * d2).powi(2);
             t[row] = pl.prediction.range_m;
+            a.set_row(row, &pl.consider_row.transpose());
         }
         r += &g * g.transpose();
-        (h, r, t)
+        LinearModel { h, r, t, a }
     }
 
-    fn innovation_cov(
-        &self,
-        h: &OMatrix<f64, Dyn, U6>,
-        r: &DMatrix<f64>,
-    ) -> Result<nalgebra::Cholesky<f64, Dyn>, RangeError> {
-        let s: DMatrix<f64> = h * self.p * h.transpose() + r;
-        let s = (&s + s.transpose()) * 0.5;
-        s.cholesky().ok_or_else(|| RangeError::NotPositiveDefinite {
-            what: "innovation covariance".into(),
-        })
+    /// `H P Hᵀ + R`: the innovation covariance the gain is built on (random part only).
+    fn gain_innovation_cov(&self, lm: &LinearModel) -> Result<Cholesky<f64, Dyn>, RangeError> {
+        let s: DMatrix<f64> = &lm.h * self.p * lm.h.transpose() + &lm.r;
+        cholesky(s, "innovation covariance")
+    }
+
+    /// `H P Hᵀ + R + B Σ_c Bᵀ`, `B = A − H S`: the innovation's whole covariance, against
+    /// which the gates test it (module docs).
+    fn gate_innovation_cov(&self, lm: &LinearModel) -> DMatrix<f64> {
+        let mut s: DMatrix<f64> = &lm.h * self.p * lm.h.transpose() + &lm.r;
+        if self.consider_count() > 0 {
+            let mut b: DMatrix<f64> = &lm.a - &lm.h * &self.sensitivity;
+            for (k, mut col) in b.column_iter_mut().enumerate() {
+                col *= self.consider_sigma[k];
+            }
+            s += &b * b.transpose();
+        }
+        (&s + s.transpose()) * 0.5
     }
 
     /// Fuses one triad (module docs for the steps). Validates the reading and the hole map
@@ -417,6 +562,7 @@ impl RangeFilter {
         holes: Option<&HoleMap>,
     ) -> Result<TriadReport, RangeError> {
         reading.validate()?;
+        self.check_consider(&reading.pose)?;
         if let Some(h) = holes {
             h.validate()?;
         }
@@ -444,11 +590,11 @@ impl RangeFilter {
         // Gate at the prior linearisation.
         let mut beam_chi2 = [0.0; 3];
         if !cand.is_empty() {
-            let (h, r, t) = self.linear_model(&plans, pose, &cand);
-            let s: DMatrix<f64> = &h * self.p * h.transpose() + &r;
+            let lm = self.linear_model(&plans, pose, &cand);
+            let s = self.gate_innovation_cov(&lm);
             let mut kept = Vec::new();
             for (row, &i) in cand.iter().enumerate() {
-                let nu = z_of(i) - t[row];
+                let nu = z_of(i) - lm.t[row];
                 let chi2 = nu * nu / s[(row, row)];
                 beam_chi2[i] = chi2;
                 if chi2 > self.config.beam_gate_chi2 || !chi2.is_finite() {
@@ -468,9 +614,9 @@ impl RangeFilter {
         }
         let mut triad_chi2 = None;
         while !cand.is_empty() {
-            let (h, r, t) = self.linear_model(&plans, pose, &cand);
-            let chol = self.innovation_cov(&h, &r)?;
-            let nu = DVector::from_iterator(cand.len(), cand.iter().map(|&i| z_of(i))) - &t;
+            let lm = self.linear_model(&plans, pose, &cand);
+            let chol = cholesky(self.gate_innovation_cov(&lm), "innovation covariance")?;
+            let nu = DVector::from_iterator(cand.len(), cand.iter().map(|&i| z_of(i))) - &lm.t;
             let chi2 = nu.dot(&chol.solve(&nu));
             let threshold = self.config.triad_gate_chi2[cand.len() - 1];
             if chi2 <= threshold && chi2.is_finite() {
@@ -495,8 +641,8 @@ impl RangeFilter {
         let mut iterations = 0;
         if !cand.is_empty() {
             let z = DVector::from_iterator(cand.len(), cand.iter().map(|&i| z_of(i)));
-            let (x_new, p_new, iters) = self.iterated_update(pose, &cand, &z)?;
-            iterations = iters;
+            let step = self.iterated_update(pose, &cand, &z)?;
+            iterations = step.iterations;
             for (row, &i) in cand.iter().enumerate() {
                 outcomes[i] = Some(BeamOutcome::Fused {
                     sensor: i,
@@ -506,8 +652,25 @@ impl RangeFilter {
                     chi2: beam_chi2[i],
                 });
             }
-            self.x = x_new;
-            self.p = p_new;
+            if self.consider_count() > 0 {
+                let mut triads = self.considered.clone();
+                for t in triads.iter_mut() {
+                    t.weight = step.ikh * &t.weight;
+                }
+                triads.push(ConsideredTriad {
+                    beams: cand.iter().map(|&i| (i, pose.beams[i].clone())).collect(),
+                    weight: step.gain.clone(),
+                });
+                self.sensitivity = sensitivity_at(
+                    &triads,
+                    &step.x,
+                    &self.config.docking_site_xy_in_base_m,
+                    self.consider_count(),
+                )?;
+                self.considered = triads;
+            }
+            self.x = step.x;
+            self.p = step.p;
         }
         let beams = [0, 1, 2].map(|i| outcomes[i].expect("every beam has an outcome"));
         Ok(TriadReport {
@@ -519,13 +682,15 @@ impl RangeFilter {
         })
     }
 
-    /// Iterated EKF: `x_{i+1} = x̄ + K_i (z − t(x_i) − H_i (x̄ − x_i))`, `K_i = P̄H_iᵀS_i⁻¹`.
+    /// Iterated EKF: `x_{i+1} = x̄ + K_i (z − t(x_i) − H_i (x̄ − x_i))`, `K_i = P̄H_iᵀS_i⁻¹`;
+    /// at convergence the covariance (Joseph form), and `K` and `I − K H` of the last
+    /// linearisation for the consider weights (module docs).
     fn iterated_update(
         &self,
         pose: &TriadPose,
         idx: &[usize],
         z: &DVector<f64>,
-    ) -> Result<(Vec6, Mat6, usize), RangeError> {
+    ) -> Result<UpdateStep, RangeError> {
         let mut xi = self.x;
         let mut step = f64::INFINITY;
         // Converged when every component moves by less than 1e-4 of its pre-update σ; one
@@ -534,13 +699,13 @@ impl RangeFilter {
         let scale = Vec6::from_fn(|j, _| 1e-4 * self.p[(j, j)].sqrt() + 1e-15);
         for it in 1..=self.config.max_iterations {
             let plans = self.plan_triad(&xi, pose, None)?;
-            let (h, r, t) = self.linear_model(&plans, pose, idx);
-            let chol = self.innovation_cov(&h, &r)?;
+            let lm = self.linear_model(&plans, pose, idx);
+            let chol = self.gain_innovation_cov(&lm)?;
             // K = P̄ Hᵀ S⁻¹  (6×m)
-            let pht: OMatrix<f64, U6, Dyn> = self.p * h.transpose();
+            let pht: OMatrix<f64, U6, Dyn> = self.p * lm.h.transpose();
             let k: OMatrix<f64, U6, Dyn> = chol.solve(&pht.transpose()).transpose();
-            let dx_lin: DVector<f64> = &h * (self.x - xi);
-            let resid: DVector<f64> = z - &t - dx_lin;
+            let dx_lin: DVector<f64> = &lm.h * (self.x - xi);
+            let resid: DVector<f64> = z - &lm.t - dx_lin;
             let x_next = self.x + &k * resid;
             step = (x_next - xi).component_div(&scale).amax();
             if !step.is_finite() {
@@ -548,10 +713,15 @@ impl RangeFilter {
             }
             if step < 1.0 {
                 // Joseph form at this linearisation (converged to the tolerance above).
-                let ikh: Mat6 = Mat6::identity() - &k * &h;
-                let p_new: Mat6 = ikh * self.p * ikh.transpose() + &k * &r * k.transpose();
-                let p_new = (p_new + p_new.transpose()) * 0.5;
-                return Ok((x_next, p_new, it));
+                let ikh: Mat6 = Mat6::identity() - &k * &lm.h;
+                let p_new: Mat6 = ikh * self.p * ikh.transpose() + &k * &lm.r * k.transpose();
+                return Ok(UpdateStep {
+                    x: x_next,
+                    p: (p_new + p_new.transpose()) * 0.5,
+                    gain: k,
+                    ikh,
+                    iterations: it,
+                });
             }
             xi = x_next;
         }
@@ -564,13 +734,16 @@ impl RangeFilter {
 
     /// The covariance after fusing a candidate pose's beams, predicted without measuring
     /// (beams whose footprint fails the hole test are left out, the others assumed to echo).
-    /// Returns the predicted 6×6 covariance and the number of beams counted.
+    /// Returns the predicted 6×6 covariance and the number of beams counted. This is the
+    /// random part ([`RangeFilter::covariance`]): the consider part does not shrink with
+    /// readings, so it is no reason to take another.
     pub fn predicted_covariance(
         &self,
         pose: &TriadPose,
         holes: Option<&HoleMap>,
     ) -> Result<(Mat6, usize), RangeError> {
         pose.validate()?;
+        self.check_consider(pose)?;
         if let Some(h) = holes {
             h.validate()?;
         }
@@ -581,20 +754,67 @@ impl RangeFilter {
         if idx.is_empty() {
             return Ok((self.p, 0));
         }
-        let (h, r, _) = self.linear_model(&plans, pose, &idx);
-        let chol = self.innovation_cov(&h, &r)?;
-        let pht: OMatrix<f64, U6, Dyn> = self.p * h.transpose();
+        let lm = self.linear_model(&plans, pose, &idx);
+        let chol = self.gain_innovation_cov(&lm)?;
+        let pht: OMatrix<f64, U6, Dyn> = self.p * lm.h.transpose();
         let k: OMatrix<f64, U6, Dyn> = chol.solve(&pht.transpose()).transpose();
-        let ikh: Mat6 = Mat6::identity() - &k * &h;
-        let p_new: Mat6 = ikh * self.p * ikh.transpose() + &k * &r * k.transpose();
+        let ikh: Mat6 = Mat6::identity() - &k * &lm.h;
+        let p_new: Mat6 = ikh * self.p * ikh.transpose() + &k * &lm.r * k.transpose();
         Ok(((p_new + p_new.transpose()) * 0.5, idx.len()))
     }
+}
+
+/// What one converged update produces.
+struct UpdateStep {
+    x: Vec6,
+    p: Mat6,
+    /// `K` (6×m) and `I − K H` at the last linearisation.
+    gain: OMatrix<f64, U6, Dyn>,
+    ikh: Mat6,
+    iterations: usize,
+}
+
+/// A fused triad as the consider part needs it: the beams fused and their weight in the
+/// estimate now, `W = ∂x̂/∂z` (6×m).
+#[derive(Debug, Clone, PartialEq)]
+struct ConsideredTriad {
+    beams: Vec<(usize, SensorBeam)>,
+    weight: OMatrix<f64, U6, Dyn>,
+}
+
+/// `S = Σ W_T A_T(x)` (module docs), the triads' consider rows evaluated at `x`.
+fn sensitivity_at(
+    triads: &[ConsideredTriad],
+    x: &Vec6,
+    site_xy: &Point2<f64>,
+    consider_count: usize,
+) -> Result<OMatrix<f64, U6, Dyn>, RangeError> {
+    let mut s = OMatrix::<f64, U6, Dyn>::zeros(consider_count);
+    for t in triads {
+        let mut a = DMatrix::<f64>::zeros(t.beams.len(), consider_count);
+        for (row, (i, beam)) in t.beams.iter().enumerate() {
+            let pred = predict_range(x, site_xy, beam, *i)?;
+            let r = pred.d_range_d_origin * &beam.consider_origin_jacobian
+                + pred.d_range_d_direction * &beam.consider_direction_jacobian;
+            a.set_row(row, &r);
+        }
+        s += &t.weight * a;
+    }
+    Ok(s)
+}
+
+/// Cholesky of the symmetric part of `s`; `what` names it in the error.
+fn cholesky(s: DMatrix<f64>, what: &str) -> Result<Cholesky<f64, Dyn>, RangeError> {
+    let s = (&s + s.transpose()) * 0.5;
+    s.cholesky()
+        .ok_or_else(|| RangeError::NotPositiveDefinite { what: what.into() })
 }
 
 #[cfg(test)]
 mod tests {
     use super::super::plane::tests::exact_triad;
     use super::*;
+    use nalgebra::{Matrix3xX, Vector3};
 
     fn prior() -> RangePrior {
         RangePrior {
@@ -742,6 +962,143 @@ mod tests {
             RangeFilter::with_plane_covariance(&truth(), &bad, 0.1, FilterConfig::new(site()))
                 .is_err()
         );
+    }
+
+    /// Triads around the site whose sensors are moved by consider parameters `c` (3 of
+    /// them: a lift of the whole triad, a tilt about base x through the base origin, and a
+    /// beam-dependent sideways shift), read exactly from `truth()`.
+    fn considered_triads(c: &[f64; 3]) -> Vec<TriadReading> {
+        let n = truth().normal_in_base();
+        (0..8)
+            .map(|k| {
+                let a = k as f64 * 2.3;
+                let (cx, cy) = (0.3 + 0.1 * a.cos(), 0.1 + 0.1 * a.sin());
+                let mut r = exact_triad(&truth(), cx, cy, 0.2, k as f64 * 0.7, 0.01);
+                for (i, b) in r.pose.beams.iter_mut().enumerate() {
+                    let w = Vector3::x();
+                    let mut jo = Matrix3xX::zeros(3);
+                    jo.set_column(0, &Vector3::z());
+                    jo.set_column(1, &w.cross(&b.origin_in_base.coords));
+                    jo.set_column(2, &Vector3::new(1.0, -0.5 * i as f64, 0.2));
+                    let mut ju = Matrix3xX::zeros(3);
+                    ju.set_column(1, &w.cross(&b.direction_in_base));
+                    let c = nalgebra::Vector3::from_column_slice(c);
+                    let o = b.origin_in_base + &jo * c;
+                    let u = (b.direction_in_base + &ju * c).normalize();
+                    let t = (truth().height_m * n.z - n.dot(&o.coords)) / n.dot(&u);
+                    r.ranges_m[i] = Some(t);
+                    b.consider_origin_jacobian = jo;
+                    b.consider_direction_jacobian = ju;
+                }
+                r
+            })
+            .collect()
+    }
+
+    /// The filter run over `considered_triads(c)` from `prior`, with consider parameters.
+    fn considered_run(prior: &RangePrior, sigmas: &[f64; 3], c: [f64; 3]) -> RangeFilter {
+        let mut f = RangeFilter::new(prior, FilterConfig::new(site()))
+            .unwrap()
+            .with_consider_parameters(sigmas)
+            .unwrap();
+        for r in considered_triads(&c) {
+            let rep = f.update(&r, None).unwrap();
+            assert_eq!(rep.fused_count, 3, "{rep:?}");
+        }
+        f
+    }
+
+    /// Largest difference between `S`'s columns and central differences of the whole run,
+    /// relative to each column's largest entry.
+    fn sensitivity_error(prior: &RangePrior, sigmas: &[f64; 3]) -> f64 {
+        let s = considered_run(prior, sigmas, [0.0; 3])
+            .consider_sensitivity()
+            .clone();
+        assert_eq!(s.ncols(), 3);
+        (0..3)
+            .map(|k| {
+                let eps = sigmas[k];
+                let (mut cp, mut cm) = ([0.0; 3], [0.0; 3]);
+                cp[k] = eps;
+                cm[k] = -eps;
+                let fd = (considered_run(prior, sigmas, cp).state()
+                    - considered_run(prior, sigmas, cm).state())
+                    / (2.0 * eps);
+                let col = s.column(k).into_owned();
+                (fd - col).amax() / col.amax()
+            })
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn consider_sensitivity_matches_finite_differences() {
+        let sigmas = [3e-4, 2e-4, 5e-4];
+        // Linearisation points that do not move (the prior at the truth): S is the run's
+        // derivative to the finite differences' own accuracy.
+        let mut near = prior();
+        near.plane = truth();
+        let e = sensitivity_error(&near, &sigmas);
+        assert!(e < 1e-4, "{e}");
+        // From a prior 14 mm and 2° off, the first update's long step in directions one triad
+        // does not fix moves with `c` through the range's curvature in the state, which the
+        // first-order recursion leaves out: ~1 % of S here (module docs).
+        let e = sensitivity_error(&prior(), &sigmas);
+        assert!(e < 0.03, "{e}");
+    }
+
+    #[test]
+    fn consider_parameters_leave_the_estimate_alone() {
+        // Without consider parameters: the same estimate and random covariance, no consider
+        // part; with them, the consider covariance is S Σ_c Sᵀ.
+        let sigmas = [3e-4, 2e-4, 5e-4];
+        let with = considered_run(&prior(), &sigmas, [0.0; 3]);
+        let mut plain = RangeFilter::new(&prior(), FilterConfig::new(site())).unwrap();
+        for mut r in considered_triads(&[0.0; 3]) {
+            for b in r.pose.beams.iter_mut() {
+                b.consider_origin_jacobian = Matrix3xX::zeros(0);
+                b.consider_direction_jacobian = Matrix3xX::zeros(0);
+            }
+            plain.update(&r, None).unwrap();
+        }
+        assert!((with.state() - plain.state()).amax() < 1e-12);
+        assert!((with.covariance() - plain.covariance()).amax() < 1e-18);
+        assert_eq!(plain.consider_covariance(), Mat6::zeros());
+        let ss = with.consider_sensitivity();
+        let expected: Mat6 = ss
+            * DMatrix::from_diagonal(&DVector::from_iterator(3, sigmas.iter().map(|v| v * v)))
+            * ss.transpose();
+        assert!(expected.amax() > 0.0);
+        assert!((with.consider_covariance() - expected).amax() < 1e-12 * expected.amax());
+        assert_eq!(
+            with.total_covariance(),
+            with.covariance() + with.consider_covariance()
+        );
+    }
+
+    #[test]
+    fn consider_parameters_are_checked() {
+        let f = RangeFilter::new(&prior(), FilterConfig::new(site())).unwrap();
+        let e = f
+            .clone()
+            .with_consider_parameters(&[1e-4, f64::NAN])
+            .unwrap_err();
+        assert!(e.to_string().contains("consider sigma[1]"), "{e}");
+        assert!(f.clone().with_consider_parameters(&[-1.0]).is_err());
+        // A reading whose beams carry no consider Jacobians, for a filter that has two.
+        let mut f = f.with_consider_parameters(&[1e-4, 1e-4]).unwrap();
+        let before = f.clone();
+        let r = exact_triad(&truth(), 0.3, 0.1, 0.2, 0.0, 0.0);
+        assert!(matches!(
+            f.update(&r, None),
+            Err(RangeError::ConsiderMismatch {
+                sensor: 0,
+                expected: 2,
+                origin_columns: 0,
+                ..
+            })
+        ));
+        assert!(f.predicted_covariance(&r.pose, None).is_err());
+        assert_eq!(f, before);
     }
 
     #[test]

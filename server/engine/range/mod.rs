@@ -32,7 +32,9 @@
 //! # Where it meets other modules
 //! The caller (docking procedure) computes each sensor's origin and beam direction in the
 //! base frame by forward kinematics, and their Jacobians with respect to the six joint
-//! angles (kinematics area); it passes the joint repeatability σ. The stop decision and
+//! angles (kinematics area); it passes the joint repeatability σ, and — when the filter has
+//! consider parameters (the arm's calibration errors) — each beam's Jacobians with respect
+//! to those ([`SensorBeam::consider_origin_jacobian`]). The stop decision and
 //! the per-beam reports are serialisable for the job log. When a configuration's beams
 //! are gross, [`filter::TriadReport::needs_new_configuration`] flags it for the
 //! configuration-space planner (report §7.0).
@@ -51,7 +53,7 @@ pub use plane::{PlaneEstimate, PlaneState, plane_from_triad};
 pub use stop::{StopDecision, StopReason, StopRule, decide_stop, repeatability_along_normal_m};
 pub use surface::{BeamPrediction, predict_range};
 
-use nalgebra::{Matrix3x6, Point3, Vector3};
+use nalgebra::{Matrix3x6, Matrix3xX, Point3, Vector3};
 use thiserror::Error;
 
 /// Metres per inch (exact).
@@ -122,6 +124,16 @@ pub enum RangeError {
     /// A matrix that must be positive definite is not (singular innovation or covariance).
     #[error("{what} is not positive definite")]
     NotPositiveDefinite { what: String },
+    /// A beam's consider Jacobians do not match the filter's consider parameters.
+    #[error(
+        "beams[{sensor}]: consider Jacobians have {origin_columns} (origin) and {direction_columns} (direction) columns; the filter has {expected} consider parameters"
+    )]
+    ConsiderMismatch {
+        sensor: usize,
+        origin_columns: usize,
+        direction_columns: usize,
+        expected: usize,
+    },
     /// An iteration that did not converge.
     #[error("{what} did not converge in {iterations} iterations (last step {step:.3e})")]
     NotConverged {
@@ -146,8 +158,41 @@ pub struct SensorBeam {
     pub origin_jacobian: Matrix3x6<f64>,
     /// ∂direction/∂q (1/rad), 3×6: column k is `ω_k × direction` for revolute joint k.
     pub direction_jacobian: Matrix3x6<f64>,
+    /// ∂origin/∂c, 3×p: the origin's sensitivity to the filter's *consider* parameters `c`
+    /// (errors the same at every reading, e.g. the arm's calibration; see
+    /// [`filter::RangeFilter::with_consider_parameters`]). Zero columns when the filter has
+    /// none ([`SensorBeam::without_consider`]).
+    pub consider_origin_jacobian: Matrix3xX<f64>,
+    /// ∂direction/∂c, 3×p, as `consider_origin_jacobian`.
+    pub consider_direction_jacobian: Matrix3xX<f64>,
     /// σ of the measured range (m); the report's 0.01 in is [`RANGE_SIGMA_DEFAULT_M`].
     pub range_sigma_m: f64,
+}
+
+impl SensorBeam {
+    /// A beam with no consider parameters (empty consider Jacobians).
+    pub fn without_consider(
+        origin_in_base: Point3<f64>,
+        direction_in_base: Vector3<f64>,
+        origin_jacobian: Matrix3x6<f64>,
+        direction_jacobian: Matrix3x6<f64>,
+        range_sigma_m: f64,
+    ) -> Self {
+        Self {
+            origin_in_base,
+            direction_in_base,
+            origin_jacobian,
+            direction_jacobian,
+            consider_origin_jacobian: Matrix3xX::zeros(0),
+            consider_direction_jacobian: Matrix3xX::zeros(0),
+            range_sigma_m,
+        }
+    }
+
+    /// Number of consider parameters this beam's Jacobians are for.
+    pub fn consider_count(&self) -> usize {
+        self.consider_origin_jacobian.ncols()
+    }
 }
 
 /// The three beams at one arm pose, and the arm's joint repeatability there.
@@ -211,6 +256,23 @@ impl TriadPose {
             }
             for (k, v) in beam.direction_jacobian.iter().enumerate() {
                 check_finite(|| format!("beams[{i}].direction_jacobian[{k}]"), *v)?;
+            }
+            for (k, v) in beam.consider_origin_jacobian.iter().enumerate() {
+                check_finite(|| format!("beams[{i}].consider_origin_jacobian[{k}]"), *v)?;
+            }
+            for (k, v) in beam.consider_direction_jacobian.iter().enumerate() {
+                check_finite(
+                    || format!("beams[{i}].consider_direction_jacobian[{k}]"),
+                    *v,
+                )?;
+            }
+            if beam.consider_direction_jacobian.ncols() != beam.consider_count() {
+                return Err(RangeError::ConsiderMismatch {
+                    sensor: i,
+                    origin_columns: beam.consider_count(),
+                    direction_columns: beam.consider_direction_jacobian.ncols(),
+                    expected: beam.consider_count(),
+                });
             }
             check_positive(|| format!("beams[{i}].range_sigma_m"), beam.range_sigma_m)?;
         }

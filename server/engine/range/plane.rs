@@ -313,13 +313,13 @@ pub(crate) mod tests {
                 jo.set_column(k, &axis.cross(&(o - c)));
                 ju.set_column(k, &axis.cross(&u));
             }
-            beams.push(SensorBeam {
-                origin_in_base: o,
-                direction_in_base: u,
-                origin_jacobian: jo,
-                direction_jacobian: ju,
-                range_sigma_m: RANGE_SIGMA_DEFAULT_M,
-            });
+            beams.push(SensorBeam::without_consider(
+                o,
+                u,
+                jo,
+                ju,
+                RANGE_SIGMA_DEFAULT_M,
+            ));
         }
         TriadReading {
             pose: TriadPose {
