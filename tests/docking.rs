@@ -52,7 +52,7 @@ async fn calibrate_with_prompts_then_autodock_end_to_end() {
 
     // Calibrate: the job stops at each prompt until the operator answers.
     let cal = submit(addr, &token, r#"{"kind":"calibrate"}"#).await;
-    for _ in 0..2 {
+    for answered in 1..=2 {
         let job = wait_state(addr, &token, cal, &["waiting_for_operator", "failed"]).await;
         assert_eq!(job["state"], "waiting_for_operator", "{job}");
         let (status, body) = common::http_auth(
@@ -64,7 +64,23 @@ async fn calibrate_with_prompts_then_autodock_end_to_end() {
         )
         .await;
         assert_eq!(status, 200, "{body}");
-        wait_state(addr, &token, cal, &["running", "succeeded", "failed"]).await;
+        // The job took the answer when its log says so (it may be at the next prompt by then).
+        let mut taken = false;
+        for _ in 0..600 {
+            let job = get_json(addr, &token, &format!("/api/v1/jobs/{cal}")).await;
+            let n = job["events"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .filter(|e| e["message"] == "operator accepted the prompt")
+                .count();
+            if n >= answered {
+                taken = true;
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(100)).await;
+        }
+        assert!(taken, "answer {answered} was not taken");
     }
     let job = wait_state(addr, &token, cal, &["succeeded", "failed"]).await;
     assert_eq!(job["state"], "succeeded", "{job}");

@@ -368,11 +368,24 @@ impl Runtime {
         store
             .call(move |c| jobs::add_event(c, id, &p, &m, &d))
             .await?;
-        self.hub.publish(json!({"type": "job_event", "job_id": id, "kind": kind, "state": state,
-            "phase": phase, "message": message, "data": data, "progress": data.get("progress").cloned().unwrap_or(Value::Null)}));
+        self.publish_event((id, kind), state, phase, &message, data);
         Ok(())
     }
 
+    fn publish_event(
+        &self,
+        (id, kind): (i64, &str),
+        state: &str,
+        phase: &str,
+        message: &str,
+        data: Value,
+    ) {
+        self.hub.publish(json!({"type": "job_event", "job_id": id, "kind": kind, "state": state,
+            "phase": phase, "message": message, "progress": data.get("progress").cloned().unwrap_or(Value::Null), "data": data}));
+    }
+
+    /// Ends a job: its final state and its `finished` event in one transaction, so that a
+    /// reader who sees the state also sees the event.
     async fn finish(
         &self,
         store: &Store,
@@ -382,20 +395,26 @@ impl Runtime {
         reason: Option<String>,
         result: Option<Value>,
     ) -> Result<(), crate::store::StoreError> {
-        let (s, r, res) = (state.to_string(), reason.clone(), result.clone());
-        store
-            .call(move |c| jobs::finish(c, id, &s, r.as_deref(), res.as_ref()))
-            .await?;
         let message = reason.clone().unwrap_or_else(|| "done".into());
-        self.event(
-            store,
-            (id, kind),
-            state,
-            "finished",
-            message,
-            json!({"progress": 1.0, "result": result}),
-        )
-        .await
+        let data = json!({"progress": 1.0, "result": result});
+        let (s, r, res, m, d) = (
+            state.to_string(),
+            reason.clone(),
+            result.clone(),
+            message.clone(),
+            data.clone(),
+        );
+        store
+            .call(move |c| {
+                let tx = c.unchecked_transaction()?;
+                jobs::add_event(&tx, id, "finished", &m, &d)?;
+                jobs::finish(&tx, id, &s, r.as_deref(), res.as_ref())?;
+                tx.commit()?;
+                Ok(())
+            })
+            .await?;
+        self.publish_event((id, kind), state, "finished", &message, data);
+        Ok(())
     }
 
     async fn run_job(
