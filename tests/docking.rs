@@ -105,6 +105,24 @@ async fn calibrate_with_prompts_then_autodock_end_to_end() {
         "{full}"
     );
     assert!(full["params"]["intrinsics"]["f_mm"].as_f64().unwrap() > 7.0);
+    // Who ran it and who accepted it: in the row and in the audit log.
+    assert_eq!(full["created_by"], "admin", "{full}");
+    assert_eq!(full["accepted_by"], "admin", "{full}");
+    let audit = get_json(addr, &token, "/api/v1/audit?action=calibration.activate").await;
+    let entries = audit["entries"]
+        .as_array()
+        .or(audit["items"].as_array())
+        .unwrap();
+    assert_eq!(entries.len(), 1, "{audit}");
+    assert_eq!(entries[0]["actor"], "admin", "{audit}");
+    let answers = get_json(addr, &token, "/api/v1/audit?action=job.answer").await;
+    let answers = answers["entries"]
+        .as_array()
+        .or(answers["items"].as_array())
+        .unwrap();
+    // Two answers taken, and the late one refused (409), each audited.
+    let ok = answers.iter().filter(|e| e["outcome"] == "ok").count();
+    assert_eq!((ok, answers.len()), (2, 3), "{answers:?}");
 
     // Autodock with the scenario's default site, using that calibration.
     let v0 = get_json(addr, &token, "/api/v1/model").await["version"]

@@ -702,7 +702,7 @@ async fn answer(
             "answer a job's prompt",
         )
         .await?;
-    if !state.runtime.answer_prompt(id, a.accept) {
+    if !state.runtime.answer_prompt(id, a.accept, &caller.name) {
         let e = ApiError::new(
             StatusCode::CONFLICT,
             "conflict",

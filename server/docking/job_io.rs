@@ -31,6 +31,8 @@ pub struct JobIo {
     pub cancel: Arc<AtomicBool>,
     /// Answer prompts without asking (`params.auto_accept`).
     pub auto_accept: bool,
+    /// Who answered the last prompt.
+    pub answered_by: Option<String>,
     prompts: usize,
 }
 
@@ -51,6 +53,7 @@ impl JobIo {
             kind: kind.to_string(),
             cancel,
             auto_accept,
+            answered_by: None,
             prompts: 0,
         }
     }
@@ -212,7 +215,10 @@ impl CellIo for JobIo {
                 break Err(s);
             }
             match rx.recv_timeout(Duration::from_millis(200)) {
-                Ok(a) => break Ok(a),
+                Ok((a, who)) => {
+                    self.answered_by = Some(who);
+                    break Ok(a);
+                }
                 Err(std::sync::mpsc::RecvTimeoutError::Timeout) => {
                     if started.elapsed() > PROMPT_TIMEOUT {
                         break Err(Stop::Cancelled(format!(

@@ -198,7 +198,7 @@ pub struct JobState {
     abort: Mutex<Option<(i64, String)>>,
     scene: Mutex<Option<(u64, Arc<CollisionScene>)>>,
     /// Open operator prompts: job id → where the answer goes.
-    prompts: Mutex<HashMap<i64, std::sync::mpsc::Sender<bool>>>,
+    prompts: Mutex<HashMap<i64, std::sync::mpsc::Sender<(bool, String)>>>,
 }
 
 impl JobState {
@@ -274,7 +274,7 @@ impl Runtime {
     }
 
     /// Opens a prompt for a job; the answer arrives on the receiver.
-    pub fn open_prompt(&self, id: i64) -> std::sync::mpsc::Receiver<bool> {
+    pub fn open_prompt(&self, id: i64) -> std::sync::mpsc::Receiver<(bool, String)> {
         let (tx, rx) = std::sync::mpsc::channel();
         lock(&self.jobs.prompts).insert(id, tx);
         rx
@@ -285,10 +285,10 @@ impl Runtime {
         lock(&self.jobs.prompts).remove(&id);
     }
 
-    /// Answers a job's open prompt; `false` when the job has none.
-    pub fn answer_prompt(&self, id: i64, accept: bool) -> bool {
+    /// Answers a job's open prompt as `who`; `false` when the job has none.
+    pub fn answer_prompt(&self, id: i64, accept: bool, who: &str) -> bool {
         match lock(&self.jobs.prompts).remove(&id) {
-            Some(tx) => tx.send(accept).is_ok(),
+            Some(tx) => tx.send((accept, who.to_string())).is_ok(),
             None => false,
         }
     }
@@ -524,13 +524,18 @@ impl Runtime {
                     .dock(site)
                     .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
                 JobSpec::Undock => p.undock().map(|q| json!({"joints_rad": q})),
-                JobSpec::Calibrate { .. } => p.calibrate().and_then(|r| {
-                    me.store_calibration(&store2, id, &r)
-                        .map_err(|e| Failure::Abort {
-                            phase: "calibration".into(),
-                            reason: format!("could not store the calibration: {e}"),
-                        })
-                }),
+                JobSpec::Calibrate { .. } => {
+                    let r = p.calibrate();
+                    drop(p);
+                    let accepted_by = io.answered_by.clone();
+                    r.and_then(|r| {
+                        me.store_calibration(&store2, id, &r, accepted_by.as_deref())
+                            .map_err(|e| Failure::Abort {
+                                phase: "calibration".into(),
+                                reason: format!("could not store the calibration: {e}"),
+                            })
+                    })
+                }
                 JobSpec::Move { .. } => Ok(Value::Null),
             };
             result
@@ -597,6 +602,7 @@ impl Runtime {
         store: &Store,
         job: i64,
         r: &CalibrationReport,
+        accepted_by: Option<&str>,
     ) -> Result<Value, crate::store::StoreError> {
         let params = json!({"intrinsics": r.camera.intrinsics,
             "flange_from_camera": super::procedure::iso_json(&r.camera.flange_from_camera)});
@@ -619,6 +625,10 @@ impl Runtime {
         let who = store.with_conn(|c| {
             jobs::get(c, job).map(|j| j.map(|j| j.submitted_by).unwrap_or_default())
         })?;
+        // Who accepted the result at the prompt (the submitter when auto_accept answered).
+        let accepted = accepted_by
+            .map(str::to_string)
+            .unwrap_or_else(|| format!("{who} (auto_accept)"));
         let id = store.with_conn(|c| {
             let id = calibrations::insert_active(
                 c,
@@ -629,7 +639,7 @@ impl Runtime {
                     points: &points,
                     images: &images,
                     created_by: &who,
-                    accepted_by: &who,
+                    accepted_by: &accepted,
                 },
             )?;
             let target = format!("calibration/{id}");
@@ -637,13 +647,13 @@ impl Runtime {
                 c,
                 &crate::store::audit::AuditEntry {
                     actor: &crate::store::audit::Actor {
-                        name: who.clone(),
+                        name: accepted.clone(),
                         role: None,
                     },
                     action: "calibration.activate",
                     target: Some(&target),
                     outcome: "ok",
-                    details: json!({"job": job, "source": "calibrate job (accepted by the operator)"}),
+                    details: json!({"job": job, "source": "calibrate job", "run_by": who, "accepted_by": accepted}),
                 },
             )?;
             Ok(id)
