@@ -24,7 +24,7 @@ fn config(dir: &tempfile::TempDir, record: RecordConfig) -> ServeConfig {
         scenario: None,
         seed: 1,
         sim_speed: 50.0,
-        lease_timeout_s: 10.0,
+        lease_timeout_s: 600.0,
         scheduler_needs_acceptance: true,
         record,
     }
@@ -93,36 +93,65 @@ async fn a_run_is_read_back_message_for_message() {
         .await
         .unwrap();
     let mut hub_rx = server.hub.subscribe();
+    // Everything the hub sends, collected as it goes (an autodock sends more than the hub
+    // buffers), until told to stop.
+    let (stop_tx, mut stop_rx) = tokio::sync::oneshot::channel::<()>();
+    let collector = tokio::spawn(async move {
+        use tokio::sync::broadcast::error::{RecvError, TryRecvError};
+        let mut got = Vec::new();
+        loop {
+            tokio::select! {
+                m = hub_rx.recv() => match m {
+                    Ok(m) => got.push((*m).clone()),
+                    Err(RecvError::Closed) => return got,
+                    Err(e) => panic!("the test fell behind the hub: {e}"),
+                },
+                _ = &mut stop_rx => loop {
+                    match hub_rx.try_recv() {
+                        Ok(m) => got.push((*m).clone()),
+                        Err(TryRecvError::Empty | TryRecvError::Closed) => return got,
+                        Err(e) => panic!("the test fell behind the hub: {e}"),
+                    }
+                },
+            }
+        }
+    });
     let token = server.initial_admin_token.clone().unwrap();
     // The hub does not carry camera frames yet: publish two, as the camera task will.
     let frame = json!({"type": "camera_frame", "png_base64": "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAAAAAA6fptVAAAACklEQVR4nGNgAAAAAgABSK+kcQAAAABJRU5ErkJggg==",
                        "width": 1, "height": 1, "circles": [{"x": 0.0, "y": 0.0, "r": 1.0, "status": "open"}]});
     server.hub.publish(frame.clone());
+    // A calibration, then a whole autodock.
     let job = submit_and_wait(
         server.addr,
         &token,
-        r#"{"kind":"move","params":{"joints_deg":[10,-30,60,0,60,0]}}"#,
+        r#"{"kind":"calibrate","params":{"auto_accept":true}}"#,
     )
     .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let calibrate_id = job["id"].as_i64().unwrap();
+    let job = submit_and_wait(server.addr, &token, r#"{"kind":"autodock"}"#).await;
     assert_eq!(job["state"], "succeeded", "{job}");
     server.hub.publish(frame.clone());
     let store = server.store.clone();
     server.shutdown().await.unwrap();
+    let _ = stop_tx.send(());
     // What the hub sent, per type, in order.
     let mut sent: BTreeMap<String, Vec<Value>> = BTreeMap::new();
-    loop {
-        match hub_rx.try_recv() {
-            Ok(m) => sent
-                .entry(format!("/tubedock/{}", m["type"].as_str().unwrap()))
-                .or_default()
-                .push((*m).clone()),
-            // Empty, or closed once the server (which held the sender) is gone.
-            Err(
-                tokio::sync::broadcast::error::TryRecvError::Empty
-                | tokio::sync::broadcast::error::TryRecvError::Closed,
-            ) => break,
-            Err(e) => panic!("the test fell behind the hub: {e}"),
-        }
+    for m in collector.await.unwrap() {
+        sent.entry(format!("/tubedock/{}", m["type"].as_str().unwrap()))
+            .or_default()
+            .push(m);
+    }
+    for topic in [
+        "/tubedock/model_update",
+        "/tubedock/range_reading",
+        "/tubedock/trajectory",
+    ] {
+        assert!(
+            sent.contains_key(topic),
+            "no {topic} sent during the autodock"
+        );
     }
     let joint_states = sent["/tubedock/joint_state"].clone();
     assert!(joint_states.len() >= 5, "{}", joint_states.len());
@@ -133,7 +162,7 @@ async fn a_run_is_read_back_message_for_message() {
     assert_eq!(rows.len(), 1);
     let row = &rows[0];
     assert_eq!(row.state, "closed");
-    assert_eq!(row.jobs, vec![job["id"].as_i64().unwrap()]);
+    assert_eq!(row.jobs, vec![calibrate_id, job["id"].as_i64().unwrap()]);
     let path = dir.path().join("recordings").join(&row.path);
     let bytes = std::fs::read(&path).unwrap();
     assert_eq!(row.size_bytes, Some(bytes.len() as i64));
