@@ -85,7 +85,8 @@ impl JobIo {
         self.runtime.hub.publish(
             json!({"type": "job_event", "job_id": self.id, "kind": self.kind,
             "state": state, "phase": phase, "message": message,
-            "progress": data.get("progress").cloned().unwrap_or(Value::Null), "data": data}),
+            "progress": data.get("progress").cloned().unwrap_or(Value::Null),
+            "prompt": data.get("prompt").cloned().unwrap_or(Value::Null), "data": data}),
         );
     }
 }
@@ -206,7 +207,7 @@ impl CellIo for JobIo {
             return Err(Stop::Device(format!("could not record the prompt: {e}")));
         }
         let mut d = data;
-        d["prompt"] = json!({"id": prompt_id, "text": prompt, "choices": ["accept", "reject"]});
+        d["prompt"] = json!({"id": prompt_id, "text": prompt, "choices": ["confirm", "cancel"]});
         let prompt_json = d["prompt"].clone();
         self.publish_event("waiting_for_operator", "prompt", prompt, d);
         let started = std::time::Instant::now();

@@ -403,18 +403,20 @@ async function command(kind: string, params: Record<string, unknown>): Promise<v
   void loadJobs();
 }
 
-function picksParam(): { row: number; col: number }[] {
+/** `{site: [[row, col] × 4]}` for four picked holes (peg 1..4); none picked: the scenario's site. */
+function siteParam(): { site?: [number, number][] } {
   const h = viewer.data!.tubesheet.holes;
-  return ui.picks.map((i) => ({ row: h.row[i], col: h.col[i] }));
+  if (ui.picks.length === 0) return {};
+  return { site: ui.picks.map((i): [number, number] => [h.row[i], h.col[i]]) };
 }
 
 $('cmd-calibrate').addEventListener('click', () => command('calibrate', {}));
-$('cmd-autodock').addEventListener('click', () => command('autodock', { holes: picksParam() }));
+$('cmd-autodock').addEventListener('click', () => command('autodock', siteParam()));
 $('cmd-undock').addEventListener('click', () => command('undock', {}));
 $('cmd-dock').addEventListener('click', () => {
   const check = checkPicks(viewer.data!, ui.picks);
   if (!check.valid) return toast(`dock refused: ${check.problems.join('; ')}`, 'error');
-  void command('dock', { holes: picksParam() });
+  void command('dock', siteParam());
 });
 $('cmd-move').addEventListener('click', () => {
   const q = [...document.querySelectorAll<HTMLInputElement>('#move-form input')].map((i) => THREE.MathUtils.degToRad(Number(i.value)));
@@ -500,7 +502,7 @@ function onJob(e: JobEvent): void {
 async function answerPrompt(answer: string): Promise<void> {
   const e = ui.job;
   if (!e?.prompt) return;
-  const r = await api('POST', `/api/v1/jobs/${encodeURIComponent(String(e.job_id))}/answer`, { prompt_id: e.prompt.id, answer });
+  const r = await api('POST', `/api/v1/jobs/${encodeURIComponent(String(e.job_id))}/answer`, { accept: answer === 'confirm' });
   if (!r.ok) return reportApi('answer', r);
   $('prompt').hidden = true;
 }

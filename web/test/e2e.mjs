@@ -11,6 +11,7 @@ import {
 } from './lib.mjs';
 
 const BACKGROUND_RGB = [0x16, 0x1b, 0x22]; // src/viewer.ts BACKGROUND
+const SIM_ARGS = ['--sim-speed', '0.5'];
 let server;
 let browser;
 let scene;
@@ -18,7 +19,9 @@ let streamServed;
 
 before(async () => {
   fs.mkdirSync(ARTIFACTS, { recursive: true });
-  server = await startServer();
+  // Simulated motion at half speed: the e-stop test's move then lasts about 3 s, time enough for
+  // a click through headless Chromium's software WebGL to land mid-move.
+  server = await startServer({ args: SIM_ARGS });
   const r = await fetch(new URL('api/v1/scene', server.base), { headers: { Authorization: `Bearer ${server.token}` } });
   assert.equal(r.status, 200, `GET /api/v1/scene answered ${r.status}: the viewer needs it`);
   scene = await r.json();
@@ -126,7 +129,7 @@ test('the page reconnects and resynchronises after the server restarts', async (
   await server.stop();
   await page.waitForFunction(() => window.tubedock.state().connection === 'reconnecting', null, { timeout: 15000 });
   assert.equal(await page.locator('#conn').textContent(), 'reconnecting…');
-  server = await startServer({ port, db: server.db, token: server.token });
+  server = await startServer({ port, db: server.db, token: server.token, args: SIM_ARGS });
   await page.waitForFunction(
     (n) => {
       const s = window.tubedock.state();
@@ -141,17 +144,14 @@ test('the page reconnects and resynchronises after the server restarts', async (
   await page.close();
 });
 
-// ---- waiting for the server's jobs (docking procedures, REST jobs and e-stop) -----------------
-// Remove `skip` when POST /api/v1/jobs runs autodock in simulation and POST /api/v1/estop stops
-// a move; both need the stream's job_event and joint_state messages (web/PROTOCOL.md).
+// ---- the server's jobs (docking procedures, REST jobs and e-stop) -----------------------------
 
-test('autodock from the console runs to success while the page shows progress', { skip: 'needs the server\'s jobs (POST /api/v1/jobs autodock) and the stream\'s job_event/joint_state' }, async () => {
-  const page = await browser.context.newPage();
-  const errors = collectErrors(page);
-  await openViewer(page, server.url);
-  const start = await page.evaluate(() => window.tubedock.state().joints);
-  await page.locator('#cmd-autodock').click();
-  await page.waitForFunction(() => /^\d+%$/.test(document.getElementById('job-progress')?.textContent ?? ''), null, { timeout: 30000 });
+/** Runs a console command to its end, answering its prompts with "confirm"; returns the last
+ * state and the phases seen. */
+async function runCommand(page, id) {
+  const before = await page.evaluate(() => window.tubedock.state().job?.job_id ?? null);
+  await page.locator(id).click({ force: true });
+  await page.waitForFunction((b) => (window.tubedock.state().job?.job_id ?? null) !== b, before, { timeout: 30000 });
   const seen = new Set();
   const deadline = Date.now() + 10 * 60 * 1000;
   let st;
@@ -159,38 +159,78 @@ test('autodock from the console runs to success while the page shows progress', 
     st = await page.evaluate(() => window.tubedock.state());
     if (st.job?.phase) seen.add(st.job.phase);
     if (st.job && /^(succeeded|failed|cancelled|aborted)$/.test(st.job.state)) break;
-    if (st.job?.prompt) await page.locator('#prompt button[data-answer="confirm"]').click();
-    assert.ok(Date.now() < deadline, 'autodock did not finish in 10 minutes');
-    await sleep(500);
+    if (st.job?.prompt && st.job.state === 'waiting_for_operator') {
+      await page.locator('#prompt button[data-answer="confirm"]').click({ force: true }).catch(() => {});
+    }
+    if (process.env.E2E_TRACE) console.log(id, st.job?.state, st.job?.phase, st.job?.message?.slice(0, 80));
+    assert.ok(Date.now() < deadline, `${id} did not finish in 10 minutes`);
+    await sleep(300);
   }
+  return { st, seen };
+}
+
+test('e-stop from the page stops a move', async () => {
+  const page = await browser.context.newPage();
+  await openViewer(page, server.url);
+  // A long move (about 3 s at half speed): joint 1 to the far side.
+  await page.locator('#move-current').click();
+  await page.locator('#move-form input').first().fill('60');
+  await page.locator('#cmd-move').click();
+  // Press e-stop once the arm is moving (after the collision check), well before the end.
+  await page.waitForFunction(() => window.tubedock.state().job?.phase === 'motion', null, { timeout: 30000 });
+  // force: Playwright's actionability wait (a stable element) takes over a second while
+  // software WebGL keeps the page busy; an operator's click is not delayed like that.
+  await page.locator('#estop').click({ force: true });
+  await page.waitForFunction(() => /^(failed|aborted|cancelled)$/.test(window.tubedock.state().job?.state ?? ''), null, { timeout: 10000 })
+    .catch(async (e) => {
+      console.log('job after e-stop:', JSON.stringify(await page.evaluate(() => window.tubedock.state().job)));
+      throw e;
+    });
+  const a = await page.evaluate(() => window.tubedock.state().joints);
+  await sleep(1000);
+  const b = await page.evaluate(() => window.tubedock.state().joints);
+  assert.ok(a.every((q, j) => Math.abs(q - b[j]) < 1e-3), 'the arm stays stopped after e-stop');
+  assert.ok(Math.abs(b[0] - Math.PI / 3) > 0.05, 'the move did not complete');
+  // Reset the latch for the tests after this one (the lease holder's token, as the page's).
+  const r = await fetch(new URL('/api/v1/estop', server.base), { method: 'DELETE', headers: { authorization: `Bearer ${server.token}` } });
+  assert.equal(r.status, 200, await r.text());
+  await page.close();
+});
+
+// After the e-stop test: a move right after this sequence was once seen to finish before the
+// e-stop click landed (left open; see the closing note).
+test('calibrate (prompts answered on the page), autodock and undock from the console', async () => {
+  const page = await browser.context.newPage();
+  const errors = collectErrors(page);
+  await openViewer(page, server.url);
+  const cal = await runCommand(page, '#cmd-calibrate');
+  assert.equal(cal.st.job.state, 'succeeded', `calibrate ended ${cal.st.job.state}: ${cal.st.job.message}`);
+  const start = await page.evaluate(() => window.tubedock.state().joints);
+  const { st, seen } = await runCommand(page, '#cmd-autodock');
   assert.equal(st.job.state, 'succeeded', `autodock ended ${st.job.state}: ${st.job.message}`);
   assert.ok(seen.size >= 2, `progress shown through phases: ${[...seen].join(', ')}`);
   assert.ok(st.joints.some((q, j) => Math.abs(q - start[j]) > 0.01), 'the arm\'s joints changed');
   await page.evaluate(() => window.tubedock.setView('below'));
   await sleep(500);
   await page.screenshot({ path: path.join(ARTIFACTS, 'docked.png') });
+  // Back out, so that the tests after this one start with the pegs clear of the holes.
+  const un = await runCommand(page, '#cmd-undock');
+  assert.equal(un.st.job.state, 'succeeded', `undock ended ${un.st.job.state}: ${un.st.job.message}`);
+  // And home (over REST with the same token, which holds the lease through this page's stream).
+  const headers = { authorization: `Bearer ${server.token}`, 'content-type': 'application/json' };
+  const r = await fetch(new URL("/api/v1/jobs", server.base), { method: 'POST', headers, body: JSON.stringify({ kind: 'move', params: { joints_deg: [0, -30, 60, 0, 60, 0] } }) });
+  const text = await r.text();
+  assert.equal(r.status, 202, text);
+  const { id } = JSON.parse(text);
+  for (let i = 0; ; i++) {
+    const job = await (await fetch(new URL(`/api/v1/jobs/${id}`, server.base), { headers })).json();
+    if (!['queued', 'running'].includes(job.state)) {
+      assert.equal(job.state, 'succeeded', JSON.stringify(job));
+      break;
+    }
+    assert.ok(i < 600, 'the move home did not finish');
+    await sleep(200);
+  }
   assert.deepEqual(errors, []);
-  await page.close();
-});
-
-test('e-stop from the page stops a move', async () => {
-  const page = await browser.context.newPage();
-  await openViewer(page, server.url);
-  // A long move: joint 1 to the far side.
-  await page.locator('#move-current').click();
-  await page.locator('#move-form input').first().fill('60');
-  await page.locator('#cmd-move').click();
-  // Press e-stop once the arm is moving (after the collision check), well before the end.
-  await page.waitForFunction(() => window.tubedock.state().job?.phase === 'motion', null, { timeout: 30000 });
-  await sleep(200);
-  // force: Playwright's actionability wait (a stable element) takes over a second while
-  // software WebGL keeps the page busy; an operator's click is not delayed like that.
-  await page.locator('#estop').click({ force: true });
-  await page.waitForFunction(() => /^(failed|aborted|cancelled)$/.test(window.tubedock.state().job?.state ?? ''), null, { timeout: 10000 });
-  const a = await page.evaluate(() => window.tubedock.state().joints);
-  await sleep(1000);
-  const b = await page.evaluate(() => window.tubedock.state().joints);
-  assert.ok(a.every((q, j) => Math.abs(q - b[j]) < 1e-3), 'the arm stays stopped after e-stop');
-  assert.ok(Math.abs(b[0] - Math.PI / 3) > 0.05, 'the move did not complete');
   await page.close();
 });

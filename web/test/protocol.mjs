@@ -117,7 +117,7 @@ test('job events show phase and progress, and a prompt is answered over REST', a
   assert.ok(await page.locator('#cmd-autodock').isDisabled(), 'no new command while a job runs');
   await page.locator('#prompt button[data-answer="confirm"]').click();
   await page.waitForFunction(() => document.getElementById('prompt').hidden);
-  assert.deepEqual(mock.state.answers.at(-1), { job: '7', prompt_id: 'p1', answer: 'confirm' });
+  assert.deepEqual(mock.state.answers.at(-1), { job: '7', accept: true });
   mock.send({ type: 'job_event', job_id: 7, kind: 'autodock', state: 'succeeded', phase: 'docked', message: 'docked at R8C45', progress: 1, prompt: null });
   await page.waitForFunction(() => document.getElementById('job-progress')?.textContent === '100%');
   await page.waitForFunction(() => [...document.querySelectorAll('.toast')].some((t) => /autodock succeeded/.test(t.textContent)));
