@@ -8,6 +8,20 @@ use std::time::Duration;
 use serde_json::Value;
 use tubedock::config::ServeConfig;
 
+/// A server on a fresh database; the lease outlives these REST-only tests' gaps.
+fn config(dir: &tempfile::TempDir, sim_speed: f64) -> ServeConfig {
+    ServeConfig {
+        addr: "127.0.0.1:0".parse().unwrap(),
+        db: dir.path().join("tubedock.db"),
+        scenario: None,
+        seed: 1,
+        sim_speed,
+        lease_timeout_s: 600.0,
+        scheduler_needs_acceptance: true,
+        record: Default::default(),
+    }
+}
+
 async fn get_json(addr: std::net::SocketAddr, token: &str, path: &str) -> Value {
     let (status, body) = common::http_auth(addr, "GET", path, None, token).await;
     assert_eq!(status, 200, "{path}: {body}");
@@ -37,16 +51,7 @@ async fn wait_state(addr: std::net::SocketAddr, token: &str, id: i64, states: &[
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn calibrate_with_prompts_then_autodock_end_to_end() {
     let dir = tempfile::tempdir().unwrap();
-    let config = ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        db: dir.path().join("tubedock.db"),
-        scenario: None,
-        seed: 1,
-        sim_speed: 500.0,
-        lease_timeout_s: 600.0,
-        scheduler_needs_acceptance: true,
-        record: Default::default(),
-    };
+    let config = config(&dir, 500.0);
     let server = tubedock::serve::start(&config, false).await.unwrap();
     let (addr, token) = (server.addr, server.initial_admin_token.clone().unwrap());
 
@@ -159,16 +164,7 @@ async fn calibrate_with_prompts_then_autodock_end_to_end() {
 #[tokio::test]
 async fn docking_params_are_checked_at_submission() {
     let dir = tempfile::tempdir().unwrap();
-    let config = ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        db: dir.path().join("tubedock.db"),
-        scenario: None,
-        seed: 1,
-        sim_speed: 50.0,
-        lease_timeout_s: 600.0,
-        scheduler_needs_acceptance: true,
-        record: Default::default(),
-    };
+    let config = config(&dir, 50.0);
     let server = tubedock::serve::start(&config, false).await.unwrap();
     let (addr, token) = (server.addr, server.initial_admin_token.clone().unwrap());
     for (body, needle) in [
