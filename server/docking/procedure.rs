@@ -1086,23 +1086,15 @@ fn robust_hand_eye(
             }
         }
     }
+    let all_bad = bad.is_some();
     match (best, bad) {
-        (Some((leave, he)), _)
-            if he.chi2_per_dof < all.chi2_per_dof || bad_is_some(&all, nominal) =>
-        {
+        (Some((leave, he)), _) if he.chi2_per_dof < all.chi2_per_dof || all_bad => {
             views.remove(leave);
             Ok(he)
         }
         (_, None) => Ok(all),
         (_, Some(why)) => Err(format!("{why}; no subset of the views agrees")),
     }
-}
-
-fn bad_is_some(
-    he: &crate::engine::calibration::HandEyeCalibration,
-    nominal: &Isometry3<f64>,
-) -> bool {
-    implausible_mount(&he.flange_from_camera, nominal).is_some()
 }
 
 /// A view whose fit leaves more than this RMS reprojection error is dropped, px.

@@ -40,7 +40,8 @@ use crate::setup::Cell;
 use crate::sim::triad::{BeamTruth, read_triad};
 use crate::sim::world::TrueWorld;
 
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+/// A standard normal draw (Box–Muller).
+pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = 1.0 - rng.random::<f64>();
     let u2: f64 = rng.random();
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()

@@ -49,15 +49,10 @@ use crate::setup::Cell;
 use crate::sim::render::{CameraRenderer, Materials, TwoPlaneTarget};
 use crate::sim::triad::read_triad;
 use crate::sim::world::{TrueWorld, model_status};
+use crate::tools::range_sim::gaussian;
 
 /// Tolerance of the truth's continuous check, m.
 const TRUTH_TOLERANCE_M: f64 = 0.1e-3;
-
-fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
-    let u1: f64 = 1.0 - rng.random::<f64>();
-    let u2: f64 = rng.random();
-    (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
-}
 
 /// A model of the true sheet for the truth's collision check (module docs).
 fn truth_model(world: &TrueWorld) -> Result<TubesheetModel, String> {
