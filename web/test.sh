@@ -4,7 +4,8 @@
 #     npm packages from web/package-lock.json (npm ci);
 #  2. rebuilds static/ from web/ and fails if it differs from the committed build;
 #  3. runs the browser tests: test/protocol.mjs (the client against test/mock-server.mjs) and
-#     test/e2e.mjs (the page against the real server).
+#     test/e2e.mjs (the page against the real server) and test/replay.mjs (the replay bar on a
+#     run recorded by the real server).
 set -euo pipefail
 cd "$(dirname "$0")"
 web="$(pwd)"
@@ -42,4 +43,4 @@ if [ ! -x "$bin" ] && [[ "$bin" != *.mjs ]]; then
 fi
 echo "==> browser tests (node --test; server: $bin)"
 cd "$web"
-TUBEDOCK_BIN="$bin" node --test --test-concurrency=1 test/protocol.mjs test/e2e.mjs
+TUBEDOCK_BIN="$bin" node --test --test-concurrency=1 test/protocol.mjs test/e2e.mjs test/replay.mjs

@@ -88,12 +88,15 @@ fn snapshot(runtime: &Runtime, joint_state: &Value) -> Value {
            "t_s": joint_state["t_s"], "job": null})
 }
 
-/// The playback task: paces the player's messages onto `hub` by their log times.
+/// The playback task: paces the player's messages onto `hub` by their log times. A seek to a
+/// time before any joint state in the file puts viewers at `start_joints` (where the arm was
+/// when the file was opened).
 fn spawn_playback(
     mut player: Player,
     runtime: Arc<Runtime>,
     playing: bool,
     speed: f64,
+    start_joints: Value,
 ) -> (Control, tokio::task::JoinHandle<()>) {
     let (tx, mut rx) = mpsc::channel::<(Command, oneshot::Sender<Status>)>(16);
     let start_ns = player.index().start_ns;
@@ -154,9 +157,9 @@ fn spawn_playback(
                 Command::Pause => s.playing = false,
                 Command::Speed(x) => s.speed = x,
                 Command::Seek(t) => {
-                    if let Some(js) = player.seek(t) {
-                        runtime.hub.publish(snapshot(&runtime, &js));
-                    }
+                    let js = player.seek(t);
+                    let js = js.as_deref().unwrap_or(&start_joints);
+                    runtime.hub.publish(snapshot(&runtime, js));
                     s.position_ns = t;
                     s.ended = false;
                 }
@@ -383,6 +386,10 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         .with_context(|| format!("cannot listen on {}", options.addr))?;
     let addr = listener.local_addr()?;
     let runtime = replay_cell(&index.metadata)?;
+    // The arm as the file opened (its metadata), or the replay cell's home pose for files
+    // written before the recorder noted it.
+    let start_joints = json!({"type": "joint_state", "t_s": 0.0,
+        "joints_rad": runtime.hardware.arm.state().joints, "moving": false});
     let folder = std::env::temp_dir().join(format!(
         "tubedock-replay-{}-{}",
         std::process::id(),
@@ -396,7 +403,13 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
             .map_err(|e| crate::store::StoreError::Worker(e.to_string()))
     })?;
     let player = Player::open(index.clone(), ReadLimits::default())?;
-    let (control, playback) = spawn_playback(player, runtime.clone(), options.play, options.speed);
+    let (control, playback) = spawn_playback(
+        player,
+        runtime.clone(),
+        options.play,
+        options.speed,
+        start_joints,
+    );
     let app_state = AppState {
         store: store.clone(),
         started: Instant::now(),
@@ -472,9 +485,33 @@ fn replay_cell(
         .unwrap_or(1);
     let cell = crate::setup::load_cell(scenario.as_deref())?;
     let world = crate::sim::world::TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, None)?;
-    let home = cell.scenario.arm.home_rad;
+    let home = start_joints(metadata, &cell.scenario.arm.home_rad);
     let sim = SimCell::new(world, home, SimClock::RealTime { speed: 1.0 })
         .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
     let truth = Some(sim.world.clone());
     Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
+}
+
+/// The joints the recording's metadata names (`joints_rad`: where the arm was when the file
+/// was opened), when they are there and are six finite numbers; else `home`.
+fn start_joints(
+    metadata: &std::collections::BTreeMap<String, String>,
+    home: &crate::engine::kinematics::Joints,
+) -> crate::engine::kinematics::Joints {
+    let Some(text) = metadata.get("joints_rad") else {
+        return *home;
+    };
+    match serde_json::from_str::<Vec<f64>>(text) {
+        Ok(v) if v.iter().all(|x| x.is_finite()) => v.try_into().unwrap_or_else(|v: Vec<f64>| {
+            tracing::warn!(joints = v.len(), "the recording's start joints are not six; starting at home");
+            *home
+        }),
+        _ => {
+            tracing::warn!(
+                joints_rad = text.as_str(),
+                "the recording's start joints do not read as numbers; starting at home"
+            );
+            *home
+        }
+    }
 }

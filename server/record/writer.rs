@@ -82,6 +82,21 @@ impl McapFile {
         part: u32,
         started_ms: i64,
     ) -> Result<McapFile, RecordError> {
+        McapFile::create_with(path, info, part, started_ms, BTreeMap::new())
+    }
+
+    /// [`McapFile::create`] with `extra` keys in the `tubedock` metadata record (the
+    /// recorder's `joints_rad`, the arm's joints when the file was opened); a key of
+    /// [`RunInfo`]'s wins over an `extra` one of the same name.
+    pub fn create_with(
+        path: &Path,
+        info: &RunInfo,
+        part: u32,
+        started_ms: i64,
+        extra: BTreeMap<String, String>,
+    ) -> Result<McapFile, RecordError> {
+        let mut metadata = extra;
+        metadata.extend(info.metadata(part, started_ms));
         let file = File::create_new(path).map_err(|source| RecordError::Create {
             path: path.to_path_buf(),
             source,
@@ -103,7 +118,7 @@ impl McapFile {
         writer
             .write_metadata(&mcap::records::Metadata {
                 name: "tubedock".into(),
-                metadata: info.metadata(part, started_ms),
+                metadata,
             })
             .map_err(mcap_err)?;
         writer.flush().map_err(mcap_err)?;

@@ -6,6 +6,7 @@ import { Viewer, type ViewName } from './viewer';
 import { Link, type LinkState, type Snapshot } from './stream';
 import { api, getToken, initToken, setToken, type ApiResult } from './api';
 import { checkPicks } from './picks';
+import { ReplayBar } from './replay';
 import { holeName, MM_PER_M, M_PER_IN } from './frames';
 import { STATUS_COLOURS, type ColourMode } from './tubesheet';
 import type { Beam, JobEvent, Scene, StreamMessage } from './types';
@@ -31,6 +32,10 @@ const ui = {
   trajT: 0,
   playing: false,
   ready: false,
+  /** Served by `tubedock replay` (or a replay session): watch only. */
+  replay: false,
+  /** Whether the page has asked the server whether it is a replay. */
+  modeKnown: false,
 };
 
 // ---------------------------------------------------------------- notifications
@@ -62,7 +67,7 @@ const link = new Link({
   state(s, detail) {
     const el = $('conn');
     el.className = `pill conn-${s}`;
-    el.textContent = CONN_TEXT[s];
+    el.textContent = ui.replay && s === 'live' ? 'streaming the recording' : CONN_TEXT[s];
     el.title = detail;
   },
 });
@@ -130,8 +135,55 @@ function holeInfoHtml(scene: Scene, i: number): string {
       <dt>σ</dt><dd>${mm(h.sigma_m[i], 3)}</dd>
       <dt>diameter</dt><dd>${mm(h.diameter_m[i])}</dd>
       ${truth}
-      <dt>history</dt><dd class="muted">model v${scene.model_version}</dd>
+      <dt>history</dt><dd id="hole-history">${historyHtml(h.row[i], h.col[i], scene.model_version)}</dd>
     </dl>`;
+}
+
+// A hole's history: the model versions whose change named it, from GET
+// /api/v1/model/holes/{row}/{col}, fetched when the hole is selected and again when the model
+// version moves on. A failure is shown in the panel (with the server's message), not hidden.
+interface HoleChange {
+  version: number;
+  change: string;
+  source: string | null;
+  created: string;
+}
+type HistoryEntry = { version: number } & ({ state: 'loading' } | { state: 'ok'; changes: HoleChange[] } | { state: 'error'; message: string });
+const histories = new Map<string, HistoryEntry>();
+
+function historyHtml(row: number, col: number, version: number): string {
+  if (ui.replay) return '<span class="muted">not kept in a replay (the recording carries the model updates)</span>';
+  const e = histories.get(`${row}/${col}`);
+  if (!e || e.version !== version || e.state === 'loading') return '<span class="muted">loading…</span>';
+  if (e.state === 'error') return `<span class="st-plugged" id="hole-history-error">history unavailable: ${esc(e.message)}</span>`;
+  if (!e.changes.length) return '<span class="muted">unchanged since the nominal model</span>';
+  return `<ol class="history">${e.changes
+    .map(
+      (c) =>
+        `<li data-version="${c.version}">v${c.version} · ${esc(c.change)}${c.source ? ` · ${esc(c.source)}` : ''} <span class="muted">${esc(c.created.replace('T', ' ').replace(/\.\d+/, ''))}</span></li>`,
+    )
+    .join('')}</ol>`;
+}
+
+async function loadHistory(row: number, col: number, version: number): Promise<void> {
+  const key = `${row}/${col}`;
+  const have = histories.get(key);
+  if (ui.replay || (have && have.version === version && have.state !== 'error')) return;
+  histories.set(key, { version, state: 'loading' });
+  const r = await api<{ history?: HoleChange[] }>('GET', `/api/v1/model/holes/${row}/${col}`);
+  const entry: HistoryEntry = !r.ok
+    ? { version, state: 'error', message: `${r.error?.message ?? 'failed'}${r.status ? ` (${r.status})` : ''}` }
+    : Array.isArray(r.data?.history)
+      ? { version, state: 'ok', changes: r.data.history }
+      : { version, state: 'error', message: 'the server answered without a history' };
+  if (histories.get(key)?.version !== version) return; // a newer request took over
+  histories.set(key, entry);
+  const scene = viewer.data;
+  const i = ui.selected;
+  if (scene && i !== null && scene.tubesheet.holes.row[i] === row && scene.tubesheet.holes.col[i] === col) {
+    const el = document.getElementById('hole-history');
+    if (el) el.innerHTML = historyHtml(row, col, scene.model_version);
+  }
 }
 
 function selectHole(i: number | null): void {
@@ -144,6 +196,7 @@ function selectHole(i: number | null): void {
     return;
   }
   $('hole-info').innerHTML = holeInfoHtml(scene, i);
+  void loadHistory(scene.tubesheet.holes.row[i], scene.tubesheet.holes.col[i], scene.model_version);
 }
 
 function siteIndices(scene: Scene): number[] {
@@ -384,14 +437,23 @@ function refreshCommands(): void {
     b.disabled = !enabled;
     b.title = enabled ? '' : why;
   };
-  const base = !ui.readOnly && !!scene;
-  const why = ui.readOnly ? 'read-only: this token cannot command' : busy ? 'a job is running' : 'no scene yet';
+  const base = canCommand() && !!scene;
+  const why = ui.replay
+    ? 'replay: nothing can be commanded'
+    : ui.readOnly
+      ? 'read-only: this token cannot command'
+      : busy
+        ? 'a job is running'
+        : 'no scene yet';
   set('cmd-calibrate', base && !busy, why);
   set('cmd-autodock', base && !busy, why);
   set('cmd-undock', base && !busy, why);
   set('cmd-move', base && !busy, why);
   set('cmd-dock', base && !busy && picksValid, picksValid ? why : 'the docking holes picked are not valid (see below)');
 }
+
+/** Whether this page may send commands: not read-only, not watching a recording. */
+const canCommand = () => !ui.readOnly && !ui.replay;
 
 const isFinal = (s: string) => /^(succeeded|failed|cancelled|canceled|aborted|done|error)$/.test(s);
 
@@ -472,7 +534,7 @@ function onJob(e: JobEvent): void {
   $('job').innerHTML = `<div><b>${esc(e.kind)}</b> job ${esc(e.job_id)} · <span class="st-${esc(e.state)}">${esc(e.state)}</span></div>
     <div>phase: <span id="job-phase">${esc(e.phase)}</span> · <span id="job-progress">${pct}%</span></div>
     <div class="bar"><div style="width:${pct}%"></div></div><div class="muted">${esc(e.message)}</div>
-    ${isFinal(e.state) ? '' : `<button id="job-cancel" class="small"${ui.readOnly ? ' disabled' : ''}>cancel job</button>`}`;
+    ${isFinal(e.state) || ui.replay ? '' : `<button id="job-cancel" class="small"${canCommand() ? '' : ' disabled'}>cancel job</button>`}`;
   $('job-cancel')?.addEventListener('click', async () => {
     const r = await api('POST', `/api/v1/jobs/${encodeURIComponent(String(e.job_id))}/cancel`, {});
     if (!r.ok) reportApi('cancel', r);
@@ -485,14 +547,14 @@ function onJob(e: JobEvent): void {
       .map((c) => `<button data-answer="${esc(c)}">${esc(c)}</button>`)
       .join('')}</div>`;
     p.querySelectorAll<HTMLButtonElement>('button[data-answer]').forEach((b) => {
-      b.disabled = ui.readOnly;
+      b.disabled = !canCommand();
       b.addEventListener('click', () => answerPrompt(b.dataset.answer!));
     });
   } else p.hidden = true;
-  const canAnswer = !!e.prompt && !isFinal(e.state) && !ui.readOnly;
+  const canAnswer = !!e.prompt && !isFinal(e.state) && canCommand();
   $<HTMLButtonElement>('traj-approve').disabled = !canAnswer;
   $<HTMLButtonElement>('traj-reject').disabled = !canAnswer;
-  if (isFinal(e.state)) {
+  if (isFinal(e.state) && !ui.replay) {
     toast(`${e.kind} ${e.state}${e.message ? `: ${e.message}` : ''}`, /succeeded|done/.test(e.state) ? 'ok' : 'error', 12000);
     void loadJobs();
   }
@@ -542,11 +604,42 @@ $('audit-panel').addEventListener('toggle', () => void loadAudit());
 $('jobs-refresh').addEventListener('click', () => void loadJobs());
 $('audit-refresh').addEventListener('click', () => void loadAudit());
 
+// ---------------------------------------------------------------- replay
+let replayBar: ReplayBar | null = null;
+
+/** Watches a recording: the replay bar on `control`, every commanding control hidden or off. */
+async function enterReplay(control: string): Promise<boolean> {
+  replayBar?.stop();
+  ui.replay = true;
+  replayBar = new ReplayBar(control, (text) => toast(text, 'error', 9000));
+  document.body.classList.add('replaying');
+  for (const id of ['commands', 'pick-row', 'move-row']) $(id).hidden = true;
+  $('replay-console-note').hidden = false;
+  $<HTMLButtonElement>('estop').disabled = true;
+  $('estop').title = 'replay: a recording has no arm to stop';
+  ui.picking = false;
+  $<HTMLInputElement>('pick-mode').checked = false;
+  refreshCommands();
+  if (ui.job) onJob(ui.job);
+  selectHole(ui.selected);
+  const ok = await replayBar.start();
+  if (!ok) toast(replayBar.error ?? 'replay: no status', 'error', 15000);
+  return ok;
+}
+
+/** `tubedock replay` says so in its health (hardware "replay"); a live server never does. */
+async function detectReplay(): Promise<void> {
+  const r = await api<{ hardware?: string }>('GET', '/api/v1/health');
+  if (r.ok && r.data?.hardware === 'replay') await enterReplay('/api/v1/replay');
+  ui.modeKnown = true;
+}
+
 // ---------------------------------------------------------------- start
 renderSignin();
 refreshCommands();
 renderLegend();
 link.start();
+void detectReplay();
 
 // The browser tests' hook: read-only views of the state and a few helpers.
 declare global {
@@ -567,6 +660,10 @@ window.tubedock = {
     selected: ui.selected,
     readOnly: ui.readOnly,
     job: ui.job,
+    replay: ui.replay,
+    modeKnown: ui.modeKnown,
+    replayStatus: replayBar?.status ?? null,
+    replayError: replayBar?.error ?? null,
   }),
   /** Page coordinates (CSS px) of hole R<row>C<col>, or null when absent or off screen. */
   holeScreen(row: number, col: number) {
@@ -578,6 +675,12 @@ window.tubedock = {
     return { x: r.left + s.x, y: r.top + s.y };
   },
   setView: (v: ViewName) => viewer.setView(v),
+  /** Selects hole R<row>C<col> as a click would; false when the sheet has no such hole. */
+  selectHole(row: number, col: number) {
+    const i = viewer.tubesheet.indexOf(row, col);
+    if (i >= 0) selectHole(i);
+    return i >= 0;
+  },
   viewHole(row: number, col: number, distance_m = 0.3) {
     const i = viewer.tubesheet.indexOf(row, col);
     if (i >= 0) viewer.viewHole(i, distance_m);

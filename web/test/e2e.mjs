@@ -83,10 +83,33 @@ test('clicking a hole shows its row and column', async () => {
       if (!at) continue; // no such neighbour at the edge of the sheet
       await page.mouse.click(at.x, at.y);
       await page.waitForFunction((name) => document.getElementById('hole-name')?.textContent === name, `R${r}C${c}`, { timeout: 3000 });
+      await checkHistoryShown(page, r, c);
     }
   }
+  // A failing history request is shown in the panel, with the server's message.
+  await page.route('**/api/v1/model/holes/**', (route) =>
+    route.fulfill({ status: 503, contentType: 'application/json', body: JSON.stringify({ error: { code: 'unavailable', message: 'store busy (test)' } }) }));
+  const { row, col } = picks[1];
+  await page.evaluate(([r, c]) => window.tubedock.selectHole(r, c + 2), [row, col]);
+  await page.waitForSelector('#hole-history-error', { timeout: 3000 });
+  assert.match(await page.locator('#hole-history-error').textContent(), /store busy \(test\) \(503\)/);
   await page.close();
 });
+
+/** The hole panel lists exactly the versions the server names for R<row>C<col> (or says none). */
+async function checkHistoryShown(page, row, col) {
+  const r = await fetch(new URL(`api/v1/model/holes/${row}/${col}`, server.base), { headers: { Authorization: `Bearer ${server.token}` } });
+  assert.equal(r.status, 200, `GET model/holes/${row}/${col}`);
+  const { history } = await r.json();
+  const shown = await page.waitForFunction(() => {
+    const el = document.getElementById('hole-history');
+    if (!el || /loading/.test(el.textContent)) return null;
+    return { versions: [...el.querySelectorAll('li[data-version]')].map((li) => Number(li.dataset.version)), text: el.textContent };
+  }, null, { timeout: 5000 }).then((h) => h.jsonValue());
+  assert.deepEqual(shown.versions, history.map((h) => h.version), `R${row}C${col} history shown: ${shown.text}`);
+  if (!history.length) assert.match(shown.text, /unchanged since the nominal model/);
+  return history;
+}
 
 test('two clicks measure a distance', async () => {
   const page = await browser.context.newPage();
@@ -210,6 +233,14 @@ test('calibrate (prompts answered on the page), autodock and undock from the con
   assert.equal(st.job.state, 'succeeded', `autodock ended ${st.job.state}: ${st.job.message}`);
   assert.ok(seen.size >= 2, `progress shown through phases: ${[...seen].join(', ')}`);
   assert.ok(st.joints.some((q, j) => Math.abs(q - start[j]) > 0.01), 'the arm\'s joints changed');
+  // The holes the autodock measured now have a history, and the hole panel lists it.
+  const vr = await fetch(new URL('api/v1/model/versions?limit=100', server.base), { headers: { Authorization: `Bearer ${server.token}` } });
+  assert.equal(vr.status, 200, 'GET model/versions');
+  const measured = (await vr.json()).versions.flatMap((v) => v.details?.updates ?? []).map((u) => u.hole).filter(Boolean);
+  assert.ok(measured.length > 0, 'the autodock updated some holes');
+  assert.ok(await page.evaluate(({ row, col }) => window.tubedock.selectHole(row, col), measured[0]));
+  const hist = await checkHistoryShown(page, measured[0].row, measured[0].col);
+  assert.ok(hist.length >= 1, `R${measured[0].row}C${measured[0].col}: a history of at least one version`);
   await page.evaluate(() => window.tubedock.setView('below'));
   await sleep(500);
   await page.screenshot({ path: path.join(ARTIFACTS, 'docked.png') });

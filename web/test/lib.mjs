@@ -184,3 +184,61 @@ export async function hasRoute(url, route) {
     return false;
   }
 }
+
+/**
+ * Starts `BIN replay FILE --addr 127.0.0.1:PORT ...args` and waits for its line "open the viewer:
+ * http://ADDR/#token=T". Returns { url (with the token fragment), base, token, stop() }.
+ */
+export async function startReplay(file, { bin = process.env.TUBEDOCK_BIN ?? path.join(REPO, 'target/debug/tubedock'), args = [] } = {}) {
+  const child = spawn(bin, ['replay', file, '--addr', '127.0.0.1:0', ...args], {
+    stdio: ['ignore', 'pipe', 'pipe'],
+    env: { RUST_LOG: 'warn', ...process.env },
+  });
+  let stderr = '';
+  child.stderr.on('data', (d) => (stderr = (stderr + d).slice(-4000)));
+  const found = await new Promise((resolve, reject) => {
+    let out = '';
+    const timer = setTimeout(() => reject(new Error(`replay did not print its URL in 60 s; stderr:\n${stderr}`)), 60000);
+    child.stdout.on('data', (d) => {
+      out += d;
+      const m = /open the viewer: (http:\/\/\S+?)\/#token=(tdk_[0-9a-f]+)/.exec(out);
+      if (m) {
+        clearTimeout(timer);
+        resolve({ base: `${m[1]}/`, token: m[2] });
+      }
+    });
+    child.on('exit', (code) => {
+      clearTimeout(timer);
+      reject(new Error(`replay exited (${code}) before serving; stderr:\n${stderr}`));
+    });
+  });
+  child.stdout.resume();
+  const exited = new Promise((r) => child.on('exit', r));
+  return {
+    ...found,
+    url: `${found.base}#token=${found.token}`,
+    stderr: () => stderr,
+    stop: async () => {
+      if (child.exitCode === null) child.kill('SIGTERM');
+      const t = setTimeout(() => child.kill('SIGKILL'), 10000);
+      await exited;
+      clearTimeout(t);
+    },
+  };
+}
+
+/** Submits a job over REST and polls it to its end; returns the final job. */
+export async function runJob(base, token, kind, params, { timeoutMs = 120000 } = {}) {
+  const headers = { authorization: `Bearer ${token}`, 'content-type': 'application/json' };
+  const r = await fetch(new URL('api/v1/jobs', base), { method: 'POST', headers, body: JSON.stringify({ kind, params }) });
+  const text = await r.text();
+  if (r.status !== 202) throw new Error(`POST jobs ${kind}: ${r.status} ${text}`);
+  const { id } = JSON.parse(text);
+  const deadline = Date.now() + timeoutMs;
+  for (;;) {
+    const job = await (await fetch(new URL(`api/v1/jobs/${id}`, base), { headers })).json();
+    if (!['queued', 'running', 'waiting_for_operator'].includes(job.state)) return job;
+    if (Date.now() > deadline) throw new Error(`${kind} job ${id} did not finish: ${JSON.stringify(job)}`);
+    await sleep(200);
+  }
+}
