@@ -154,7 +154,8 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             seed: config.seed,
             hardware: runtime.hardware.kind.to_string(),
             model_version,
-            calibration_id: None,
+            // The recorder names the calibration active as each file opens.
+            calibration_id: runtime.camera().id,
         },
         recorder_stop_rx,
     )?;

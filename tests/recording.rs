@@ -260,7 +260,17 @@ async fn a_run_is_read_back_message_for_message() {
     ] {
         assert!(names.contains(&name.to_string()), "{names:?}");
     }
-    assert_eq!(report.attachments, vec!["arm.urdf".to_string()]);
+    // The arm model; the camera active as the file opened (nominal), then the one the
+    // calibrate activated (see every_file_names_the_active_calibration_and_carries_it).
+    let calibration_id = job_result_calibration(&store, calibrate_id);
+    assert_eq!(
+        report.attachments,
+        vec![
+            "arm.urdf".to_string(),
+            "calibration-nominal.json".to_string(),
+            format!("calibration-{calibration_id}.json")
+        ]
+    );
     let (meta_name, meta) = &report.metadata[0];
     assert_eq!(meta_name, "tubedock");
     assert_eq!(meta["version"], env!("CARGO_PKG_VERSION"));
@@ -275,6 +285,123 @@ async fn a_run_is_read_back_message_for_message() {
         report.messages,
         "statistics"
     );
+}
+
+/// The calibration id a calibrate job's result names.
+fn job_result_calibration(store: &tubedock::store::Store, job_id: i64) -> i64 {
+    let job = store
+        .with_conn(|c| tubedock::store::jobs::get(c, job_id))
+        .unwrap()
+        .expect("the calibrate job is stored");
+    job.result.as_ref().expect("a result")["calibration_id"]
+        .as_i64()
+        .expect("the result names the calibration")
+}
+
+/// A closed file's attachments (from its summary's attachment indexes): name → JSON for the
+/// JSON ones, with their log times.
+fn json_attachments(bytes: &[u8]) -> Vec<(String, u64, Value)> {
+    let summary = mcap::Summary::read(bytes).unwrap().expect("a summary");
+    summary
+        .attachment_indexes
+        .iter()
+        .map(|i| mcap::read::attachment(bytes, i).unwrap())
+        .filter(|a| a.media_type == "application/json")
+        .map(|a| {
+            let v = serde_json::from_slice(&a.data).expect("a JSON attachment");
+            (a.name.clone(), a.log_time, v)
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn every_file_names_the_active_calibration_and_carries_it() {
+    // Run 1 starts on the nominal camera and activates a calibration mid-run; run 2, on the
+    // same database, starts with that calibration active.
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let token = server.initial_admin_token.clone().unwrap();
+    let job = submit_and_wait(
+        server.addr,
+        &token,
+        r#"{"kind":"calibrate","params":{"auto_accept":true}}"#,
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let id = job["result"]["calibration_id"].as_i64().expect("{job}");
+    // The recorder looks for a new calibration on its timer (every 250 ms by default).
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    let second = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let (status, scene) = common::http_auth(second.addr, "GET", "/api/v1/scene", None, &token).await;
+    assert_eq!(status, 200, "{scene}");
+    let joints_now = serde_json::from_str::<Value>(&scene).unwrap()["arm"]["joints_rad"].clone();
+    second.shutdown().await.unwrap();
+
+    let store = tubedock::store::Store::open(store.path()).unwrap();
+    let stored = store
+        .with_conn(|c| tubedock::store::calibrations::get(c, id))
+        .unwrap()
+        .expect("the calibration is stored");
+    assert!(stored.is_active);
+    let rows = rows(&store);
+    assert_eq!(rows.len(), 2, "one file per run");
+    let read = |row: &RecordingRow| {
+        let bytes = std::fs::read(dir.path().join("recordings").join(&row.path)).unwrap();
+        let (report, _) = read_all(&dir.path().join("recordings").join(&row.path));
+        (report, json_attachments(&bytes))
+    };
+    let same_camera = |doc: &Value| {
+        assert_eq!(doc["calibration_id"], id, "{doc}");
+        assert_eq!(doc["camera"]["intrinsics"], stored.params["intrinsics"]);
+        assert_eq!(
+            doc["camera"]["flange_from_camera"],
+            stored.params["flange_from_camera"]
+        );
+    };
+
+    // Run 1: opened on the nominal camera (metadata null), the new one attached when activated.
+    let (report, attached) = read(&rows[0]);
+    let meta = &report.metadata[0].1;
+    assert_eq!(meta["calibration_id"], "null");
+    let names: Vec<&str> = attached.iter().map(|(n, _, _)| n.as_str()).collect();
+    assert_eq!(
+        names,
+        vec![
+            "calibration-nominal.json",
+            format!("calibration-{id}.json").as_str()
+        ]
+    );
+    assert_eq!(attached[0].2["calibration_id"], Value::Null);
+    let nominal = tubedock::docking::procedure::CameraCalibration::nominal(
+        &tubedock::setup::load_cell(None).unwrap().scenario,
+    );
+    assert_eq!(
+        attached[0].2["camera"],
+        serde_json::to_value(&nominal).unwrap()
+    );
+    same_camera(&attached[1].2);
+    assert!(attached[1].1 > attached[0].1, "attached when activated, later");
+    assert_eq!(attached[1].2["active_at_ns"], attached[1].1);
+    // Where the arm was as the file opened: six finite numbers.
+    let q: Vec<f64> = serde_json::from_str(&meta["joints_rad"]).unwrap();
+    assert_eq!(q.len(), 6);
+    assert!(q.iter().all(|x| x.is_finite()));
+
+    // Run 2: the metadata names the active calibration, and the file carries it from the start.
+    let (report, attached) = read(&rows[1]);
+    let meta = &report.metadata[0].1;
+    assert_eq!(meta["calibration_id"], id.to_string());
+    assert_eq!(attached.len(), 1, "{:?}", attached);
+    assert_eq!(attached[0].0, format!("calibration-{id}.json"));
+    same_camera(&attached[0].2);
+    let q: Value = serde_json::from_str(&meta["joints_rad"]).unwrap();
+    assert_eq!(q, joints_now, "the joints as the second file opened");
 }
 
 #[tokio::test]

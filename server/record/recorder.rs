@@ -4,7 +4,7 @@
 //! of [`RecordConfig`]. Closing a file (summary, hash, row) runs on the blocking pool so the
 //! next file's messages are not held up.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -19,6 +19,7 @@ use super::schemas::{self, ChannelSpec};
 use super::writer::{McapFile, RunInfo};
 use super::{RecordConfig, RecordError, now_ns};
 use crate::docking::Runtime;
+use crate::docking::procedure::CameraCalibration;
 use crate::store::{Store, now_ms};
 
 /// The file being written.
@@ -29,6 +30,8 @@ struct Current {
     opened: Instant,
     jobs: BTreeSet<i64>,
     skipped: u64,
+    /// The calibration last attached (`None`: the scenario's nominal camera).
+    calibration_id: Option<i64>,
 }
 
 /// Everything the task owns.
@@ -98,7 +101,19 @@ impl Session {
         let path = self.dir.join(&name);
         let model = self.runtime.model();
         self.info.model_version = model.version;
-        let mut file = McapFile::create(&path, &self.info, self.part, started_ms)?;
+        let camera = self.runtime.camera();
+        self.info.calibration_id = camera.id;
+        // Where the arm is as the file opens, so a replay can show it before (or without) any
+        // joint state in the file: the arm reports only while it moves.
+        let joints = self.runtime.hardware.arm.state().joints;
+        let extra = BTreeMap::from([(
+            "joints_rad".to_string(),
+            serde_json::to_string(&joints).map_err(|e| RecordError::Mcap {
+                path: path.clone(),
+                message: format!("cannot encode the joints: {e}"),
+            })?,
+        )]);
+        let mut file = McapFile::create_with(&path, &self.info, self.part, started_ms, extra)?;
         // The arm model the frames come from, and the frames that do not follow the joints,
         // so every file has the whole tree.
         let t_ns = now_ns();
@@ -114,6 +129,7 @@ impl Session {
         {
             file.write(&self.tf, t_ns, &bytes)?;
         }
+        attach_calibration(&mut file, &camera, t_ns)?;
         let row_name = name.clone();
         let row_id = self
             .store
@@ -125,6 +141,7 @@ impl Session {
             opened: Instant::now(),
             jobs: BTreeSet::new(),
             skipped: 0,
+            calibration_id: camera.id,
         })
     }
 
@@ -202,7 +219,14 @@ impl Session {
     /// timer.
     pub fn tick(&mut self) -> Result<(), RecordError> {
         let chunk_ns = self.config.chunk_ms * 1_000_000;
+        let camera = self.runtime.camera();
         let current = self.current()?;
+        // A calibration activated mid-run: attached to this file when it is seen (within a
+        // tick); the next file names it in its metadata.
+        if camera.id != current.calibration_id {
+            attach_calibration(&mut current.file, &camera, now_ns())?;
+            current.calibration_id = camera.id;
+        }
         if let Some(since) = current.file.pending_since_ns()
             && now_ns().saturating_sub(since) >= chunk_ns
         {
@@ -264,6 +288,35 @@ impl Session {
             }
         }
     }
+}
+
+/// The attachment name of a calibration: `calibration-<id>.json`, or
+/// `calibration-nominal.json` for the scenario's camera before any calibration.
+pub fn calibration_attachment_name(id: Option<i64>) -> String {
+    match id {
+        Some(id) => format!("calibration-{id}.json"),
+        None => "calibration-nominal.json".into(),
+    }
+}
+
+/// Attaches the active calibration as JSON: `{"calibration_id", "active_at_ns", "camera"}`
+/// with the camera as the engine uses it (intrinsics, `flange_from_camera`, covariance).
+fn attach_calibration(
+    file: &mut McapFile,
+    camera: &CameraCalibration,
+    t_ns: u64,
+) -> Result<(), RecordError> {
+    let doc = serde_json::json!({"calibration_id": camera.id, "active_at_ns": t_ns, "camera": camera});
+    let bytes = serde_json::to_vec_pretty(&doc).map_err(|e| RecordError::Mcap {
+        path: file.path().to_path_buf(),
+        message: format!("cannot encode the calibration: {e}"),
+    })?;
+    file.attach(
+        &calibration_attachment_name(camera.id),
+        "application/json",
+        t_ns,
+        &bytes,
+    )
 }
 
 fn close_in_background(
