@@ -170,6 +170,10 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             config.lease_timeout_s,
         ))),
         scheduler_needs_acceptance: config.scheduler_needs_acceptance,
+        replays: crate::record::sessions::ReplaySessions::new(
+            crate::record::sessions::MAX_SESSIONS,
+            crate::record::sessions::IDLE_TIMEOUT,
+        ),
     };
     let lease_watcher = api::lease::spawn_watcher(state.clone());
     let shutdown_runtime = state.runtime.clone();

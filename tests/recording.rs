@@ -338,7 +338,8 @@ async fn every_file_names_the_active_calibration_and_carries_it() {
     let second = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
         .await
         .unwrap();
-    let (status, scene) = common::http_auth(second.addr, "GET", "/api/v1/scene", None, &token).await;
+    let (status, scene) =
+        common::http_auth(second.addr, "GET", "/api/v1/scene", None, &token).await;
     assert_eq!(status, 200, "{scene}");
     let joints_now = serde_json::from_str::<Value>(&scene).unwrap()["arm"]["joints_rad"].clone();
     second.shutdown().await.unwrap();
@@ -386,7 +387,10 @@ async fn every_file_names_the_active_calibration_and_carries_it() {
         serde_json::to_value(&nominal).unwrap()
     );
     same_camera(&attached[1].2);
-    assert!(attached[1].1 > attached[0].1, "attached when activated, later");
+    assert!(
+        attached[1].1 > attached[0].1,
+        "attached when activated, later"
+    );
     assert_eq!(attached[1].2["active_at_ns"], attached[1].1);
     // Where the arm was as the file opened: six finite numbers.
     let q: Vec<f64> = serde_json::from_str(&meta["joints_rad"]).unwrap();
@@ -1041,4 +1045,156 @@ async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() 
         .unwrap()
         .to_string();
     assert!(err.contains("not an MCAP file"), "{err}");
+}
+
+#[tokio::test]
+async fn a_live_server_replays_a_recording_in_a_session_that_moves_nothing() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let dir = tempfile::tempdir().unwrap();
+    let path = record_a_move(&dir).await;
+    let expected = hub_messages(&path);
+    // The same database again: recording 1 is closed, recording 2 is this run's (open).
+    let server = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let admin = server
+        .store
+        .with_conn(|c| {
+            tubedock::store::tokens::create(c, "watcher", tubedock::store::tokens::Role::Viewer)
+                .map_err(|e| tubedock::store::StoreError::Worker(e.to_string()))
+        })
+        .unwrap();
+    let token = admin.as_str();
+    let call = |method: &'static str, route: String, body: Option<Value>| async move {
+        let body = body.map(|b| b.to_string());
+        let (status, text) =
+            common::http_auth(server.addr, method, &route, body.as_deref(), token).await;
+        (
+            status,
+            serde_json::from_str::<Value>(&text).unwrap_or(Value::Null),
+        )
+    };
+    let scene_before =
+        call("GET", "/api/v1/scene".into(), None).await.1["arm"]["joints_rad"].clone();
+
+    // The run's own recording is still being written; an unknown one does not exist.
+    let (status, body) = call("POST", "/api/v1/recordings/2/replay".into(), None).await;
+    assert_eq!(status, 409, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("still being written")
+    );
+    assert_eq!(
+        call("POST", "/api/v1/recordings/99/replay".into(), None)
+            .await
+            .0,
+        404
+    );
+
+    // A viewer opens recording 1: paused at its start, with its own control and stream.
+    let (status, opened) = call("POST", "/api/v1/recordings/1/replay".into(), None).await;
+    assert_eq!(status, 201, "{opened}");
+    let id = opened["session"].as_u64().unwrap();
+    assert_eq!(opened["recording"], 1);
+    assert_eq!(opened["status"]["playing"], false);
+    assert_eq!(opened["control_url"], format!("/api/v1/replays/{id}"));
+    let control = opened["control_url"].as_str().unwrap().to_string();
+
+    // Its stream: the live handshake, a snapshot, then the file's messages when played.
+    let mut live = server.hub.subscribe();
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!(
+        "ws://{}{}",
+        server.addr,
+        opened["stream_url"].as_str().unwrap()
+    ))
+    .await
+    .unwrap();
+    ws.send(Message::Text(
+        json!({"type": "auth", "token": token}).to_string().into(),
+    ))
+    .await
+    .unwrap();
+    let mut next = async || loop {
+        match tokio::time::timeout(Duration::from_secs(10), ws.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => {
+                return Some(serde_json::from_str::<Value>(&t).unwrap());
+            }
+            Ok(Some(Ok(Message::Close(_)))) | Ok(None) => return None,
+            Ok(Some(Ok(_))) => continue,
+            other => panic!("session stream: {other:?}"),
+        }
+    };
+    assert_eq!(next().await.unwrap()["type"], "snapshot");
+    for body in [
+        json!({"action": "speed", "speed": 10.0}),
+        json!({"action": "play"}),
+    ] {
+        let (status, st) = call("POST", control.clone(), Some(body)).await;
+        assert_eq!(status, 200, "{st}");
+    }
+    let mut got = Vec::new();
+    while got.len() < expected.len() {
+        got.push(next().await.expect("the stream stays open while playing"));
+    }
+    let want: Vec<Value> = expected.iter().map(|(_, v)| v.clone()).collect();
+    assert_eq!(
+        got, want,
+        "the session streams the file's hub messages, in order"
+    );
+    let (_, shown) = call("GET", control.clone(), None).await;
+    assert_eq!(shown["clients"], 1);
+    assert_eq!(shown["status"]["jobs"][0]["kind"], "move");
+
+    // Controls out of range are refused; nothing that commands exists on a session.
+    for bad in [
+        json!({"action": "speed", "speed": 0.01}),
+        json!({"action": "move"}),
+    ] {
+        let (status, body) = call("POST", control.clone(), Some(bad.clone())).await;
+        assert_eq!(status, 422, "{bad}: {body}");
+    }
+    // The live cell saw none of it: its arm is where it was, its hub carried no replayed
+    // joint state or job event.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let scene_after =
+        call("GET", "/api/v1/scene".into(), None).await.1["arm"]["joints_rad"].clone();
+    assert_eq!(scene_before, scene_after);
+    while let Ok(m) = live.try_recv() {
+        assert!(
+            !["joint_state", "job_event", "trajectory"].contains(&m["type"].as_str().unwrap_or("")),
+            "live hub carried {m}"
+        );
+    }
+
+    // Ending the session closes its stream; it is gone afterwards.
+    let (status, body) = call("DELETE", control.clone(), None).await;
+    assert_eq!(status, 200, "{body}");
+    assert!(
+        next().await.is_none(),
+        "the stream closes when the session ends"
+    );
+    assert_eq!(call("GET", control.clone(), None).await.0, 404);
+    // Opening, controlling and closing were audited under the viewer's name.
+    let actions: Vec<(String, String)> = server
+        .store
+        .with_conn(|c| {
+            let mut stmt = c.prepare(
+                "SELECT action, outcome FROM audit_log WHERE actor = 'watcher' ORDER BY id",
+            )?;
+            let rows = stmt
+                .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(rows)
+        })
+        .unwrap();
+    for action in ["recording.replay", "replay.control", "replay.close"] {
+        assert!(
+            actions.iter().any(|(a, o)| a == action && o == "ok"),
+            "{action} audited: {actions:?}"
+        );
+    }
+    server.shutdown().await.unwrap();
 }

@@ -136,6 +136,26 @@ fn routes() -> Vec<Route> {
         read("/api/v1/recordings"),
         read("/api/v1/recordings/{REC}"),
         read("/api/v1/recordings/{REC}/file"),
+        // This run's own recording is still being written: no replay of it yet (409), for
+        // every role that may watch.
+        command(
+            "POST",
+            "/api/v1/recordings/{REC}/replay",
+            None,
+            [409; 4],
+            [409; 4],
+        ),
+        // Replay sessions: no session named `{id}` (not a number): 400 for every role.
+        command("GET", "/api/v1/replays/{id}", None, [400; 4], [400; 4]),
+        command(
+            "POST",
+            "/api/v1/replays/{id}",
+            Some(r#"{"action":"play"}"#),
+            [400; 4],
+            [400; 4],
+        ),
+        command("DELETE", "/api/v1/replays/{id}", None, [400; 4], [400; 4]),
+        public("/api/v1/replays/{id}/stream", 400),
         command(
             "POST",
             "/api/v1/calibrations/{CAL}/activate",

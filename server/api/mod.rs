@@ -44,6 +44,8 @@ pub struct AppState {
     pub lease: std::sync::Arc<lease::Lease>,
     /// Whether a scheduler's jobs wait for the lease holder to accept them.
     pub scheduler_needs_acceptance: bool,
+    /// Recordings opened for replay in the browser (see `record::sessions`).
+    pub replays: std::sync::Arc<crate::record::sessions::ReplaySessions>,
 }
 
 /// Every `/api/v1` route, each with its OpenAPI description (see [`openapi`]).

@@ -52,7 +52,10 @@ async fn upgrade(
 const AUTH_TIMEOUT: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Waits for `{"type":"auth","token":"..."}`; refuses (and audits) anything else.
-async fn authenticate(socket: &mut WebSocket, state: &AppState) -> Option<super::auth::Caller> {
+pub(super) async fn authenticate(
+    socket: &mut WebSocket,
+    state: &AppState,
+) -> Option<super::auth::Caller> {
     let first = tokio::time::timeout(AUTH_TIMEOUT, socket.recv())
         .await
         .ok()??
@@ -94,8 +97,19 @@ async fn serve_client(mut socket: WebSocket, state: AppState) {
     };
     // While this stream is open it is its token's connection (it keeps a lease alive).
     let _presence = state.lease.presence(&caller.name);
-    let runtime = state.runtime.clone();
+    stream_runtime(socket, state.runtime.clone(), std::future::pending()).await;
+}
+
+/// The stream after authentication: `runtime`'s snapshot, then its hub's messages, until the
+/// client leaves or `stop` resolves (then closed with 1001, going away). A replay session
+/// streams its own cell through this too.
+pub(super) async fn stream_runtime(
+    mut socket: WebSocket,
+    runtime: std::sync::Arc<crate::docking::Runtime>,
+    stop: impl std::future::Future<Output = ()>,
+) {
     let mut rx = runtime.hub.subscribe();
+    let mut stop = std::pin::pin!(stop);
     if socket
         .send(Message::Text(runtime.snapshot().to_string().into()))
         .await
@@ -124,6 +138,15 @@ async fn serve_client(mut socket: WebSocket, state: AppState) {
                 Some(Ok(Message::Close(_))) | None | Some(Err(_)) => return,
                 Some(Ok(_)) => {}
             },
+            _ = &mut stop => {
+                let _ = socket
+                    .send(Message::Close(Some(axum::extract::ws::CloseFrame {
+                        code: 1001,
+                        reason: "ended".into(),
+                    })))
+                    .await;
+                return;
+            }
         }
     }
 }

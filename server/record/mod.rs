@@ -4,7 +4,7 @@
 //!
 //! - [`writer`]: one file — zstd chunks cut by size and age, message and chunk indexes, a
 //!   summary when closed, a `tubedock` metadata record (version, scenario, seed, model version,
-//!   calibration id) at the start.
+//!   calibration id, the arm's joints) at the start.
 //! - [`schemas`], [`derive`](mod@derive): every hub message on `/tubedock/<type>` as JSON with a JSON
 //!   Schema (exactly as the hub sent it), plus Foxglove well-known messages derived from them:
 //!   `foxglove.FrameTransform` on `/tf` (base→flange from the joints by forward kinematics;
@@ -19,6 +19,8 @@
 //!   the recordings folder.
 //! - [`player`], [`replay`]: `tubedock replay` — a chunk index (summary, or one scan), seeks
 //!   by binary search, playback paced into a hub of its own behind the same API and stream.
+//! - [`sessions`]: replay sessions on a live server (a recording opened in the browser), each
+//!   a [`replay::Playback`] with its own cell and hub; bounded, ended when idle.
 //! - [`bench`](mod@bench): `tubedock bench record` and `bench seek`.
 //!
 //! Times in files are nanoseconds since the Unix epoch (log time = publish time = when the
@@ -34,6 +36,7 @@ pub mod recorder;
 pub mod recover;
 pub mod replay;
 pub mod schemas;
+pub mod sessions;
 pub mod writer;
 
 use std::path::{Path, PathBuf};

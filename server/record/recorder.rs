@@ -306,7 +306,8 @@ fn attach_calibration(
     camera: &CameraCalibration,
     t_ns: u64,
 ) -> Result<(), RecordError> {
-    let doc = serde_json::json!({"calibration_id": camera.id, "active_at_ns": t_ns, "camera": camera});
+    let doc =
+        serde_json::json!({"calibration_id": camera.id, "active_at_ns": t_ns, "camera": camera});
     let bytes = serde_json::to_vec_pretty(&doc).map_err(|e| RecordError::Mcap {
         path: file.path().to_path_buf(),
         message: format!("cannot encode the calibration: {e}"),

@@ -174,12 +174,88 @@ fn spawn_playback(
     (Control { tx, status }, task)
 }
 
+/// A recording opened for playback: its index, the cell it plays into (with a hub of its
+/// own), the playback task and the job timeline. `tubedock replay` serves one; a live server
+/// holds a few as replay sessions ([`super::sessions`]). Dropping it stops the playback.
+pub struct Playback {
+    pub index: Arc<FileIndex>,
+    /// The replay cell (the scenario and seed of the file's metadata, a simulator nothing
+    /// commands); its hub carries the file's messages.
+    pub runtime: Arc<Runtime>,
+    pub control: Control,
+    timeline: Timeline,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Drop for Playback {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+impl Playback {
+    /// Indexes `file` (the summary, or one scan), starts the cell its metadata names and the
+    /// playback task (playing or paused at the start), and reads the job timeline in the
+    /// background.
+    pub async fn open(file: &Path, play: bool, speed: f64) -> anyhow::Result<Playback> {
+        if !(0.1..=10.0).contains(&speed) {
+            anyhow::bail!("speed must be 0.1 to 10 (got {speed})");
+        }
+        let path = file.to_path_buf();
+        let index = tokio::task::spawn_blocking(move || index_file(&path, ReadLimits::default()))
+            .await
+            .context("indexing worker failed")??;
+        if let Some(w) = &index.warning {
+            tracing::warn!(file = %file.display(), warning = %w, "replaying what is readable");
+        }
+        let index = Arc::new(index);
+        let runtime = replay_cell(&index.metadata)?;
+        // The arm as the file opened (its metadata), or the replay cell's home pose for files
+        // written before the recorder noted it.
+        let start_joints = json!({"type": "joint_state", "t_s": 0.0,
+            "joints_rad": runtime.hardware.arm.state().joints, "moving": false});
+        let player = Player::open(index.clone(), ReadLimits::default())?;
+        let (control, task) = spawn_playback(player, runtime.clone(), play, speed, start_joints);
+        let timeline: Timeline = Arc::new(Mutex::new(None));
+        let (fill, timeline_path) = (timeline.clone(), index.path.clone());
+        tokio::task::spawn_blocking(move || {
+            let t = read_timeline(&timeline_path);
+            if let Ok(mut g) = fill.lock() {
+                *g = Some(t);
+            }
+        });
+        Ok(Playback {
+            index,
+            runtime,
+            control,
+            timeline,
+            task,
+        })
+    }
+
+    /// `GET /replay`'s document: the file, where playback is, the jobs and their phases
+    /// (`null` until the background pass is done).
+    pub fn status_json(&self) -> Value {
+        status_json(&self.index, &self.control.status(), &self.timeline)
+    }
+
+    /// Applies a control request (play, pause, speed, seek) and answers the new status; a
+    /// value out of range is refused (422) naming the field.
+    pub async fn apply(&self, body: &ControlBody) -> Result<Value, ApiError> {
+        let command = parse_command(body, &self.index)?;
+        let status = self
+            .control
+            .send(command)
+            .await
+            .ok_or_else(|| ApiError::internal("the playback task has stopped"))?;
+        Ok(status_json(&self.index, &status, &self.timeline))
+    }
+}
+
 #[derive(Clone)]
 struct ReplayState {
     app: AppState,
-    control: Control,
-    index: Arc<FileIndex>,
-    timeline: Timeline,
+    playback: Arc<Playback>,
 }
 
 /// The jobs in the file and their phases, from a background pass over the whole file (`None`
@@ -237,15 +313,21 @@ fn status_json(index: &FileIndex, s: &Status, timeline: &Timeline) -> Value {
 }
 
 async fn get_status(_caller: Caller, State(st): State<ReplayState>) -> axum::Json<Value> {
-    axum::Json(status_json(&st.index, &st.control.status(), &st.timeline))
+    axum::Json(st.playback.status_json())
 }
 
-#[derive(Debug, Deserialize)]
+/// A playback control request: `{"action":"play"}`, `{"action":"pause"}`,
+/// `{"action":"speed","speed":2.0}` (0.1 to 10) or `{"action":"seek","t_ms":...}` (a log time
+/// in the recording, ms since the Unix epoch).
+#[derive(Debug, Deserialize, utoipa::ToSchema)]
 #[serde(deny_unknown_fields)]
-struct ControlBody {
-    action: String,
-    speed: Option<f64>,
-    t_ms: Option<i64>,
+pub struct ControlBody {
+    /// `play`, `pause`, `speed` or `seek`.
+    pub action: String,
+    /// For `speed`: times faster than recorded, 0.1 to 10.
+    pub speed: Option<f64>,
+    /// For `seek`: the log time to go to, ms since the Unix epoch.
+    pub t_ms: Option<i64>,
 }
 
 fn invalid(message: String) -> ApiError {
@@ -257,7 +339,11 @@ async fn post_control(
     State(st): State<ReplayState>,
     ApiJson(body): ApiJson<ControlBody>,
 ) -> Result<axum::Json<Value>, ApiError> {
-    let command = match body.action.as_str() {
+    Ok(axum::Json(st.playback.apply(&body).await?))
+}
+
+fn parse_command(body: &ControlBody, index: &FileIndex) -> Result<Command, ApiError> {
+    Ok(match body.action.as_str() {
         "play" => Command::Play,
         "pause" => Command::Pause,
         "speed" => match body.speed {
@@ -267,8 +353,8 @@ async fn post_control(
         },
         "seek" => {
             let (start, end) = (
-                (st.index.start_ns / 1_000_000) as i64,
-                (st.index.end_ns / 1_000_000) as i64 + 1,
+                (index.start_ns / 1_000_000) as i64,
+                (index.end_ns / 1_000_000) as i64 + 1,
             );
             match body.t_ms {
                 Some(t) if (start..=end).contains(&t) => Command::Seek(t as u64 * 1_000_000),
@@ -285,13 +371,7 @@ async fn post_control(
                 "action: unknown action {other:?} (play, pause, speed, seek)"
             )));
         }
-    };
-    let status = st
-        .control
-        .send(command)
-        .await
-        .ok_or_else(|| ApiError::internal("the playback task has stopped"))?;
-    Ok(axum::Json(status_json(&st.index, &status, &st.timeline)))
+    })
 }
 
 /// Refuses every call that could command anything: a replay moves nothing.
@@ -319,6 +399,8 @@ pub struct ReplayServer {
     pub hub: Hub,
     pub control: Control,
     pub index: Arc<FileIndex>,
+    /// Kept so that playback runs as long as the server.
+    _playback: Arc<Playback>,
     stop: Option<oneshot::Sender<()>>,
     task: tokio::task::JoinHandle<anyhow::Result<()>>,
 }
@@ -373,23 +455,12 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
     if !(0.1..=10.0).contains(&options.speed) {
         anyhow::bail!("--speed must be 0.1 to 10 (got {})", options.speed);
     }
-    let path = file.to_path_buf();
-    let index = tokio::task::spawn_blocking(move || index_file(&path, ReadLimits::default()))
-        .await
-        .context("indexing worker failed")??;
-    if let Some(w) = &index.warning {
-        tracing::warn!(file = %file.display(), warning = %w, "replaying what is readable");
-    }
-    let index = Arc::new(index);
     let listener = tokio::net::TcpListener::bind(options.addr)
         .await
         .with_context(|| format!("cannot listen on {}", options.addr))?;
     let addr = listener.local_addr()?;
-    let runtime = replay_cell(&index.metadata)?;
-    // The arm as the file opened (its metadata), or the replay cell's home pose for files
-    // written before the recorder noted it.
-    let start_joints = json!({"type": "joint_state", "t_s": 0.0,
-        "joints_rad": runtime.hardware.arm.state().joints, "moving": false});
+    let playback = Arc::new(Playback::open(file, options.play, options.speed).await?);
+    let runtime = playback.runtime.clone();
     let folder = std::env::temp_dir().join(format!(
         "tubedock-replay-{}-{}",
         std::process::id(),
@@ -402,14 +473,6 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         tokens::create(c, "replay", Role::Viewer)
             .map_err(|e| crate::store::StoreError::Worker(e.to_string()))
     })?;
-    let player = Player::open(index.clone(), ReadLimits::default())?;
-    let (control, playback) = spawn_playback(
-        player,
-        runtime.clone(),
-        options.play,
-        options.speed,
-        start_joints,
-    );
     let app_state = AppState {
         store: store.clone(),
         started: Instant::now(),
@@ -420,22 +483,14 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
             std::time::Duration::from_secs(10),
         )),
         scheduler_needs_acceptance: true,
+        // A replay server opens no replay sessions of its own (its POSTs are refused).
+        replays: super::sessions::ReplaySessions::new(0, Duration::from_secs(1)),
     };
-    let timeline: Timeline = Arc::new(Mutex::new(None));
-    let (fill, timeline_path) = (timeline.clone(), index.path.clone());
-    tokio::task::spawn_blocking(move || {
-        let t = read_timeline(&timeline_path);
-        if let Ok(mut g) = fill.lock() {
-            *g = Some(t);
-        }
-    });
     let replay_routes = Router::new()
         .route("/api/v1/replay", get(get_status).post(post_control))
         .with_state(ReplayState {
             app: app_state.clone(),
-            control: control.clone(),
-            index: index.clone(),
-            timeline,
+            playback: playback.clone(),
         });
     let app = api::app(app_state)
         .merge(replay_routes)
@@ -448,7 +503,6 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
                 let _ = stop_rx.await;
             })
             .await;
-        playback.abort();
         let _ = store.close();
         let _ = std::fs::remove_dir_all(&folder);
         served.context("replay server failed")
@@ -457,8 +511,9 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         addr,
         token,
         hub,
-        control,
-        index,
+        control: playback.control.clone(),
+        index: playback.index.clone(),
+        _playback: playback,
         stop: Some(stop_tx),
         task,
     })
@@ -503,7 +558,10 @@ fn start_joints(
     };
     match serde_json::from_str::<Vec<f64>>(text) {
         Ok(v) if v.iter().all(|x| x.is_finite()) => v.try_into().unwrap_or_else(|v: Vec<f64>| {
-            tracing::warn!(joints = v.len(), "the recording's start joints are not six; starting at home");
+            tracing::warn!(
+                joints = v.len(),
+                "the recording's start joints are not six; starting at home"
+            );
             *home
         }),
         _ => {

@@ -606,6 +606,15 @@ $('audit-refresh').addEventListener('click', () => void loadAudit());
 
 // ---------------------------------------------------------------- replay
 let replayBar: ReplayBar | null = null;
+/** A replay session this page opened on the live server (null under `tubedock replay`). */
+let session: { id: number; recording: number } | null = null;
+
+function clearJob(): void {
+  ui.job = null;
+  $('job').className = 'job muted';
+  $('job').textContent = 'No job.';
+  $('prompt').hidden = true;
+}
 
 /** Watches a recording: the replay bar on `control`, every commanding control hidden or off. */
 async function enterReplay(control: string): Promise<boolean> {
@@ -615,17 +624,91 @@ async function enterReplay(control: string): Promise<boolean> {
   document.body.classList.add('replaying');
   for (const id of ['commands', 'pick-row', 'move-row']) $(id).hidden = true;
   $('replay-console-note').hidden = false;
+  $('replay-exit').hidden = session === null;
   $<HTMLButtonElement>('estop').disabled = true;
   $('estop').title = 'replay: a recording has no arm to stop';
   ui.picking = false;
   $<HTMLInputElement>('pick-mode').checked = false;
+  clearJob();
   refreshCommands();
-  if (ui.job) onJob(ui.job);
   selectHole(ui.selected);
   const ok = await replayBar.start();
   if (!ok) toast(replayBar.error ?? 'replay: no status', 'error', 15000);
   return ok;
 }
+
+/** Opens recording `id` in a replay session on this (live) server and watches it here. */
+async function openRecording(id: number): Promise<boolean> {
+  const r = await api<{ session: number; recording: number; control_url: string; stream_url: string }>(
+    'POST',
+    `/api/v1/recordings/${encodeURIComponent(String(id))}/replay`,
+  );
+  if (!r.ok || !r.data) {
+    reportApi(`replay recording ${id}`, r);
+    return false;
+  }
+  if (session) void api('DELETE', `/api/v1/replays/${session.id}`);
+  session = { id: r.data.session, recording: r.data.recording };
+  link.switchTo(r.data.stream_url);
+  const ok = await enterReplay(r.data.control_url);
+  replayBar!.onGone = (why) => leaveReplay(`replay session ended (${why})`);
+  toast(`replaying recording ${id} (session ${session.id}), paused at its start`, 'ok');
+  return ok;
+}
+
+/** Back from a replay session to the live cell (ending the session unless it already has). */
+function leaveReplay(why: string | null): void {
+  if (!session) return;
+  const ending = session;
+  session = null;
+  replayBar?.stop();
+  replayBar = null;
+  if (why === null) void api('DELETE', `/api/v1/replays/${ending.id}`);
+  else toast(why, 'info', 9000);
+  ui.replay = false;
+  document.body.classList.remove('replaying');
+  for (const id of ['commands', 'pick-row', 'move-row']) $(id).hidden = false;
+  $('replay-console-note').hidden = true;
+  $('replay-exit').hidden = true;
+  $<HTMLButtonElement>('estop').disabled = false;
+  $('estop').title = 'emergency stop: stops the arm now';
+  clearJob();
+  link.switchTo('/api/v1/stream');
+  refreshCommands();
+  selectHole(ui.selected);
+}
+$('replay-exit').addEventListener('click', () => leaveReplay(null));
+
+async function loadRecordings(): Promise<void> {
+  if (!($('recordings-panel') as HTMLDetailsElement).open) return;
+  const r = await api<{ recordings: Record<string, unknown>[] }>('GET', '/api/v1/recordings?limit=50');
+  if (!r.ok || !Array.isArray(r.data?.recordings)) {
+    $('recordings').innerHTML = `<div class="st-plugged">${esc(r.error?.message ?? 'no list of recordings')}</div>`;
+    return;
+  }
+  const rows = r.data.recordings;
+  if (!rows.length) {
+    $('recordings').innerHTML = '<div class="muted">none</div>';
+    return;
+  }
+  const when = (ms: unknown) => (typeof ms === 'number' ? new Date(ms).toISOString().replace('T', ' ').slice(0, 19) : '—');
+  const long = (a: unknown, b: unknown) => (typeof a === 'number' && typeof b === 'number' ? `${((b - a) / 1000).toFixed(0)} s` : '—');
+  $('recordings').innerHTML = `<div class="scroll"><table class="grid"><thead><tr><th>id</th><th>started (UTC)</th><th>length</th><th>state</th><th>jobs</th><th></th></tr></thead><tbody>${rows
+    .map((x) => {
+      const open = x.state === 'open';
+      const button = ui.replay && !session
+        ? ''
+        : `<button class="small" data-recording="${esc(x.id)}"${open ? ' disabled title="still being written: it can be replayed once closed"' : ''}>replay</button>`;
+      return `<tr><td>${esc(x.id)}</td><td class="mono">${when(x.started_ms)}</td><td>${long(x.started_ms, x.ended_ms)}</td>
+        <td class="st-${esc(x.state)}">${esc(x.state)}</td><td>${esc(Array.isArray(x.jobs) ? x.jobs.join(', ') : '')}</td><td>${button}</td></tr>`;
+    })
+    .join('')}</tbody></table></div>`;
+  $('recordings').querySelectorAll<HTMLButtonElement>('button[data-recording]').forEach((b) =>
+    b.addEventListener('click', () => void openRecording(Number(b.dataset.recording))),
+  );
+}
+$('recordings-panel').addEventListener('toggle', () => void loadRecordings());
+$('recordings-refresh').addEventListener('click', () => void loadRecordings());
 
 /** `tubedock replay` says so in its health (hardware "replay"); a live server never does. */
 async function detectReplay(): Promise<void> {
@@ -664,6 +747,7 @@ window.tubedock = {
     modeKnown: ui.modeKnown,
     replayStatus: replayBar?.status ?? null,
     replayError: replayBar?.error ?? null,
+    session,
   }),
   /** Page coordinates (CSS px) of hole R<row>C<col>, or null when absent or off screen. */
   holeScreen(row: number, col: number) {

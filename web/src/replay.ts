@@ -1,6 +1,7 @@
 // The replay bar: shown when the page watches a recording instead of a live cell — served by
 // `tubedock replay FILE` (control at /api/v1/replay), or a replay session opened from a running
-// server (control at /api/v1/recordings/sessions/{id}). It polls the control route's status
+// server (POST /api/v1/recordings/{id}/replay; control at /api/v1/replays/{id}, whose document
+// carries the same status under `status`). It polls the control route's status
 // (position, playing, speed, the jobs in the file with their phases) and sends play, pause,
 // speed and seek to it; the stream itself is the ordinary one, so the 3-D scene and the panels
 // follow the file exactly as they follow a live cell. Times on the wire are milliseconds since
@@ -56,6 +57,14 @@ export function clock(ms: number): string {
   return `${m}:${(s - m * 60).toFixed(1).padStart(4, '0')}`;
 }
 
+/** The status in a control route's answer: the document itself (`tubedock replay`) or its
+ * `status` field (a session). */
+function statusOf(d: unknown): ReplayStatus | null {
+  const v = d as (ReplayStatus & { status?: ReplayStatus }) | null;
+  const s = v && typeof v.position_ms === 'number' ? v : v?.status;
+  return s && typeof s.position_ms === 'number' ? s : null;
+}
+
 export class ReplayBar {
   status: ReplayStatus | null = null;
   /** The last control or status error, shown on the bar. */
@@ -64,6 +73,8 @@ export class ReplayBar {
   private dragging = false;
   private jobsDrawn = '';
   private stopped = false;
+  /** Called once the control route answers 404: the session has ended. */
+  onGone: ((why: string) => void) | null = null;
 
   /** `control`: the status/control route; `onError`: a notification for refused actions. */
   constructor(
@@ -109,14 +120,16 @@ export class ReplayBar {
   }
 
   private async poll(): Promise<boolean> {
-    const r = await api<ReplayStatus>('GET', this.control);
-    if (!r.ok || !r.data || typeof r.data.position_ms !== 'number') {
+    const r = await api<ReplayStatus | { status: ReplayStatus }>('GET', this.control);
+    const s = r.ok ? statusOf(r.data) : null;
+    if (!s) {
       this.error = `replay status: ${r.error?.message ?? 'not a replay'}${r.status ? ` (${r.status})` : ''}`;
       this.renderError();
+      if (r.status === 404 && !this.stopped) this.onGone?.(this.error);
       return false;
     }
     this.error = null;
-    this.apply(r.data);
+    this.apply(s);
     return true;
   }
 
@@ -128,16 +141,18 @@ export class ReplayBar {
   }
 
   async send(body: Record<string, unknown>): Promise<boolean> {
-    const r = await api<ReplayStatus>('POST', this.control, body);
-    if (!r.ok || !r.data) {
+    const r = await api<ReplayStatus | { status: ReplayStatus }>('POST', this.control, body);
+    const s = r.ok ? statusOf(r.data) : null;
+    if (!s) {
       const text = `replay ${String(body.action)}: ${r.error?.message ?? 'failed'}${r.status ? ` (${r.status})` : ''}`;
       this.error = text;
       this.renderError();
       this.onError(text);
+      if (r.status === 404 && !this.stopped) this.onGone?.(text);
       return false;
     }
     this.error = null;
-    this.apply(r.data);
+    this.apply(s);
     return true;
   }
 

@@ -34,10 +34,24 @@ export class Link {
   private attempt = 0;
   private timer: number | undefined;
   private lastStreamTry = 0;
+  /** The stream route: the live one, or a replay session's. */
+  private path = '/api/v1/stream';
 
   constructor(private readonly h: LinkHandlers) {}
 
   start(): void {
+    this.connect();
+  }
+
+  /** Switches to another stream (a replay session's, or back to live) and resynchronises. */
+  switchTo(path: string): void {
+    this.path = path;
+    const ws = this.ws;
+    this.ws = null; // its close is not an outage
+    ws?.close();
+    window.clearTimeout(this.timer);
+    this.attempt = 0;
+    this.set('connecting', path);
     this.connect();
   }
 
@@ -59,7 +73,7 @@ export class Link {
 
   private connect(): void {
     this.lastStreamTry = Date.now();
-    const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/api/v1/stream`;
+    const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}${this.path}`;
     let ws: WebSocket;
     try {
       ws = new WebSocket(url);

@@ -2,7 +2,9 @@
 // on a fresh temporary data folder, then the server stopped so the file is closed), replayed by
 // `tubedock replay FILE --paused`, watched in Debian's headless Chromium. Checks the bar, the
 // timeline's job phases, that pause/seek/play move the position and the arm's joints with it,
-// and that nothing can be commanded. Run: node --test test/replay.mjs (web/test.sh).
+// and that nothing can be commanded; then the same file opened from a running server (the
+// Recordings panel, a replay session) and back to live. Run: node --test test/replay.mjs
+// (web/test.sh).
 import { test, before, after } from 'node:test';
 import assert from 'node:assert/strict';
 import fs from 'node:fs';
@@ -14,6 +16,7 @@ const RAD = Math.PI / 180;
 let replay;
 let browser;
 let file;
+let recorded; // { db, token } of the run that recorded the file
 
 before(async () => {
   const live = await startServer();
@@ -25,6 +28,7 @@ before(async () => {
     await live.stop();
   }
   assert.equal(job.state, 'succeeded', JSON.stringify(job));
+  recorded = { db: live.db, token: live.token };
   const dir = path.join(path.dirname(live.db), 'recordings');
   const files = fs.readdirSync(dir).filter((f) => f.endsWith('.mcap'));
   assert.equal(files.length, 1, `one recording in ${dir}: ${files.join(', ')}`);
@@ -135,4 +139,53 @@ test('in replay nothing can be commanded: the console is off and the server refu
   const r = await fetch(new URL('api/v1/replay', replay.base), { method: 'POST', headers, body: JSON.stringify({ action: 'speed', speed: 50 }) });
   assert.equal(r.status, 422);
   await page.close();
+});
+
+test('a running server opens a recording for replay in the viewer, and goes back to live', async () => {
+  // The recording's own server again (same database: the recording is closed and listed).
+  const live = await startServer({ db: recorded.db, token: recorded.token });
+  const page = await browser.context.newPage();
+  const errors = collectErrors(page);
+  try {
+    await openViewer(page, live.url);
+    await page.waitForFunction(() => window.tubedock.state().modeKnown, null, { timeout: 10000 });
+    const home = (await state(page)).joints;
+    assert.equal((await state(page)).replay, false);
+    assert.equal(await page.locator('#replay-bar').isVisible(), false, 'no replay bar when live');
+    await page.locator('#recordings-panel > summary').click();
+    const button = page.locator('#recordings button[data-recording]:not([disabled])');
+    await button.first().waitFor({ timeout: 10000 });
+    assert.equal(await button.count(), 1, 'one closed recording (this run\'s own is still open)');
+    assert.equal(await page.locator('#recordings button[data-recording][disabled]').count(), 1, 'the open one cannot be replayed yet');
+    await button.first().click({ force: true });
+    let s = await waitStatus(page, (s) => Array.isArray(s.jobs) && s.jobs.length === 1);
+    const st = await state(page);
+    assert.ok(st.session && st.replay, `a replay session: ${JSON.stringify(st.session)}`);
+    assert.equal(await page.locator('#replay-bar').isVisible(), true);
+    assert.equal(await page.locator('#replay-exit').isVisible(), true, 'a way back to live');
+    assert.equal(await page.locator('#cmd-move').isVisible(), false, 'commands hidden while replaying');
+    assert.equal(await page.locator('#estop').isDisabled(), true);
+    // The session's stream drives the arm: seek to the end, the arm is where the move took it.
+    await page.waitForFunction(() => window.tubedock.state().connection === 'live', null, { timeout: 10000 });
+    await dragSeek(page, s.end_ms);
+    s = await waitStatus(page, (s, end) => s.position_ms === end, s.end_ms);
+    await jointsNear(page, TARGET_DEG.map((d) => d * RAD), 2e-3);
+    // The live arm did not move (the session moves nothing).
+    const headers = { authorization: `Bearer ${live.token}` };
+    const liveScene = await (await fetch(new URL('api/v1/scene', live.base), { headers })).json();
+    assert.deepEqual(liveScene.arm.joints_rad, home, 'the live arm stays where it was');
+    // Back to live: the session ends, the page resynchronises on the live cell.
+    await page.locator('#replay-exit').click({ force: true });
+    await page.waitForFunction(() => !window.tubedock.state().replay && window.tubedock.state().session === null, null, { timeout: 10000 });
+    await jointsNear(page, home, 1e-6);
+    assert.equal(await page.locator('#cmd-move').isVisible(), true, 'commands back when live');
+    assert.equal(await page.locator('#replay-bar').isVisible(), false);
+    assert.equal(await page.locator('#estop').isDisabled(), false);
+    const gone = await fetch(new URL(`api/v1/replays/${st.session.id}`, live.base), { headers });
+    assert.equal(gone.status, 404, 'the session ended');
+    assert.deepEqual(errors, [], 'console errors');
+  } finally {
+    await page.close();
+    await live.stop();
+  }
 });

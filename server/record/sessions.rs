@@ -1,0 +1,301 @@
+//! Replay sessions on a live server: a recording opened for playback in the browser
+//! (`POST /api/v1/recordings/{id}/replay`), each a [`Playback`] with its own cell and hub, so
+//! watching one never touches the live cell, its hub or its lease. At most
+//! [`ReplaySessions::max`] at once; a session with no stream client and no control call for
+//! [`ReplaySessions::idle`] ends by itself (and `DELETE /api/v1/replays/{id}` ends one at
+//! once). Nothing in a session can command anything: its only inputs are play, pause, speed
+//! and seek.
+
+use std::collections::BTreeMap;
+use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, Weak};
+use std::time::{Duration, Instant};
+
+use super::replay::Playback;
+
+/// Sessions at most, by default (each holds a replay cell: the scenario's model and a
+/// simulator, a few MB).
+pub const MAX_SESSIONS: usize = 4;
+/// A session without a stream client or a control call for this long ends, by default.
+pub const IDLE_TIMEOUT: Duration = Duration::from_secs(120);
+
+/// One recording being replayed.
+pub struct ReplaySession {
+    pub id: u64,
+    /// The `recordings` row it plays.
+    pub recording_id: i64,
+    /// Who opened it.
+    pub opened_by: String,
+    pub playback: Playback,
+    last_used: Mutex<Instant>,
+    clients: AtomicUsize,
+    /// Set when the session ends (its streams close).
+    ended: tokio::sync::watch::Sender<bool>,
+}
+
+impl ReplaySession {
+    /// Resolves once the session has ended (closed, or idle too long).
+    pub async fn ended(&self) {
+        let mut rx = self.ended.subscribe();
+        let _ = rx.wait_for(|e| *e).await;
+    }
+
+    /// Marks the session used now (a control call, a stream client leaving).
+    pub fn touch(&self) {
+        *self.last_used.lock().unwrap_or_else(|p| p.into_inner()) = Instant::now();
+    }
+
+    /// Counts a stream client for as long as the guard lives.
+    pub fn client(self: &Arc<Self>) -> ClientGuard {
+        self.clients.fetch_add(1, Ordering::SeqCst);
+        self.touch();
+        ClientGuard(self.clone())
+    }
+
+    /// Stream clients watching now.
+    pub fn clients(&self) -> usize {
+        self.clients.load(Ordering::SeqCst)
+    }
+
+    fn is_idle(&self, idle: Duration) -> bool {
+        self.clients() == 0
+            && self
+                .last_used
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .elapsed()
+                >= idle
+    }
+}
+
+/// A stream client of a session; dropping it marks the session used.
+pub struct ClientGuard(Arc<ReplaySession>);
+
+impl Drop for ClientGuard {
+    fn drop(&mut self) {
+        self.0.clients.fetch_sub(1, Ordering::SeqCst);
+        self.0.touch();
+    }
+}
+
+/// Why a session was not opened.
+#[derive(Debug, thiserror::Error, PartialEq)]
+pub enum SessionError {
+    #[error(
+        "{open} replay sessions are open, the most this server keeps: close one (DELETE /api/v1/replays/{{id}}) or wait {idle_s} s for an idle one to end"
+    )]
+    Full { open: usize, idle_s: u64 },
+}
+
+/// The server's replay sessions.
+pub struct ReplaySessions {
+    sessions: Mutex<BTreeMap<u64, Arc<ReplaySession>>>,
+    next_id: AtomicU64,
+    /// Sessions at most.
+    pub max: usize,
+    /// How long an unwatched, unused session lives.
+    pub idle: Duration,
+}
+
+impl std::fmt::Debug for ReplaySessions {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("ReplaySessions")
+            .field("open", &self.map().len())
+            .field("max", &self.max)
+            .field("idle", &self.idle)
+            .finish()
+    }
+}
+
+impl ReplaySessions {
+    pub fn new(max: usize, idle: Duration) -> Arc<ReplaySessions> {
+        Arc::new(ReplaySessions {
+            sessions: Mutex::new(BTreeMap::new()),
+            next_id: AtomicU64::new(1),
+            max,
+            idle,
+        })
+    }
+
+    fn map(&self) -> std::sync::MutexGuard<'_, BTreeMap<u64, Arc<ReplaySession>>> {
+        self.sessions.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// Refuses early when no session could be added (before the file is indexed).
+    pub fn check_room(&self) -> Result<(), SessionError> {
+        let open = self.map().len();
+        if open >= self.max {
+            return Err(SessionError::Full {
+                open,
+                idle_s: self.idle.as_secs(),
+            });
+        }
+        Ok(())
+    }
+
+    /// Adds a session (if there is still room) and starts the watch that ends it when idle.
+    pub fn insert(
+        self: &Arc<Self>,
+        recording_id: i64,
+        opened_by: String,
+        playback: Playback,
+    ) -> Result<Arc<ReplaySession>, SessionError> {
+        let session = {
+            let mut map = self.map();
+            if map.len() >= self.max {
+                return Err(SessionError::Full {
+                    open: map.len(),
+                    idle_s: self.idle.as_secs(),
+                });
+            }
+            let id = self.next_id.fetch_add(1, Ordering::SeqCst);
+            let session = Arc::new(ReplaySession {
+                id,
+                recording_id,
+                opened_by,
+                playback,
+                last_used: Mutex::new(Instant::now()),
+                clients: AtomicUsize::new(0),
+                ended: tokio::sync::watch::channel(false).0,
+            });
+            map.insert(id, session.clone());
+            session
+        };
+        spawn_idle_watch(Arc::downgrade(self), session.id, self.idle);
+        Ok(session)
+    }
+
+    /// The session `id`, marked used.
+    pub fn get(&self, id: u64) -> Option<Arc<ReplaySession>> {
+        let s = self.map().get(&id).cloned();
+        if let Some(s) = &s {
+            s.touch();
+        }
+        s
+    }
+
+    /// Ends session `id`: its streams close, and its playback stops with them.
+    pub fn remove(&self, id: u64) -> Option<Arc<ReplaySession>> {
+        let s = self.map().remove(&id);
+        if let Some(s) = &s {
+            s.ended.send_replace(true);
+        }
+        s
+    }
+
+    /// Open sessions, by id.
+    pub fn list(&self) -> Vec<Arc<ReplaySession>> {
+        self.map().values().cloned().collect()
+    }
+}
+
+/// Ends session `id` once it is idle (or stops watching when it was ended otherwise, or the
+/// server dropped its sessions).
+fn spawn_idle_watch(sessions: Weak<ReplaySessions>, id: u64, idle: Duration) {
+    let period = (idle / 4).clamp(Duration::from_millis(10), Duration::from_secs(5));
+    tokio::spawn(async move {
+        loop {
+            tokio::time::sleep(period).await;
+            let Some(all) = sessions.upgrade() else {
+                return;
+            };
+            let Some(session) = all.map().get(&id).cloned() else {
+                return;
+            };
+            if session.is_idle(idle) {
+                all.remove(id);
+                tracing::info!(
+                    session = id,
+                    recording = session.recording_id,
+                    "replay session ended: idle"
+                );
+                return;
+            }
+        }
+    });
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::record::schemas::hub_channel;
+    use crate::record::writer::{McapFile, RunInfo};
+
+    /// A closed file of ten joint states 20 ms apart.
+    fn small_file(dir: &std::path::Path) -> std::path::PathBuf {
+        let path = dir.join("small.mcap");
+        let info = RunInfo {
+            version: "0".into(),
+            scenario: "builtin:mockup".into(),
+            seed: 1,
+            hardware: "sim".into(),
+            model_version: 1,
+            calibration_id: None,
+        };
+        let mut f = McapFile::create(&path, &info, 1, 0).unwrap();
+        for i in 0..10u64 {
+            let v = serde_json::json!({"type": "joint_state", "t_s": i, "joints_rad": [0.1 * i as f64, 0, 0, 0, 0, 0], "moving": true});
+            f.write(
+                &hub_channel("joint_state"),
+                1_000_000_000_000 + i * 20_000_000,
+                v.to_string().as_bytes(),
+            )
+            .unwrap();
+        }
+        f.finish().unwrap();
+        path
+    }
+
+    async fn playback(path: &std::path::Path) -> Playback {
+        Playback::open(path, false, 1.0).await.unwrap()
+    }
+
+    #[tokio::test]
+    async fn sessions_are_bounded_and_end_when_idle_unless_watched() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = small_file(dir.path());
+        let sessions = ReplaySessions::new(2, Duration::from_millis(150));
+        let a = sessions
+            .insert(1, "a".into(), playback(&path).await)
+            .unwrap();
+        let b = sessions
+            .insert(1, "b".into(), playback(&path).await)
+            .unwrap();
+        assert_ne!(a.id, b.id);
+        // Full: refused, with the count and how to make room.
+        let full = sessions.insert(1, "c".into(), playback(&path).await);
+        assert_eq!(full.err(), Some(SessionError::Full { open: 2, idle_s: 0 }));
+        assert!(sessions.check_room().is_err());
+        // b has a stream client: a ends when idle, b stays while watched.
+        let watching = b.client();
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        assert!(sessions.get(a.id).is_none(), "an idle session ends");
+        assert!(sessions.get(b.id).is_some(), "a watched session stays");
+        drop(watching);
+        tokio::time::sleep(Duration::from_millis(400)).await;
+        assert!(sessions.get(b.id).is_none(), "then ends once unwatched");
+        assert!(sessions.check_room().is_ok());
+    }
+
+    #[tokio::test]
+    async fn removing_a_session_ends_its_streams() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = small_file(dir.path());
+        let sessions = ReplaySessions::new(4, Duration::from_secs(60));
+        let s = sessions
+            .insert(7, "a".into(), playback(&path).await)
+            .unwrap();
+        let waiter = {
+            let s = s.clone();
+            tokio::spawn(async move { s.ended().await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        assert!(!waiter.is_finished());
+        assert_eq!(sessions.remove(s.id).map(|r| r.recording_id), Some(7));
+        tokio::time::timeout(Duration::from_secs(2), waiter)
+            .await
+            .expect("ended() resolves on remove")
+            .unwrap();
+        assert!(sessions.remove(s.id).is_none());
+    }
+}
