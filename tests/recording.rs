@@ -252,8 +252,33 @@ async fn a_run_is_read_back_message_for_message() {
     assert_eq!(images.len(), 2);
     assert_eq!(images[0]["data"], frame["png_base64"]);
     assert_eq!(images[0]["format"], "png");
+    // The tubesheet as a 3-D scene: at the start of the file, then once per model update,
+    // each with one cylinder per hole of that update, in the tubesheet frame.
+    let scenes: Vec<&Value> = messages
+        .iter()
+        .filter(|(t, _, _)| t == "/scene")
+        .map(|(_, _, v)| v)
+        .collect();
+    let updates = &sent["/tubedock/model_update"];
+    assert_eq!(scenes.len(), 1 + updates.len());
+    for (scene, update) in scenes[1..].iter().zip(updates) {
+        let e = &scene["entities"][0];
+        assert_eq!(e["frame_id"], "tubesheet");
+        let holes = &update["scene_tubesheet"]["holes"];
+        let cylinders = e["cylinders"].as_array().unwrap();
+        assert_eq!(cylinders.len(), holes["x_m"].as_array().unwrap().len());
+        assert_eq!(cylinders[0]["pose"]["position"]["x"], holes["x_m"][0]);
+    }
+    assert!(
+        scenes[0]["entities"][0]["cylinders"]
+            .as_array()
+            .unwrap()
+            .len()
+            > 1000
+    );
     let names = report.schema_names();
     for name in [
+        "foxglove.SceneUpdate",
         "foxglove.CompressedImage",
         "foxglove.FrameTransform",
         "tubedock.joint_state",

@@ -9,6 +9,11 @@
 //! (identity), the end effector's `flange_from_plate` and `plate_from_camera` and the model's
 //! `base_from_tubesheet` are written at the start of every file, and `base_from_tubesheet`
 //! again on every `model_update`.
+//!
+//! The tubesheet as a 3-D scene: a `foxglove.SceneUpdate` (on `/scene`) in the `tubesheet`
+//! frame — the face (the model's plane, z = 0: the outline disc cut at the divider, as the
+//! viewer draws it) and one flat cylinder per hole at its estimated centre, coloured by status
+//! — at the start of every file and again on every `model_update` (the entity is replaced).
 
 use nalgebra::Isometry3;
 use serde::Serialize;
@@ -24,6 +29,8 @@ pub enum Derived {
     Transform,
     /// `/camera/image`, `foxglove.CompressedImage`.
     Image,
+    /// `/scene`, `foxglove.SceneUpdate`.
+    Scene,
 }
 
 #[derive(Serialize)]
@@ -170,13 +177,18 @@ impl Frames {
                 None => Vec::new(),
             },
             Some("model_update") => {
-                match pose_of(&message["scene_tubesheet"]["base_from_tubesheet"]) {
-                    Some(pose) => vec![(
+                let ts = &message["scene_tubesheet"];
+                let mut out = Vec::new();
+                if let Some(pose) = pose_of(&ts["base_from_tubesheet"]) {
+                    out.push((
                         Derived::Transform,
                         transform_json(t_ns, "base", "tubesheet", &pose),
-                    )],
-                    None => Vec::new(),
+                    ));
                 }
+                if let Some(scene) = scene_update_json(t_ns, ts) {
+                    out.push((Derived::Scene, scene));
+                }
+                out
             }
             Some("camera_frame") => match message["png_base64"].as_str() {
                 Some(data) => {
@@ -196,6 +208,105 @@ impl Frames {
             _ => Vec::new(),
         }
     }
+}
+
+/// Hole colours by status (the viewer's, `web/src/tubesheet.ts`), RGBA 0..1.
+fn status_colour(status: &str) -> [f64; 4] {
+    let rgb = match status {
+        "open" => [0x2f, 0xbf, 0x71],
+        "plugged" => [0xe5, 0x48, 0x4d],
+        "sleeved" => [0x3b, 0x82, 0xf6],
+        _ => [0x9a, 0xa3, 0xad],
+    };
+    [
+        rgb[0] as f64 / 255.0,
+        rgb[1] as f64 / 255.0,
+        rgb[2] as f64 / 255.0,
+        1.0,
+    ]
+}
+
+fn colour_json(c: [f64; 4]) -> Value {
+    serde_json::json!({"r": c[0], "g": c[1], "b": c[2], "a": c[3]})
+}
+
+fn pose_json(x: f64, y: f64, z: f64) -> Value {
+    serde_json::json!({"position": {"x": x, "y": y, "z": z},
+                       "orientation": {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}})
+}
+
+/// Segments of the face's arc.
+const FACE_SEGMENTS: usize = 96;
+/// How thick a hole's disc is drawn, m (just below the face, so it shows from below).
+const HOLE_DISC_M: f64 = 0.001;
+
+/// A `foxglove.SceneUpdate` replacing the entity `tubesheet` (frame `tubesheet`, metres): the
+/// face as triangles (a fan over the outline disc on the holes' side of the divider: arc from
+/// asin((divider_y − cy)/r) to π minus that, closed by the chord, as the viewer draws it) and a
+/// cylinder per hole (the estimate's centre, its diameter, coloured by status). `None` when
+/// `scene_tubesheet` lacks the documented fields or the columns disagree in length.
+pub fn scene_update_json(t_ns: u64, scene_tubesheet: &Value) -> Option<Vec<u8>> {
+    let ts = scene_tubesheet;
+    let f = |v: &Value| v.as_f64().filter(|x| x.is_finite());
+    let centre = ts["outline"]["center_xy_m"].as_array()?;
+    let (cx, cy) = (f(centre.first()?)?, f(centre.get(1)?)?);
+    let r = f(&ts["outline"]["radius_m"])?.max(0.0);
+    let divider = f(&ts["divider_y_m"])?;
+    let holes = &ts["holes"];
+    let column = |name: &str| holes[name].as_array();
+    let (xs, ys, ds, st) = (
+        column("x_m")?,
+        column("y_m")?,
+        column("diameter_m")?,
+        column("status")?,
+    );
+    if ys.len() != xs.len() || ds.len() != xs.len() || st.len() != xs.len() {
+        return None;
+    }
+    // The face: a triangle fan from the polygon's mean (inside: a disc cut by a line is convex).
+    let s = if r > 0.0 {
+        ((divider - cy) / r).clamp(-1.0, 1.0)
+    } else {
+        1.0
+    };
+    let a0 = s.asin();
+    let polygon: Vec<(f64, f64)> = (0..=FACE_SEGMENTS)
+        .map(|k| {
+            let a = a0 + (std::f64::consts::PI - 2.0 * a0) * k as f64 / FACE_SEGMENTS as f64;
+            (cx + r * a.cos(), cy + r * a.sin())
+        })
+        .collect();
+    let n = polygon.len() as f64;
+    let (mx, my) = polygon
+        .iter()
+        .fold((0.0, 0.0), |(a, b), (x, y)| (a + x / n, b + y / n));
+    let point = |x: f64, y: f64| serde_json::json!({"x": x, "y": y, "z": 0.0});
+    let mut points = Vec::with_capacity(3 * polygon.len());
+    for k in 0..polygon.len() {
+        let (p, q) = (polygon[k], polygon[(k + 1) % polygon.len()]);
+        points.extend([point(mx, my), point(p.0, p.1), point(q.0, q.1)]);
+    }
+    let face = serde_json::json!({"pose": pose_json(0.0, 0.0, 0.0), "points": points,
+        "color": colour_json([0.68, 0.71, 0.75, 1.0]), "colors": [], "indices": []});
+    let mut cylinders = Vec::with_capacity(xs.len());
+    for i in 0..xs.len() {
+        let (x, y, d) = (f(&xs[i])?, f(&ys[i])?, f(&ds[i])?);
+        cylinders.push(serde_json::json!({
+            "pose": pose_json(x, y, -HOLE_DISC_M / 2.0),
+            "size": {"x": d, "y": d, "z": HOLE_DISC_M},
+            "bottom_scale": 1.0, "top_scale": 1.0,
+            "color": colour_json(status_colour(st[i].as_str().unwrap_or("unknown"))),
+        }));
+    }
+    let t = serde_json::json!({"sec": t_ns / 1_000_000_000, "nsec": t_ns % 1_000_000_000});
+    let entity = serde_json::json!({
+        "timestamp": t, "frame_id": "tubesheet", "id": "tubesheet",
+        "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": true,
+        "metadata": [],
+        "arrows": [], "cubes": [], "spheres": [], "cylinders": cylinders, "lines": [],
+        "triangles": [face], "texts": [], "models": [],
+    });
+    serde_json::to_vec(&serde_json::json!({"deletions": [], "entities": [entity]})).ok()
 }
 
 /// Six finite joint angles, or `None`.
@@ -345,5 +456,78 @@ mod tests {
         let zero = serde_json::json!({"type": "model_update", "scene_tubesheet": {
             "base_from_tubesheet": {"translation": [1.0, 2.0, 3.0], "rotation_xyzw": [0.0, 0.0, 0.0, 0.0]}}});
         assert!(f.derive(&zero, 1).is_empty());
+    }
+
+    #[test]
+    fn a_model_update_draws_the_tubesheet_face_and_every_hole_as_a_scene() {
+        // The mock-up's scene, as the server sends it in every model_update.
+        let cell = crate::setup::load_cell(None).unwrap();
+        let model = cell.scenario.nominal_model();
+        let home = cell.scenario.arm.home_rad;
+        let scene = crate::api::scene::scene_json(&cell.scenario, &cell.arm, &model, &home, None);
+        let ts = scene["tubesheet"].clone();
+        let message = serde_json::json!({"type": "model_update", "scene_tubesheet": ts});
+        let f = frames();
+        let out = f.derive(&message, 1_500_000_000_000_000_007);
+        let scenes: Vec<&Vec<u8>> = out
+            .iter()
+            .filter(|(d, _)| *d == Derived::Scene)
+            .map(|(_, b)| b)
+            .collect();
+        assert_eq!(scenes.len(), 1);
+        let v: Value = serde_json::from_slice(scenes[0]).unwrap();
+        let e = &v["entities"][0];
+        assert_eq!(e["frame_id"], "tubesheet");
+        assert_eq!(e["id"], "tubesheet");
+        assert_eq!(e["timestamp"]["sec"], 1_500_000_000u64);
+        assert_eq!(e["timestamp"]["nsec"], 7);
+        // One cylinder per hole, at the estimate's centre, with its diameter and colour.
+        let holes = &ts["holes"];
+        let n = holes["x_m"].as_array().unwrap().len();
+        assert!(n > 1000);
+        let cyl = e["cylinders"].as_array().unwrap();
+        assert_eq!(cyl.len(), n);
+        for i in [0, n / 2, n - 1] {
+            assert_eq!(cyl[i]["pose"]["position"]["x"], holes["x_m"][i]);
+            assert_eq!(cyl[i]["pose"]["position"]["y"], holes["y_m"][i]);
+            assert_eq!(cyl[i]["size"]["x"], holes["diameter_m"][i]);
+            let c = status_colour(holes["status"][i].as_str().unwrap());
+            assert_relative_eq!(
+                cyl[i]["color"]["g"].as_f64().unwrap(),
+                c[1],
+                epsilon = 1e-12
+            );
+        }
+        // The face: triangles inside the outline disc and on the holes' side of the divider,
+        // and every hole centre inside the face's outline.
+        let pts = e["triangles"][0]["points"].as_array().unwrap();
+        assert_eq!(pts.len() % 3, 0);
+        let c = ts["outline"]["center_xy_m"].as_array().unwrap();
+        let (cx, cy) = (c[0].as_f64().unwrap(), c[1].as_f64().unwrap());
+        let r = ts["outline"]["radius_m"].as_f64().unwrap();
+        let divider = ts["divider_y_m"].as_f64().unwrap();
+        for p in pts {
+            let (x, y) = (p["x"].as_f64().unwrap(), p["y"].as_f64().unwrap());
+            assert!((x - cx).hypot(y - cy) <= r + 1e-9);
+            assert!(
+                y >= divider - 1e-9,
+                "face point below the divider: {y} < {divider}"
+            );
+            assert_eq!(p["z"], 0.0);
+        }
+        for i in 0..n {
+            let (x, y) = (
+                holes["x_m"][i].as_f64().unwrap(),
+                holes["y_m"][i].as_f64().unwrap(),
+            );
+            assert!(
+                (x - cx).hypot(y - cy) <= r && y >= divider,
+                "hole {i} off the face"
+            );
+        }
+        // Columns of different lengths: no scene (the raw message is still recorded).
+        let mut bad = ts.clone();
+        bad["holes"]["y_m"].as_array_mut().unwrap().pop();
+        assert!(scene_update_json(1, &bad).is_none());
     }
 }

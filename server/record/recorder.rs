@@ -44,6 +44,7 @@ pub struct Session {
     frames: Frames,
     tf: ChannelSpec,
     image: ChannelSpec,
+    scene: ChannelSpec,
     log: ChannelSpec,
     part: u32,
     current: Option<Current>,
@@ -76,6 +77,7 @@ impl Session {
             frames,
             tf: schemas::frame_transform_channel(),
             image: schemas::compressed_image_channel(),
+            scene: schemas::scene_update_channel(),
             log: schemas::log_channel(),
             part: 0,
             current: None,
@@ -130,6 +132,12 @@ impl Session {
             file.write(&self.tf, t_ns, &bytes)?;
         }
         attach_calibration(&mut file, &camera, t_ns)?;
+        // The tubesheet as a 3-D scene (again on every model_update).
+        if let Some(bytes) =
+            super::derive::scene_update_json(t_ns, &self.runtime.scene()["tubesheet"])
+        {
+            file.write(&self.scene, t_ns, &bytes)?;
+        }
         let row_name = name.clone();
         let row_id = self
             .store
@@ -160,7 +168,7 @@ impl Session {
             message: format!("cannot encode a hub message: {e}"),
         })?;
         let derived = self.frames.derive(message, t_ns);
-        let (tf, image) = (&self.tf, &self.image);
+        let (tf, image, scene) = (&self.tf, &self.image, &self.scene);
         let current = self.current.as_mut().ok_or_else(|| RecordError::Mcap {
             path: PathBuf::new(),
             message: "no recording is open".into(),
@@ -180,6 +188,7 @@ impl Session {
             let spec = match which {
                 Derived::Transform => tf,
                 Derived::Image => image,
+                Derived::Scene => scene,
             };
             current.file.write(spec, t_ns, &bytes)?;
         }

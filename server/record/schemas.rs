@@ -1,6 +1,7 @@
 //! The JSON Schemas written into recordings: one per hub message type (`tubedock.<type>`, the
 //! shapes of `web/PROTOCOL.md`), and the Foxglove well-known schemas tubedock derives
-//! (`foxglove.FrameTransform`, `foxglove.Log`, `foxglove.CompressedImage`, after
+//! (`foxglove.FrameTransform`, `foxglove.Log`, `foxglove.CompressedImage`,
+//! `foxglove.SceneUpdate`, after
 //! <https://docs.foxglove.dev/docs/visualization/message-schemas>), so that Foxglove-compatible
 //! viewers (Foxglove, Lichtblick) show the arm's frames, the log and the camera.
 //!
@@ -175,6 +176,59 @@ pub fn compressed_image_channel() -> ChannelSpec {
     }
 }
 
+/// `foxglove.SceneUpdate` on `/scene`: the tubesheet as a 3-D scene (see
+/// [`super::derive::scene_update_json`]). The schema covers the primitives tubedock writes
+/// (triangles, cylinders) in the shape of Foxglove's; the other primitive lists are empty.
+pub fn scene_update_channel() -> ChannelSpec {
+    let xyz = json!({"type": "object", "properties": {"x": {"type": "number"},
+        "y": {"type": "number"}, "z": {"type": "number"}}, "required": ["x", "y", "z"]});
+    let quaternion = json!({"type": "object", "properties": {"x": {"type": "number"},
+        "y": {"type": "number"}, "z": {"type": "number"}, "w": {"type": "number"}},
+        "required": ["x", "y", "z", "w"]});
+    let colour = json!({"type": "object", "properties": {"r": {"type": "number"},
+        "g": {"type": "number"}, "b": {"type": "number"}, "a": {"type": "number"}},
+        "required": ["r", "g", "b", "a"]});
+    let pose = json!({"type": "object", "title": "foxglove.Pose",
+        "properties": {"position": xyz, "orientation": quaternion},
+        "required": ["position", "orientation"]});
+    let cylinder = json!({"type": "object", "title": "foxglove.CylinderPrimitive",
+        "properties": {"pose": pose, "size": xyz, "bottom_scale": {"type": "number"},
+                       "top_scale": {"type": "number"}, "color": colour},
+        "required": ["pose", "size", "bottom_scale", "top_scale", "color"]});
+    let triangles = json!({"type": "object", "title": "foxglove.TriangleListPrimitive",
+        "properties": {"pose": pose, "points": {"type": "array", "items": xyz},
+                       "color": colour, "colors": {"type": "array", "items": colour},
+                       "indices": {"type": "array", "items": {"type": "integer", "minimum": 0}}},
+        "required": ["pose", "points", "color", "colors", "indices"]});
+    let any_list = json!({"type": "array", "items": {"type": "object"}});
+    let entity = json!({"type": "object", "title": "foxglove.SceneEntity",
+        "properties": {"timestamp": time(), "frame_id": {"type": "string"},
+            "id": {"type": "string"},
+            "lifetime": {"type": "object", "title": "duration",
+                         "properties": {"sec": {"type": "integer"}, "nsec": {"type": "integer"}}},
+            "frame_locked": {"type": "boolean"},
+            "metadata": {"type": "array", "items": {"type": "object",
+                "properties": {"key": {"type": "string"}, "value": {"type": "string"}}}},
+            "arrows": any_list, "cubes": any_list, "spheres": any_list,
+            "cylinders": {"type": "array", "items": cylinder}, "lines": any_list,
+            "triangles": {"type": "array", "items": triangles}, "texts": any_list,
+            "models": any_list},
+        "required": ["timestamp", "frame_id", "id", "lifetime", "frame_locked", "metadata",
+                     "arrows", "cubes", "spheres", "cylinders", "lines", "triangles",
+                     "texts", "models"]});
+    ChannelSpec {
+        topic: "/scene".into(),
+        schema_name: "foxglove.SceneUpdate".into(),
+        schema: object(
+            "foxglove.SceneUpdate",
+            "An update to the entities displayed in a 3D scene",
+            json!({"deletions": {"type": "array", "items": {"type": "object"}},
+                   "entities": {"type": "array", "items": entity}}),
+            &["deletions", "entities"],
+        ),
+    }
+}
+
 /// A Foxglove `time` for `t_ns` nanoseconds since the Unix epoch.
 pub fn foxglove_time(t_ns: u64) -> Value {
     json!({"sec": t_ns / 1_000_000_000, "nsec": t_ns % 1_000_000_000})
@@ -193,6 +247,7 @@ mod tests {
             frame_transform_channel(),
             log_channel(),
             compressed_image_channel(),
+            scene_update_channel(),
         ] {
             assert_eq!(spec.schema["title"], spec.schema_name.as_str());
             assert_eq!(spec.schema["type"], "object");
