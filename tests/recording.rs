@@ -252,15 +252,50 @@ async fn a_run_is_read_back_message_for_message() {
     assert_eq!(images.len(), 2);
     assert_eq!(images[0]["data"], frame["png_base64"]);
     assert_eq!(images[0]["format"], "png");
+    // The tubesheet as a 3-D scene: at the start of the file, then once per model update,
+    // each with one cylinder per hole of that update, in the tubesheet frame.
+    let scenes: Vec<&Value> = messages
+        .iter()
+        .filter(|(t, _, _)| t == "/scene")
+        .map(|(_, _, v)| v)
+        .collect();
+    let updates = &sent["/tubedock/model_update"];
+    assert_eq!(scenes.len(), 1 + updates.len());
+    for (scene, update) in scenes[1..].iter().zip(updates) {
+        let e = &scene["entities"][0];
+        assert_eq!(e["frame_id"], "tubesheet");
+        let holes = &update["scene_tubesheet"]["holes"];
+        let cylinders = e["cylinders"].as_array().unwrap();
+        assert_eq!(cylinders.len(), holes["x_m"].as_array().unwrap().len());
+        assert_eq!(cylinders[0]["pose"]["position"]["x"], holes["x_m"][0]);
+    }
+    assert!(
+        scenes[0]["entities"][0]["cylinders"]
+            .as_array()
+            .unwrap()
+            .len()
+            > 1000
+    );
     let names = report.schema_names();
     for name in [
+        "foxglove.SceneUpdate",
         "foxglove.CompressedImage",
         "foxglove.FrameTransform",
         "tubedock.joint_state",
     ] {
         assert!(names.contains(&name.to_string()), "{names:?}");
     }
-    assert_eq!(report.attachments, vec!["arm.urdf".to_string()]);
+    // The arm model; the camera active as the file opened (nominal), then the one the
+    // calibrate activated (see every_file_names_the_active_calibration_and_carries_it).
+    let calibration_id = job_result_calibration(&store, calibrate_id);
+    assert_eq!(
+        report.attachments,
+        vec![
+            "arm.urdf".to_string(),
+            "calibration-nominal.json".to_string(),
+            format!("calibration-{calibration_id}.json")
+        ]
+    );
     let (meta_name, meta) = &report.metadata[0];
     assert_eq!(meta_name, "tubedock");
     assert_eq!(meta["version"], env!("CARGO_PKG_VERSION"));
@@ -275,6 +310,127 @@ async fn a_run_is_read_back_message_for_message() {
         report.messages,
         "statistics"
     );
+}
+
+/// The calibration id a calibrate job's result names.
+fn job_result_calibration(store: &tubedock::store::Store, job_id: i64) -> i64 {
+    let job = store
+        .with_conn(|c| tubedock::store::jobs::get(c, job_id))
+        .unwrap()
+        .expect("the calibrate job is stored");
+    job.result.as_ref().expect("a result")["calibration_id"]
+        .as_i64()
+        .expect("the result names the calibration")
+}
+
+/// A closed file's attachments (from its summary's attachment indexes): name → JSON for the
+/// JSON ones, with their log times.
+fn json_attachments(bytes: &[u8]) -> Vec<(String, u64, Value)> {
+    let summary = mcap::Summary::read(bytes).unwrap().expect("a summary");
+    summary
+        .attachment_indexes
+        .iter()
+        .map(|i| mcap::read::attachment(bytes, i).unwrap())
+        .filter(|a| a.media_type == "application/json")
+        .map(|a| {
+            let v = serde_json::from_slice(&a.data).expect("a JSON attachment");
+            (a.name.clone(), a.log_time, v)
+        })
+        .collect()
+}
+
+#[tokio::test]
+async fn every_file_names_the_active_calibration_and_carries_it() {
+    // Run 1 starts on the nominal camera and activates a calibration mid-run; run 2, on the
+    // same database, starts with that calibration active.
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let token = server.initial_admin_token.clone().unwrap();
+    let job = submit_and_wait(
+        server.addr,
+        &token,
+        r#"{"kind":"calibrate","params":{"auto_accept":true}}"#,
+    )
+    .await;
+    assert_eq!(job["state"], "succeeded", "{job}");
+    let id = job["result"]["calibration_id"].as_i64().expect("{job}");
+    // The recorder looks for a new calibration on its timer (every 250 ms by default).
+    tokio::time::sleep(Duration::from_millis(600)).await;
+    let store = server.store.clone();
+    server.shutdown().await.unwrap();
+    let second = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let (status, scene) =
+        common::http_auth(second.addr, "GET", "/api/v1/scene", None, &token).await;
+    assert_eq!(status, 200, "{scene}");
+    let joints_now = serde_json::from_str::<Value>(&scene).unwrap()["arm"]["joints_rad"].clone();
+    second.shutdown().await.unwrap();
+
+    let store = tubedock::store::Store::open(store.path()).unwrap();
+    let stored = store
+        .with_conn(|c| tubedock::store::calibrations::get(c, id))
+        .unwrap()
+        .expect("the calibration is stored");
+    assert!(stored.is_active);
+    let rows = rows(&store);
+    assert_eq!(rows.len(), 2, "one file per run");
+    let read = |row: &RecordingRow| {
+        let bytes = std::fs::read(dir.path().join("recordings").join(&row.path)).unwrap();
+        let (report, _) = read_all(&dir.path().join("recordings").join(&row.path));
+        (report, json_attachments(&bytes))
+    };
+    let same_camera = |doc: &Value| {
+        assert_eq!(doc["calibration_id"], id, "{doc}");
+        assert_eq!(doc["camera"]["intrinsics"], stored.params["intrinsics"]);
+        assert_eq!(
+            doc["camera"]["flange_from_camera"],
+            stored.params["flange_from_camera"]
+        );
+    };
+
+    // Run 1: opened on the nominal camera (metadata null), the new one attached when activated.
+    let (report, attached) = read(&rows[0]);
+    let meta = &report.metadata[0].1;
+    assert_eq!(meta["calibration_id"], "null");
+    let names: Vec<&str> = attached.iter().map(|(n, _, _)| n.as_str()).collect();
+    assert_eq!(
+        names,
+        vec![
+            "calibration-nominal.json",
+            format!("calibration-{id}.json").as_str()
+        ]
+    );
+    assert_eq!(attached[0].2["calibration_id"], Value::Null);
+    let nominal = tubedock::docking::procedure::CameraCalibration::nominal(
+        &tubedock::setup::load_cell(None).unwrap().scenario,
+    );
+    assert_eq!(
+        attached[0].2["camera"],
+        serde_json::to_value(&nominal).unwrap()
+    );
+    same_camera(&attached[1].2);
+    assert!(
+        attached[1].1 > attached[0].1,
+        "attached when activated, later"
+    );
+    assert_eq!(attached[1].2["active_at_ns"], attached[1].1);
+    // Where the arm was as the file opened: six finite numbers.
+    let q: Vec<f64> = serde_json::from_str(&meta["joints_rad"]).unwrap();
+    assert_eq!(q.len(), 6);
+    assert!(q.iter().all(|x| x.is_finite()));
+
+    // Run 2: the metadata names the active calibration, and the file carries it from the start.
+    let (report, attached) = read(&rows[1]);
+    let meta = &report.metadata[0].1;
+    assert_eq!(meta["calibration_id"], id.to_string());
+    assert_eq!(attached.len(), 1, "{:?}", attached);
+    assert_eq!(attached[0].0, format!("calibration-{id}.json"));
+    same_camera(&attached[0].2);
+    let q: Value = serde_json::from_str(&meta["joints_rad"]).unwrap();
+    assert_eq!(q, joints_now, "the joints as the second file opened");
 }
 
 #[tokio::test]
@@ -914,4 +1070,156 @@ async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() 
         .unwrap()
         .to_string();
     assert!(err.contains("not an MCAP file"), "{err}");
+}
+
+#[tokio::test]
+async fn a_live_server_replays_a_recording_in_a_session_that_moves_nothing() {
+    use futures_util::{SinkExt, StreamExt};
+    use tokio_tungstenite::tungstenite::Message;
+    let dir = tempfile::tempdir().unwrap();
+    let path = record_a_move(&dir).await;
+    let expected = hub_messages(&path);
+    // The same database again: recording 1 is closed, recording 2 is this run's (open).
+    let server = tubedock::serve::start(&config(&dir, RecordConfig::default()), false)
+        .await
+        .unwrap();
+    let admin = server
+        .store
+        .with_conn(|c| {
+            tubedock::store::tokens::create(c, "watcher", tubedock::store::tokens::Role::Viewer)
+                .map_err(|e| tubedock::store::StoreError::Worker(e.to_string()))
+        })
+        .unwrap();
+    let token = admin.as_str();
+    let call = |method: &'static str, route: String, body: Option<Value>| async move {
+        let body = body.map(|b| b.to_string());
+        let (status, text) =
+            common::http_auth(server.addr, method, &route, body.as_deref(), token).await;
+        (
+            status,
+            serde_json::from_str::<Value>(&text).unwrap_or(Value::Null),
+        )
+    };
+    let scene_before =
+        call("GET", "/api/v1/scene".into(), None).await.1["arm"]["joints_rad"].clone();
+
+    // The run's own recording is still being written; an unknown one does not exist.
+    let (status, body) = call("POST", "/api/v1/recordings/2/replay".into(), None).await;
+    assert_eq!(status, 409, "{body}");
+    assert!(
+        body["error"]["message"]
+            .as_str()
+            .unwrap()
+            .contains("still being written")
+    );
+    assert_eq!(
+        call("POST", "/api/v1/recordings/99/replay".into(), None)
+            .await
+            .0,
+        404
+    );
+
+    // A viewer opens recording 1: paused at its start, with its own control and stream.
+    let (status, opened) = call("POST", "/api/v1/recordings/1/replay".into(), None).await;
+    assert_eq!(status, 201, "{opened}");
+    let id = opened["session"].as_u64().unwrap();
+    assert_eq!(opened["recording"], 1);
+    assert_eq!(opened["status"]["playing"], false);
+    assert_eq!(opened["control_url"], format!("/api/v1/replays/{id}"));
+    let control = opened["control_url"].as_str().unwrap().to_string();
+
+    // Its stream: the live handshake, a snapshot, then the file's messages when played.
+    let mut live = server.hub.subscribe();
+    let (mut ws, _) = tokio_tungstenite::connect_async(format!(
+        "ws://{}{}",
+        server.addr,
+        opened["stream_url"].as_str().unwrap()
+    ))
+    .await
+    .unwrap();
+    ws.send(Message::Text(
+        json!({"type": "auth", "token": token}).to_string().into(),
+    ))
+    .await
+    .unwrap();
+    let mut next = async || loop {
+        match tokio::time::timeout(Duration::from_secs(10), ws.next()).await {
+            Ok(Some(Ok(Message::Text(t)))) => {
+                return Some(serde_json::from_str::<Value>(&t).unwrap());
+            }
+            Ok(Some(Ok(Message::Close(_)))) | Ok(None) => return None,
+            Ok(Some(Ok(_))) => continue,
+            other => panic!("session stream: {other:?}"),
+        }
+    };
+    assert_eq!(next().await.unwrap()["type"], "snapshot");
+    for body in [
+        json!({"action": "speed", "speed": 10.0}),
+        json!({"action": "play"}),
+    ] {
+        let (status, st) = call("POST", control.clone(), Some(body)).await;
+        assert_eq!(status, 200, "{st}");
+    }
+    let mut got = Vec::new();
+    while got.len() < expected.len() {
+        got.push(next().await.expect("the stream stays open while playing"));
+    }
+    let want: Vec<Value> = expected.iter().map(|(_, v)| v.clone()).collect();
+    assert_eq!(
+        got, want,
+        "the session streams the file's hub messages, in order"
+    );
+    let (_, shown) = call("GET", control.clone(), None).await;
+    assert_eq!(shown["clients"], 1);
+    assert_eq!(shown["status"]["jobs"][0]["kind"], "move");
+
+    // Controls out of range are refused; nothing that commands exists on a session.
+    for bad in [
+        json!({"action": "speed", "speed": 0.01}),
+        json!({"action": "move"}),
+    ] {
+        let (status, body) = call("POST", control.clone(), Some(bad.clone())).await;
+        assert_eq!(status, 422, "{bad}: {body}");
+    }
+    // The live cell saw none of it: its arm is where it was, its hub carried no replayed
+    // joint state or job event.
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let scene_after =
+        call("GET", "/api/v1/scene".into(), None).await.1["arm"]["joints_rad"].clone();
+    assert_eq!(scene_before, scene_after);
+    while let Ok(m) = live.try_recv() {
+        assert!(
+            !["joint_state", "job_event", "trajectory"].contains(&m["type"].as_str().unwrap_or("")),
+            "live hub carried {m}"
+        );
+    }
+
+    // Ending the session closes its stream; it is gone afterwards.
+    let (status, body) = call("DELETE", control.clone(), None).await;
+    assert_eq!(status, 200, "{body}");
+    assert!(
+        next().await.is_none(),
+        "the stream closes when the session ends"
+    );
+    assert_eq!(call("GET", control.clone(), None).await.0, 404);
+    // Opening, controlling and closing were audited under the viewer's name.
+    let actions: Vec<(String, String)> = server
+        .store
+        .with_conn(|c| {
+            let mut stmt = c.prepare(
+                "SELECT action, outcome FROM audit_log WHERE actor = 'watcher' ORDER BY id",
+            )?;
+            let rows = stmt
+                .query_map([], |r| Ok((r.get(0)?, r.get(1)?)))?
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(rows)
+        })
+        .unwrap();
+    for action in ["recording.replay", "replay.control", "replay.close"] {
+        assert!(
+            actions.iter().any(|(a, o)| a == action && o == "ok"),
+            "{action} audited: {actions:?}"
+        );
+    }
+    server.shutdown().await.unwrap();
 }

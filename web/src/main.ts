@@ -6,6 +6,7 @@ import { Viewer, type ViewName } from './viewer';
 import { Link, type LinkState, type Snapshot } from './stream';
 import { api, getToken, initToken, setToken, type ApiResult } from './api';
 import { checkPicks } from './picks';
+import { ReplayBar } from './replay';
 import { holeName, MM_PER_M, M_PER_IN } from './frames';
 import { STATUS_COLOURS, type ColourMode } from './tubesheet';
 import type { Beam, JobEvent, Scene, StreamMessage } from './types';
@@ -31,6 +32,10 @@ const ui = {
   trajT: 0,
   playing: false,
   ready: false,
+  /** Served by `tubedock replay` (or a replay session): watch only. */
+  replay: false,
+  /** Whether the page has asked the server whether it is a replay. */
+  modeKnown: false,
 };
 
 // ---------------------------------------------------------------- notifications
@@ -62,7 +67,7 @@ const link = new Link({
   state(s, detail) {
     const el = $('conn');
     el.className = `pill conn-${s}`;
-    el.textContent = CONN_TEXT[s];
+    el.textContent = ui.replay && s === 'live' ? 'streaming the recording' : CONN_TEXT[s];
     el.title = detail;
   },
 });
@@ -130,8 +135,55 @@ function holeInfoHtml(scene: Scene, i: number): string {
       <dt>σ</dt><dd>${mm(h.sigma_m[i], 3)}</dd>
       <dt>diameter</dt><dd>${mm(h.diameter_m[i])}</dd>
       ${truth}
-      <dt>history</dt><dd class="muted">model v${scene.model_version}</dd>
+      <dt>history</dt><dd id="hole-history">${historyHtml(h.row[i], h.col[i], scene.model_version)}</dd>
     </dl>`;
+}
+
+// A hole's history: the model versions whose change named it, from GET
+// /api/v1/model/holes/{row}/{col}, fetched when the hole is selected and again when the model
+// version moves on. A failure is shown in the panel (with the server's message), not hidden.
+interface HoleChange {
+  version: number;
+  change: string;
+  source: string | null;
+  created: string;
+}
+type HistoryEntry = { version: number } & ({ state: 'loading' } | { state: 'ok'; changes: HoleChange[] } | { state: 'error'; message: string });
+const histories = new Map<string, HistoryEntry>();
+
+function historyHtml(row: number, col: number, version: number): string {
+  if (ui.replay) return '<span class="muted">not kept in a replay (the recording carries the model updates)</span>';
+  const e = histories.get(`${row}/${col}`);
+  if (!e || e.version !== version || e.state === 'loading') return '<span class="muted">loading…</span>';
+  if (e.state === 'error') return `<span class="st-plugged" id="hole-history-error">history unavailable: ${esc(e.message)}</span>`;
+  if (!e.changes.length) return '<span class="muted">unchanged since the nominal model</span>';
+  return `<ol class="history">${e.changes
+    .map(
+      (c) =>
+        `<li data-version="${c.version}">v${c.version} · ${esc(c.change)}${c.source ? ` · ${esc(c.source)}` : ''} <span class="muted">${esc(c.created.replace('T', ' ').replace(/\.\d+/, ''))}</span></li>`,
+    )
+    .join('')}</ol>`;
+}
+
+async function loadHistory(row: number, col: number, version: number): Promise<void> {
+  const key = `${row}/${col}`;
+  const have = histories.get(key);
+  if (ui.replay || (have && have.version === version && have.state !== 'error')) return;
+  histories.set(key, { version, state: 'loading' });
+  const r = await api<{ history?: HoleChange[] }>('GET', `/api/v1/model/holes/${row}/${col}`);
+  const entry: HistoryEntry = !r.ok
+    ? { version, state: 'error', message: `${r.error?.message ?? 'failed'}${r.status ? ` (${r.status})` : ''}` }
+    : Array.isArray(r.data?.history)
+      ? { version, state: 'ok', changes: r.data.history }
+      : { version, state: 'error', message: 'the server answered without a history' };
+  if (histories.get(key)?.version !== version) return; // a newer request took over
+  histories.set(key, entry);
+  const scene = viewer.data;
+  const i = ui.selected;
+  if (scene && i !== null && scene.tubesheet.holes.row[i] === row && scene.tubesheet.holes.col[i] === col) {
+    const el = document.getElementById('hole-history');
+    if (el) el.innerHTML = historyHtml(row, col, scene.model_version);
+  }
 }
 
 function selectHole(i: number | null): void {
@@ -144,6 +196,7 @@ function selectHole(i: number | null): void {
     return;
   }
   $('hole-info').innerHTML = holeInfoHtml(scene, i);
+  void loadHistory(scene.tubesheet.holes.row[i], scene.tubesheet.holes.col[i], scene.model_version);
 }
 
 function siteIndices(scene: Scene): number[] {
@@ -384,14 +437,23 @@ function refreshCommands(): void {
     b.disabled = !enabled;
     b.title = enabled ? '' : why;
   };
-  const base = !ui.readOnly && !!scene;
-  const why = ui.readOnly ? 'read-only: this token cannot command' : busy ? 'a job is running' : 'no scene yet';
+  const base = canCommand() && !!scene;
+  const why = ui.replay
+    ? 'replay: nothing can be commanded'
+    : ui.readOnly
+      ? 'read-only: this token cannot command'
+      : busy
+        ? 'a job is running'
+        : 'no scene yet';
   set('cmd-calibrate', base && !busy, why);
   set('cmd-autodock', base && !busy, why);
   set('cmd-undock', base && !busy, why);
   set('cmd-move', base && !busy, why);
   set('cmd-dock', base && !busy && picksValid, picksValid ? why : 'the docking holes picked are not valid (see below)');
 }
+
+/** Whether this page may send commands: not read-only, not watching a recording. */
+const canCommand = () => !ui.readOnly && !ui.replay;
 
 const isFinal = (s: string) => /^(succeeded|failed|cancelled|canceled|aborted|done|error)$/.test(s);
 
@@ -472,7 +534,7 @@ function onJob(e: JobEvent): void {
   $('job').innerHTML = `<div><b>${esc(e.kind)}</b> job ${esc(e.job_id)} · <span class="st-${esc(e.state)}">${esc(e.state)}</span></div>
     <div>phase: <span id="job-phase">${esc(e.phase)}</span> · <span id="job-progress">${pct}%</span></div>
     <div class="bar"><div style="width:${pct}%"></div></div><div class="muted">${esc(e.message)}</div>
-    ${isFinal(e.state) ? '' : `<button id="job-cancel" class="small"${ui.readOnly ? ' disabled' : ''}>cancel job</button>`}`;
+    ${isFinal(e.state) || ui.replay ? '' : `<button id="job-cancel" class="small"${canCommand() ? '' : ' disabled'}>cancel job</button>`}`;
   $('job-cancel')?.addEventListener('click', async () => {
     const r = await api('POST', `/api/v1/jobs/${encodeURIComponent(String(e.job_id))}/cancel`, {});
     if (!r.ok) reportApi('cancel', r);
@@ -485,14 +547,14 @@ function onJob(e: JobEvent): void {
       .map((c) => `<button data-answer="${esc(c)}">${esc(c)}</button>`)
       .join('')}</div>`;
     p.querySelectorAll<HTMLButtonElement>('button[data-answer]').forEach((b) => {
-      b.disabled = ui.readOnly;
+      b.disabled = !canCommand();
       b.addEventListener('click', () => answerPrompt(b.dataset.answer!));
     });
   } else p.hidden = true;
-  const canAnswer = !!e.prompt && !isFinal(e.state) && !ui.readOnly;
+  const canAnswer = !!e.prompt && !isFinal(e.state) && canCommand();
   $<HTMLButtonElement>('traj-approve').disabled = !canAnswer;
   $<HTMLButtonElement>('traj-reject').disabled = !canAnswer;
-  if (isFinal(e.state)) {
+  if (isFinal(e.state) && !ui.replay) {
     toast(`${e.kind} ${e.state}${e.message ? `: ${e.message}` : ''}`, /succeeded|done/.test(e.state) ? 'ok' : 'error', 12000);
     void loadJobs();
   }
@@ -542,11 +604,125 @@ $('audit-panel').addEventListener('toggle', () => void loadAudit());
 $('jobs-refresh').addEventListener('click', () => void loadJobs());
 $('audit-refresh').addEventListener('click', () => void loadAudit());
 
+// ---------------------------------------------------------------- replay
+let replayBar: ReplayBar | null = null;
+/** A replay session this page opened on the live server (null under `tubedock replay`). */
+let session: { id: number; recording: number } | null = null;
+
+function clearJob(): void {
+  ui.job = null;
+  $('job').className = 'job muted';
+  $('job').textContent = 'No job.';
+  $('prompt').hidden = true;
+}
+
+/** Watches a recording: the replay bar on `control`, every commanding control hidden or off. */
+async function enterReplay(control: string): Promise<boolean> {
+  replayBar?.stop();
+  ui.replay = true;
+  replayBar = new ReplayBar(control, (text) => toast(text, 'error', 9000));
+  document.body.classList.add('replaying');
+  for (const id of ['commands', 'pick-row', 'move-row']) $(id).hidden = true;
+  $('replay-console-note').hidden = false;
+  $('replay-exit').hidden = session === null;
+  $<HTMLButtonElement>('estop').disabled = true;
+  $('estop').title = 'replay: a recording has no arm to stop';
+  ui.picking = false;
+  $<HTMLInputElement>('pick-mode').checked = false;
+  clearJob();
+  refreshCommands();
+  selectHole(ui.selected);
+  const ok = await replayBar.start();
+  if (!ok) toast(replayBar.error ?? 'replay: no status', 'error', 15000);
+  return ok;
+}
+
+/** Opens recording `id` in a replay session on this (live) server and watches it here. */
+async function openRecording(id: number): Promise<boolean> {
+  const r = await api<{ session: number; recording: number; control_url: string; stream_url: string }>(
+    'POST',
+    `/api/v1/recordings/${encodeURIComponent(String(id))}/replay`,
+  );
+  if (!r.ok || !r.data) {
+    reportApi(`replay recording ${id}`, r);
+    return false;
+  }
+  if (session) void api('DELETE', `/api/v1/replays/${session.id}`);
+  session = { id: r.data.session, recording: r.data.recording };
+  link.switchTo(r.data.stream_url);
+  const ok = await enterReplay(r.data.control_url);
+  replayBar!.onGone = (why) => leaveReplay(`replay session ended (${why})`);
+  toast(`replaying recording ${id} (session ${session.id}), paused at its start`, 'ok');
+  return ok;
+}
+
+/** Back from a replay session to the live cell (ending the session unless it already has). */
+function leaveReplay(why: string | null): void {
+  if (!session) return;
+  const ending = session;
+  session = null;
+  replayBar?.stop();
+  replayBar = null;
+  if (why === null) void api('DELETE', `/api/v1/replays/${ending.id}`);
+  else toast(why, 'info', 9000);
+  ui.replay = false;
+  document.body.classList.remove('replaying');
+  for (const id of ['commands', 'pick-row', 'move-row']) $(id).hidden = false;
+  $('replay-console-note').hidden = true;
+  $('replay-exit').hidden = true;
+  $<HTMLButtonElement>('estop').disabled = false;
+  $('estop').title = 'emergency stop: stops the arm now';
+  clearJob();
+  link.switchTo('/api/v1/stream');
+  refreshCommands();
+  selectHole(ui.selected);
+}
+$('replay-exit').addEventListener('click', () => leaveReplay(null));
+
+async function loadRecordings(): Promise<void> {
+  if (!($('recordings-panel') as HTMLDetailsElement).open) return;
+  const r = await api<{ recordings: Record<string, unknown>[] }>('GET', '/api/v1/recordings?limit=50');
+  if (!r.ok || !Array.isArray(r.data?.recordings)) {
+    $('recordings').innerHTML = `<div class="st-plugged">${esc(r.error?.message ?? 'no list of recordings')}</div>`;
+    return;
+  }
+  const rows = r.data.recordings;
+  if (!rows.length) {
+    $('recordings').innerHTML = '<div class="muted">none</div>';
+    return;
+  }
+  const when = (ms: unknown) => (typeof ms === 'number' ? new Date(ms).toISOString().replace('T', ' ').slice(0, 19) : '—');
+  const long = (a: unknown, b: unknown) => (typeof a === 'number' && typeof b === 'number' ? `${((b - a) / 1000).toFixed(0)} s` : '—');
+  $('recordings').innerHTML = `<div class="scroll"><table class="grid"><thead><tr><th>id</th><th>started (UTC)</th><th>length</th><th>state</th><th>jobs</th><th></th></tr></thead><tbody>${rows
+    .map((x) => {
+      const open = x.state === 'open';
+      const button = ui.replay && !session
+        ? ''
+        : `<button class="small" data-recording="${esc(x.id)}"${open ? ' disabled title="still being written: it can be replayed once closed"' : ''}>replay</button>`;
+      return `<tr><td>${esc(x.id)}</td><td class="mono">${when(x.started_ms)}</td><td>${long(x.started_ms, x.ended_ms)}</td>
+        <td class="st-${esc(x.state)}">${esc(x.state)}</td><td>${esc(Array.isArray(x.jobs) ? x.jobs.join(', ') : '')}</td><td>${button}</td></tr>`;
+    })
+    .join('')}</tbody></table></div>`;
+  $('recordings').querySelectorAll<HTMLButtonElement>('button[data-recording]').forEach((b) =>
+    b.addEventListener('click', () => void openRecording(Number(b.dataset.recording))),
+  );
+}
+$('recordings-panel').addEventListener('toggle', () => void loadRecordings());
+$('recordings-refresh').addEventListener('click', () => void loadRecordings());
+
+/** `tubedock replay` says so in its health (hardware "replay"); a live server never does. */
+async function detectReplay(): Promise<void> {
+  const r = await api<{ hardware?: string }>('GET', '/api/v1/health');
+  if (r.ok && r.data?.hardware === 'replay') await enterReplay('/api/v1/replay');
+  ui.modeKnown = true;
+}
+
 // ---------------------------------------------------------------- start
 renderSignin();
 refreshCommands();
 renderLegend();
 link.start();
+void detectReplay();
 
 // The browser tests' hook: read-only views of the state and a few helpers.
 declare global {
@@ -567,6 +743,11 @@ window.tubedock = {
     selected: ui.selected,
     readOnly: ui.readOnly,
     job: ui.job,
+    replay: ui.replay,
+    modeKnown: ui.modeKnown,
+    replayStatus: replayBar?.status ?? null,
+    replayError: replayBar?.error ?? null,
+    session,
   }),
   /** Page coordinates (CSS px) of hole R<row>C<col>, or null when absent or off screen. */
   holeScreen(row: number, col: number) {
@@ -578,6 +759,12 @@ window.tubedock = {
     return { x: r.left + s.x, y: r.top + s.y };
   },
   setView: (v: ViewName) => viewer.setView(v),
+  /** Selects hole R<row>C<col> as a click would; false when the sheet has no such hole. */
+  selectHole(row: number, col: number) {
+    const i = viewer.tubesheet.indexOf(row, col);
+    if (i >= 0) selectHole(i);
+    return i >= 0;
+  },
   viewHole(row: number, col: number, distance_m = 0.3) {
     const i = viewer.tubesheet.indexOf(row, col);
     if (i >= 0) viewer.viewHole(i, distance_m);
