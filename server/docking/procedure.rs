@@ -34,9 +34,17 @@
 //! `calibration.poses` views of the two-plane target on its fixture (the first square on,
 //! the rest tilted by up to `calibration.tilt_rad` and turned about the optical axis), each:
 //! guarded move, image, sub-pixel dot centroids ([`detect_target_points_with`], predictions
-//! from the nominal target pose, refined once by an affine fit), Tsai's calibration; then the
-//! hand–eye solution ([`solve_hand_eye`]) for `flange_from_camera`. The operator confirms the
-//! start and accepts the result ([`CellIo::confirm`]).
+//! from the target pose, refined once by an affine fit), Tsai's calibration. The views are
+//! aimed at the fixture's nominal place until one has seen all 24 dots, then at where that
+//! view found the target. Views are dropped (each with a logged reason) when their dots are
+//! not found, Tsai's fit fails or is implausible, their residual is over
+//! [`VIEW_RMS_OVER_MEDIAN`] times the views' median, or they place the target more than
+//! [`MAX_TARGET_DISAGREEMENT_M`] from where the others do (a grid registered a pitch off).
+//! Then all views again together ([`refine_views`]: one set of intrinsics, a pose per view),
+//! and the hand–eye solution ([`solve_hand_eye_near`], also started at the nominal mount) of
+//! their poses for `flange_from_camera`. Many views (the mock-up: 30) because each arm pose
+//! carries its own repeatability error, which only their number averages. The operator
+//! confirms the start and accepts the result ([`CellIo::confirm`]).
 //!
 //! Frames and units: base frame, metres, radians, except where a name says mm or px.
 
@@ -51,8 +59,8 @@ use serde_json::{Value, json};
 use super::ranging::{RangeConfig, RangePhase, Request};
 use crate::engine::calibration::{
     CalibrationInput, CalibrationOptions, CalibrationPoint, DarkBlob, DetectOptions,
-    HandEyeObservation, TsaiCalibration, TwoPlaneTarget, calibrate, dark_blobs,
-    detect_target_points_with, solve_hand_eye,
+    HandEyeObservation, SharedIntrinsics, TsaiCalibration, TwoPlaneTarget, ViewPoints, calibrate,
+    dark_blobs, detect_target_points_with, refine_views, solve_hand_eye_near,
 };
 use crate::engine::camera::TsaiIntrinsics;
 use crate::engine::collision::{CollisionScene, DEFAULT_TOLERANCE_M, TrajectoryCheck};
@@ -802,6 +810,12 @@ impl<'a, I: CellIo> Procedure<'a, I> {
         let nominal_k = nominal_intrinsics(s);
         let mut views: Vec<CalibrationView> = Vec::new();
         let mut observations = Vec::new();
+        // Where the views are aimed: the fixture's nominal place until a view has seen every
+        // dot, then where that view found the target (the fixture's placement is known to a
+        // few mm only; aimed at the nominal place, tilted views can lose the target's edge
+        // columns, and with them the one-pitch ambiguity of the dot grid opens).
+        let mut base_from_target = spec.base_from_target;
+        let mut aimed = false;
         for k in 0..spec.poses {
             let target_from_camera = view_pose(
                 k,
@@ -810,7 +824,7 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                 spec.camera_standoff_m,
                 &(centre_mm * 1e-3),
             );
-            let base_from_camera = spec.base_from_target * target_from_camera;
+            let base_from_camera = base_from_target * target_from_camera;
             let flange = base_from_camera * nominal_cam.inverse();
             let q = self.solve(
                 &flange,
@@ -822,7 +836,7 @@ impl<'a, I: CellIo> Procedure<'a, I> {
             self.stats.images += 1;
             // Predictions from the nominal camera and target pose.
             let camera_from_target =
-                (self.arm.forward(&reported) * nominal_cam).inverse() * spec.base_from_target;
+                (self.arm.forward(&reported) * nominal_cam).inverse() * base_from_target;
             let predicted: Vec<Point2<f64>> = world_mm
                 .iter()
                 .map(|p| {
@@ -831,8 +845,17 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                         .unwrap_or(Point2::new(-1e6, -1e6))
                 })
                 .collect();
-            let found = detect_refined(&image, &predicted)
-                .map_err(|e| Failure::abort("calibration", format!("view {}: {e}", k + 1)))?;
+            let found = match detect_refined(&image, &predicted) {
+                Ok(f) => f,
+                Err(e) => {
+                    self.event(
+                        "calibration",
+                        &format!("view {} dropped: {e}", k + 1),
+                        json!({"view": k + 1}),
+                    );
+                    continue;
+                }
+            };
             let points: Vec<CalibrationPoint> = world_mm
                 .iter()
                 .zip(&found)
@@ -878,6 +901,20 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                 continue;
             }
             let base_from_flange = self.arm.forward(&reported);
+            if !aimed && points.len() == world_mm.len() {
+                aimed = true;
+                base_from_target = base_from_flange * nominal_cam * cal.camera_from_world_m();
+                let d = spec.base_from_target.inverse() * base_from_target;
+                self.event(
+                    "calibration",
+                    &format!(
+                        "the target is {:.2} mm and {:.2}° from the fixture's nominal place: the next views are aimed at it",
+                        d.translation.vector.norm() * 1e3,
+                        d.rotation.angle().to_degrees()
+                    ),
+                    json!({"target_offset_mm": d.translation.vector.norm() * 1e3}),
+                );
+            }
             let obs =
                 HandEyeObservation::from_calibration(base_from_flange, &cal).ok_or_else(|| {
                     Failure::abort(
@@ -914,6 +951,75 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                 calibration: cal,
             });
         }
+        // A view fitting far worse than the others has a misplaced or merged dot (two planes'
+        // dots close in a tilted view): its pose is biased though its residual is small in
+        // pixels. The others' median residual says what this camera's noise gives.
+        if !views.is_empty() {
+            let mut rms: Vec<f64> = views
+                .iter()
+                .map(|v| v.calibration.residuals.rms_px)
+                .collect();
+            rms.sort_by(f64::total_cmp);
+            let limit = (VIEW_RMS_OVER_MEDIAN * rms[rms.len() / 2]).max(MIN_VIEW_RMS_LIMIT_PX);
+            let mut k = 0;
+            while k < views.len() {
+                let r = views[k].calibration.residuals.rms_px;
+                if r > limit {
+                    self.event(
+                        "calibration",
+                        &format!(
+                            "a view dropped: rms {r:.3} px, more than {VIEW_RMS_OVER_MEDIAN}× the views' median ({limit:.3} px)"
+                        ),
+                        json!({"rms_px": r, "limit_px": limit}),
+                    );
+                    views.remove(k);
+                    observations.remove(k);
+                } else {
+                    k += 1;
+                }
+            }
+        }
+        // Every view places the target (through the nominal mount) within a millimetre or so
+        // of the others; a view a dot pitch away registered the grid one column or row off.
+        if views.len() >= 3 {
+            let placed: Vec<Vector3<f64>> = views
+                .iter()
+                .map(|v| {
+                    (self.arm.forward(&v.joints_rad)
+                        * nominal_cam
+                        * v.calibration.camera_from_world_m())
+                    .translation
+                    .vector
+                })
+                .collect();
+            let med = |i: usize| {
+                let mut c: Vec<f64> = placed.iter().map(|p| p[i]).collect();
+                c.sort_by(f64::total_cmp);
+                c[c.len() / 2]
+            };
+            let centre = Vector3::new(med(0), med(1), med(2));
+            let mut k = 0;
+            let mut i = 0;
+            while k < views.len() {
+                let off = (placed[i] - centre).norm();
+                i += 1;
+                if off > MAX_TARGET_DISAGREEMENT_M {
+                    self.event(
+                        "calibration",
+                        &format!(
+                            "a view dropped: it places the target {:.1} mm from where the others do (at most {:.0} mm): its dots were registered off by a pitch",
+                            off * 1e3,
+                            MAX_TARGET_DISAGREEMENT_M * 1e3
+                        ),
+                        json!({"offset_mm": off * 1e3}),
+                    );
+                    views.remove(k);
+                    observations.remove(k);
+                } else {
+                    k += 1;
+                }
+            }
+        }
         if views.len() < 3 {
             return Err(Failure::abort(
                 "calibration",
@@ -923,18 +1029,6 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                     spec.poses
                 ),
             ));
-        }
-        let he = robust_hand_eye(&observations, &nominal_cam, &mut views)
-            .map_err(|e| Failure::abort("calibration", format!("hand-eye: {e}")))?;
-        if he.chi2_per_dof > MAX_HAND_EYE_CHI2 {
-            self.event(
-                "calibration",
-                &format!(
-                    "hand-eye residuals are {:.1}× what the views' covariances explain",
-                    he.chi2_per_dof
-                ),
-                json!({"chi2_per_dof": he.chi2_per_dof}),
-            );
         }
         // Each intrinsic parameter is the median over the views: one view's centre is weakly
         // determined (the target is small), and a median ignores the one that strayed.
@@ -954,6 +1048,83 @@ impl<'a, I: CellIo> Procedure<'a, I> {
         intrinsics.kappa2 = median(&|k| k.kappa2);
         intrinsics.sx = median(&|k| k.sx);
         intrinsics.center_px = [median(&|k| k.center_px[0]), median(&|k| k.center_px[1])];
+        // Then every view again with those intrinsics shared (one f fixes every view's
+        // distance, which a view alone leaves loose along Tsai's f–Tz valley); the hand–eye
+        // stage takes the jointly refined poses.
+        // f, κ1, sx and the centre are refined jointly (the views' spread of tilts fixes the
+        // centre, which one view leaves loose); κ2 when most views supported it.
+        let kappa2_supported = views
+            .iter()
+            .filter(|v| v.calibration.refined[crate::engine::calibration::P_K2])
+            .count();
+        let free = SharedIntrinsics {
+            kappa2: 2 * kappa2_supported > views.len(),
+            sx: true,
+            center: true,
+        };
+        let joint_input: Vec<ViewPoints> = views
+            .iter()
+            .map(|v| ViewPoints {
+                start: crate::engine::calibration::CameraParams {
+                    intrinsics,
+                    ..v.calibration.camera()
+                },
+                points: v
+                    .points
+                    .iter()
+                    .map(|(w, px)| CalibrationPoint {
+                        world_mm: Point3::from(*w),
+                        image_px: Point2::from(*px),
+                    })
+                    .collect(),
+            })
+            .collect();
+        match refine_views(&joint_input, free) {
+            Ok(joint) if joint.views.iter().all(|v| v.rms_px <= MAX_VIEW_RMS_PX) => {
+                self.event(
+                    "calibration",
+                    &format!(
+                        "{} views refined together: rms {:.3} px, f {:.4} ± {:.4} mm",
+                        views.len(),
+                        joint.rms_px,
+                        joint.intrinsics.f_mm,
+                        joint.f_sigma_mm
+                    ),
+                    json!({"rms_px": joint.rms_px, "f_mm": joint.intrinsics.f_mm,
+                        "f_sigma_mm": joint.f_sigma_mm}),
+                );
+                intrinsics = joint.intrinsics;
+                for (obs, v) in observations.iter_mut().zip(&joint.views) {
+                    obs.camera_from_world = v.camera_from_world;
+                    obs.camera_pose_covariance = v.covariance;
+                }
+            }
+            Ok(joint) => self.event(
+                "calibration",
+                &format!(
+                    "the views refined together leave {:.3} px rms (a view above {MAX_VIEW_RMS_PX} px): each view's own pose is used",
+                    joint.rms_px
+                ),
+                json!({"rms_px": joint.rms_px}),
+            ),
+            Err(e) => self.event(
+                "calibration",
+                &format!("the views could not be refined together ({e}): each view's own pose is used"),
+                json!({}),
+            ),
+        }
+        let he = robust_hand_eye(&observations, &nominal_cam, &mut views)
+            .map_err(|e| Failure::abort("calibration", format!("hand-eye: {e}")))?;
+        if he.chi2_per_dof > MAX_HAND_EYE_CHI2 {
+            self.event(
+                "calibration",
+                &format!(
+                    "hand-eye residuals are {:.1}× what the views' covariances explain",
+                    he.chi2_per_dof
+                ),
+                json!({"chi2_per_dof": he.chi2_per_dof}),
+            );
+        }
         let camera = CameraCalibration {
             id: None,
             intrinsics,
@@ -1060,11 +1231,8 @@ fn robust_hand_eye(
     nominal: &Isometry3<f64>,
     views: &mut Vec<CalibrationView>,
 ) -> Result<crate::engine::calibration::HandEyeCalibration, String> {
-    let all = solve_hand_eye(observations).map_err(|e| e.to_string())?;
+    let all = solve_hand_eye_near(observations, Some(nominal)).map_err(|e| e.to_string())?;
     let bad = implausible_mount(&all.flange_from_camera, nominal);
-    if bad.is_none() && all.chi2_per_dof <= MAX_HAND_EYE_CHI2 {
-        return Ok(all);
-    }
     let mut best: Option<(usize, crate::engine::calibration::HandEyeCalibration)> = None;
     if observations.len() > 3 {
         for leave in 0..observations.len() {
@@ -1074,7 +1242,7 @@ fn robust_hand_eye(
                 .filter(|(i, _)| *i != leave)
                 .map(|(_, o)| *o)
                 .collect();
-            let Ok(he) = solve_hand_eye(&rest) else {
+            let Ok(he) = solve_hand_eye_near(&rest, Some(nominal)) else {
                 continue;
             };
             if implausible_mount(&he.flange_from_camera, nominal).is_none()
@@ -1097,8 +1265,18 @@ fn robust_hand_eye(
     }
 }
 
+/// A view that places the target (through the nominal mount) farther than this from the
+/// views' median place is dropped, m: the mount's tolerance (1 mm, 0.5° at the 150 mm
+/// standoff) spreads good views by about 1.5 mm, a grid registered one pitch off is 10 mm away.
+pub const MAX_TARGET_DISAGREEMENT_M: f64 = 4e-3;
+
 /// A view whose fit leaves more than this RMS reprojection error is dropped, px.
 pub const MAX_VIEW_RMS_PX: f64 = 0.5;
+/// A view whose RMS reprojection error exceeds this many times the median over the views is
+/// dropped (but never for less than [`MIN_VIEW_RMS_LIMIT_PX`]).
+pub const VIEW_RMS_OVER_MEDIAN: f64 = 3.0;
+/// See [`VIEW_RMS_OVER_MEDIAN`], px.
+pub const MIN_VIEW_RMS_LIMIT_PX: f64 = 0.02;
 
 /// A docking hole whose measured radius differs from the drilled one by more than this
 /// fraction aborts the procedure: the camera's scale (its calibration, or the plane) is wrong.

@@ -24,6 +24,9 @@
 //!   the peg tip's depth (must be within the radial clearance, hole radius − peg radius).
 //! - `docked`: the procedure finished, no contact, every peg within both limits. `aborted`:
 //!   the procedure stopped and said why (grouped by reason, digits replaced by `#`).
+//! - `camera_mount_err_mm`: for each calibrated run, how far the calibrated mount puts the
+//!   point on the camera's axis at the docking standoff from where the true mount puts it
+//!   (the calibration's own error, before vision and the arm add theirs).
 //!
 //! Times: `sim_cycle_s` is the dock's simulated time (motion + sensor reads, calibration
 //! excluded), `compute_ms` the engine's own time in the dock (everything outside the cell's
@@ -246,6 +249,11 @@ pub struct TrialRun {
     pub sim_cycle_s: f64,
     pub compute_ms: f64,
     pub calibration_compute_ms: f64,
+    /// How far the calibrated camera puts the point on its optical axis at the docking
+    /// standoff from where the true camera's is (intrinsics aside: the mount alone), m.
+    pub mount_err_m: Option<f64>,
+    /// Simulated time of the calibrate procedure, s (0 when it did not finish).
+    pub calibration_sim_s: f64,
 }
 
 /// Lateral error of a peg axis (point `o`, unit direction `d`) from a hole axis (entry `p`,
@@ -309,9 +317,14 @@ pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRu
             );
             let report = p.calibrate()?;
             run.calibration_compute_ms = report.stats.compute_ms;
+            let truth = s.end_effector.flange_from_plate * world.plate_from_camera;
+            let on_axis = Point3::new(0.0, 0.0, s.docking.camera_standoff_m);
+            run.mount_err_m =
+                Some((report.camera.flange_from_camera * on_axis - truth * on_axis).norm());
             report.camera
         };
         let t0 = io.sim_s;
+        run.calibration_sim_s = t0;
         let mut p = Procedure::new(s, &cell.arm, s.nominal_model(), camera, &mut io);
         let r = p.autodock(s.docking.site);
         let stats = p.stats.clone();
@@ -431,6 +444,8 @@ pub fn bench_trial(
     let mut examples = Vec::new();
     let mut lateral = Vec::new();
     let mut depth = Vec::new();
+    let mut mount = Vec::new();
+    let mut cal_s = Vec::new();
     let (mut readings, mut images, mut cycle, mut compute, mut cal_ms) =
         (0.0, 0.0, Vec::new(), Vec::new(), Vec::new());
     for (i, r) in results.into_iter().enumerate() {
@@ -438,11 +453,17 @@ pub fn bench_trial(
         readings += r.readings as f64;
         images += r.images as f64;
         cal_ms.push(r.calibration_compute_ms);
+        if r.calibration_sim_s > 0.0 {
+            cal_s.push(r.calibration_sim_s);
+        }
         if let Some(e) = r.lateral_err_m {
             lateral.push(e * 1e3);
         }
         if let Some(e) = r.depth_err_m {
             depth.push(e * 1e3);
+        }
+        if let Some(e) = r.mount_err_m {
+            mount.push(e * 1e3);
         }
         if r.docked {
             docked += 1;
@@ -478,12 +499,15 @@ pub fn bench_trial(
             "max": lateral.iter().cloned().fold(f64::NAN, f64::max)},
         "depth_err_mm": {"p50": percentile(&depth, 0.5), "p99": percentile(&depth, 0.99),
             "max": depth.iter().cloned().fold(f64::NAN, f64::max)},
+        "camera_mount_err_mm": {"p50": percentile(&mount, 0.5), "p99": percentile(&mount, 0.99),
+            "max": mount.iter().cloned().fold(f64::NAN, f64::max)},
         "readings_mean": readings / n,
         "images_mean": images / n,
         "sim_cycle_s_mean": mean(&cycle),
         "compute_ms_mean": mean(&compute),
         "compute_ms_p99": percentile(&compute, 0.99),
         "calibration_compute_ms_mean": mean(&cal_ms),
+        "calibration_sim_s_mean": mean(&cal_s),
         "collisions": collisions,
         "abort_examples": examples,
         "threads": threads,

@@ -197,54 +197,31 @@ fn whitener(cov: &Matrix6<f64>) -> Option<Matrix6<f64>> {
     l.try_inverse()
 }
 
-/// Solves the hand–eye problem (module doc): Park–Martin start, then Gauss–Newton on the
-/// covariance-weighted pose residuals. Needs ≥ 3 poses whose relative rotations are about
-/// non-parallel axes; refuses non-finite input and covariances that are not positive
-/// definite.
-pub fn solve_hand_eye(
-    observations: &[HandEyeObservation],
-) -> Result<HandEyeCalibration, CalibrationError> {
-    if observations.len() < MIN_POSES {
-        return Err(CalibrationError::HandEyeTooFewPoses {
-            count: observations.len(),
-            required: MIN_POSES,
-        });
-    }
-    let mut whiteners = Vec::with_capacity(observations.len());
-    for (i, o) in observations.iter().enumerate() {
-        check_isometry(
-            &o.base_from_flange,
-            format!("observations[{i}].base_from_flange"),
-        )?;
-        check_isometry(
-            &o.camera_from_world,
-            format!("observations[{i}].camera_from_world"),
-        )?;
-        if let Some(v) = o.camera_pose_covariance.iter().find(|v| !v.is_finite()) {
-            return Err(CalibrationError::NonFinite {
-                field: format!("observations[{i}].camera_pose_covariance"),
-                value: *v,
-            });
-        }
-        whiteners.push(whitener(&o.camera_pose_covariance).ok_or(
-            CalibrationError::InvalidInput {
-                field: format!("observations[{i}].camera_pose_covariance"),
-                value: o.camera_pose_covariance.determinant(),
-                reason: "must be positive definite",
-            },
-        )?);
-    }
-    let flange_from_camera0 = park_martin(observations)?;
-    let mut camera_from_flange = flange_from_camera0.inverse();
-    let first = &observations[0];
-    let mut base_from_world =
-        first.base_from_flange * flange_from_camera0 * first.camera_from_world;
+/// Where one Gauss–Newton refinement ended.
+struct Refined {
+    camera_from_flange: Isometry3<f64>,
+    base_from_world: Isometry3<f64>,
+    /// Whitened Jacobian at the end.
+    j: DMatrix<f64>,
+    cost: f64,
+    iterations: usize,
+}
 
+/// Gauss–Newton with step halving on the whitened residuals, from the mount `x0`
+/// (`flange_from_camera`) and the target pose it implies through the first view.
+fn refine(
+    observations: &[HandEyeObservation],
+    whiteners: &[Matrix6<f64>],
+    x0: &Isometry3<f64>,
+) -> Refined {
+    let mut camera_from_flange = x0.inverse();
+    let first = &observations[0];
+    let mut base_from_world = first.base_from_flange * x0 * first.camera_from_world;
     let n = observations.len();
     let build = |c: &Isometry3<f64>, y: &Isometry3<f64>| {
         let mut r = DVector::zeros(6 * n);
         let mut j = DMatrix::zeros(6 * n, 12);
-        for (i, (o, w)) in observations.iter().zip(&whiteners).enumerate() {
+        for (i, (o, w)) in observations.iter().zip(whiteners).enumerate() {
             let (ri, ji) = residual_and_jacobian(c, y, o);
             r.rows_mut(6 * i, 6).copy_from(&(w * ri));
             j.view_mut((6 * i, 0), (6, 12)).copy_from(&(w * ji));
@@ -258,11 +235,10 @@ pub fn solve_hand_eye(
         iterations = it;
         let jtj = j.transpose() * &j;
         let g = j.transpose() * &r;
+        // A singular normal matrix ends the refinement here; the caller's check at the
+        // solution reports it.
         let Some(ch) = jtj.clone().cholesky() else {
-            return Err(CalibrationError::HandEyeDegenerate {
-                reason: "singular normal matrix in the refinement",
-                value: jtj.determinant(),
-            });
+            break;
         };
         let step = -ch.solve(&g);
         let mut scale = 1.0;
@@ -298,6 +274,95 @@ pub fn solve_hand_eye(
             break;
         }
     }
+    Refined {
+        camera_from_flange,
+        base_from_world,
+        j,
+        cost,
+        iterations,
+    }
+}
+
+/// Solves the hand–eye problem (module doc): Park–Martin start, then Gauss–Newton on the
+/// covariance-weighted pose residuals. Needs ≥ 3 poses whose relative rotations are about
+/// non-parallel axes; refuses non-finite input and covariances that are not positive
+/// definite.
+pub fn solve_hand_eye(
+    observations: &[HandEyeObservation],
+) -> Result<HandEyeCalibration, CalibrationError> {
+    solve_hand_eye_near(observations, None)
+}
+
+/// [`solve_hand_eye`], refined also from `guess` (e.g. the nominal mount), keeping the start
+/// that ends at the lower cost. Park–Martin's closed form takes the motions' rotations and
+/// translations unweighted; when the motions are small it can start the refinement in a
+/// valley away from the minimum, which a start at the drawing's mount avoids. With a guess, a
+/// degenerate closed form is not an error (the guess is refined alone).
+pub fn solve_hand_eye_near(
+    observations: &[HandEyeObservation],
+    guess: Option<&Isometry3<f64>>,
+) -> Result<HandEyeCalibration, CalibrationError> {
+    if observations.len() < MIN_POSES {
+        return Err(CalibrationError::HandEyeTooFewPoses {
+            count: observations.len(),
+            required: MIN_POSES,
+        });
+    }
+    let mut whiteners = Vec::with_capacity(observations.len());
+    for (i, o) in observations.iter().enumerate() {
+        check_isometry(
+            &o.base_from_flange,
+            format!("observations[{i}].base_from_flange"),
+        )?;
+        check_isometry(
+            &o.camera_from_world,
+            format!("observations[{i}].camera_from_world"),
+        )?;
+        if let Some(v) = o.camera_pose_covariance.iter().find(|v| !v.is_finite()) {
+            return Err(CalibrationError::NonFinite {
+                field: format!("observations[{i}].camera_pose_covariance"),
+                value: *v,
+            });
+        }
+        whiteners.push(whitener(&o.camera_pose_covariance).ok_or(
+            CalibrationError::InvalidInput {
+                field: format!("observations[{i}].camera_pose_covariance"),
+                value: o.camera_pose_covariance.determinant(),
+                reason: "must be positive definite",
+            },
+        )?);
+    }
+    let mut starts = Vec::new();
+    match (park_martin(observations), guess) {
+        (Ok(x), _) => starts.push(x),
+        (Err(e), None) => return Err(e),
+        (Err(_), Some(_)) => {}
+    }
+    if let Some(g) = guess {
+        check_isometry(g, "guess".into())?;
+        starts.push(*g);
+    }
+    let mut best: Option<Refined> = None;
+    for x0 in starts {
+        let r = refine(observations, &whiteners, &x0);
+        if best.as_ref().is_none_or(|b| r.cost < b.cost) {
+            best = Some(r);
+        }
+    }
+    let Some(Refined {
+        camera_from_flange,
+        base_from_world,
+        j,
+        cost,
+        iterations,
+    }) = best
+    else {
+        return Err(CalibrationError::HandEyeTooFewPoses {
+            count: observations.len(),
+            required: MIN_POSES,
+        });
+    };
+    let n = observations.len();
     let dof = 6 * n - 12;
     let chi2_per_dof = if dof > 0 { cost / dof as f64 } else { f64::NAN };
     let jtj = j.transpose() * &j;
@@ -368,6 +433,17 @@ mod tests {
         )
     }
 
+    /// Noise-free observations given a nominal weight (their own covariance is zero).
+    fn unit_weights(obs: Vec<HandEyeObservation>) -> Vec<HandEyeObservation> {
+        obs.into_iter()
+            .map(|mut o| {
+                o.camera_pose_covariance =
+                    Matrix6::from_diagonal(&Vector6::new(1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8));
+                o
+            })
+            .collect()
+    }
+
     /// Synthetic rig: camera on the flange, target in the base, arm poses within ±30°.
     fn rig(
         rng: &mut ChaCha8Rng,
@@ -415,14 +491,7 @@ mod tests {
         let mut rng = ChaCha8Rng::seed_from_u64(7);
         let (truth, world, obs) = rig(&mut rng, 6, 0.0, 0.0);
         // Zero noise: give the weights a nominal scale.
-        let obs: Vec<_> = obs
-            .into_iter()
-            .map(|mut o| {
-                o.camera_pose_covariance =
-                    Matrix6::from_diagonal(&Vector6::new(1e-6, 1e-6, 1e-6, 1e-8, 1e-8, 1e-8));
-                o
-            })
-            .collect();
+        let obs = unit_weights(obs);
         let he = solve_hand_eye(&obs).unwrap();
         let e = pose_error(&he.flange_from_camera, &truth);
         assert!(e.fixed_rows::<3>(0).norm() < 1e-10, "rotation error {e}");
@@ -533,6 +602,49 @@ mod tests {
             "rotation error {} rad",
             e.fixed_rows::<3>(0).norm()
         );
+    }
+
+    /// A guess near the mount is refined as well as the closed form's start: both reach the
+    /// truth on noise-free poses; motions about one axis stay refused with a guess (singular
+    /// at the solution, not a made-up mount); a non-finite guess is refused.
+    #[test]
+    fn a_guess_near_the_mount_is_refined_too() {
+        let mut rng = ChaCha8Rng::seed_from_u64(21);
+        let (x, _, obs) = rig(&mut rng, 12, 0.0, 0.0);
+        let obs = unit_weights(obs);
+        let near = stepped(
+            &x,
+            Vector3::new(0.004, -0.003, 0.002),
+            Vector3::new(0.8e-3, -0.5e-3, 1e-3),
+        );
+        let from_both = solve_hand_eye_near(&obs, Some(&near)).unwrap();
+        let closed = solve_hand_eye(&obs).unwrap();
+        for he in [&from_both, &closed] {
+            let d = x.inverse() * he.flange_from_camera;
+            assert!(d.translation.vector.norm() < 1e-9 && d.rotation.angle() < 1e-9);
+        }
+        let axis = Vector3::new(0.0, 0.0, 1.0);
+        let parallel: Vec<HandEyeObservation> = (0..5)
+            .map(|i| {
+                let base_from_flange = Isometry3::translation(0.6, 0.0, 0.5)
+                    * Isometry3::rotation(axis * 0.1 * i as f64);
+                HandEyeObservation {
+                    base_from_flange,
+                    camera_from_world: x.inverse() * base_from_flange.inverse(),
+                    camera_pose_covariance: Matrix6::identity() * 1e-8,
+                }
+            })
+            .collect();
+        assert!(solve_hand_eye(&parallel).is_err());
+        assert!(matches!(
+            solve_hand_eye_near(&parallel, Some(&near)),
+            Err(CalibrationError::HandEyeDegenerate { .. })
+        ));
+        let nan = Isometry3::translation(f64::NAN, 0.0, 0.0);
+        assert!(matches!(
+            solve_hand_eye_near(&obs, Some(&nan)),
+            Err(CalibrationError::NonFinite { .. })
+        ));
     }
 
     #[test]

@@ -25,6 +25,7 @@ mod detect;
 mod hand_eye;
 mod linear;
 mod model;
+mod multiview;
 mod refine;
 mod synth;
 mod target;
@@ -33,8 +34,9 @@ pub use detect::{
     DarkBlob, DetectError, DetectOptions, dark_blobs, detect_target_points,
     detect_target_points_with,
 };
-pub use hand_eye::{HandEyeCalibration, HandEyeObservation, solve_hand_eye};
-pub use model::{CameraParams, NPARAM, PARAMETER_NAMES};
+pub use hand_eye::{HandEyeCalibration, HandEyeObservation, solve_hand_eye, solve_hand_eye_near};
+pub use model::{CameraParams, NPARAM, P_K2, PARAMETER_NAMES};
+pub use multiview::{MultiViewCalibration, SharedIntrinsics, ViewPoints, ViewPose, refine_views};
 pub use synth::{SyntheticCamera, SyntheticScene, draw_synthetic_camera, synthesize_scene};
 pub use target::TwoPlaneTarget;
 
@@ -44,7 +46,7 @@ use nalgebra::{
 use serde::{Deserialize, Serialize};
 
 use crate::engine::camera::TsaiIntrinsics;
-use model::{P_CX, P_CY, P_F, P_K1, P_K2, P_ROT, P_SX, P_T};
+use model::{P_CX, P_CY, P_F, P_K1, P_ROT, P_SX, P_T};
 
 /// Errors of the calibration area; each carries the numbers that explain it.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]

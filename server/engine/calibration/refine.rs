@@ -53,7 +53,7 @@ fn residuals(
 
 /// Jacobi-scaled normal matrix `D⁻¹·JᵀJ·D⁻¹` (unit diagonal) and the scales `D`; `None` when
 /// a column is zero (a parameter with no effect on any pixel).
-fn scaled_normal(j: &DMatrix<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
+pub(super) fn scaled_normal(j: &DMatrix<f64>) -> Option<(DMatrix<f64>, DVector<f64>)> {
     let a = j.transpose() * j;
     let d = DVector::from_iterator(a.nrows(), (0..a.nrows()).map(|i| a[(i, i)].sqrt()));
     if d.iter().any(|v| !(v.is_finite() && *v > 0.0)) {

@@ -652,8 +652,8 @@ impl RawScenario {
             target_xyz[i] = finite("calibration.target_position_mm", c.target_position_mm[i])? * MM;
             target_rpy[i] = finite("calibration.target_rpy_deg", c.target_rpy_deg[i])?.to_radians();
         }
-        if !(3..=20).contains(&c.poses) {
-            return Err(invalid("calibration.poses", "must be 3..=20", c.poses));
+        if !(3..=40).contains(&c.poses) {
+            return Err(invalid("calibration.poses", "must be 3..=40", c.poses));
         }
         let tilt = non_negative("calibration.tilt_deg", c.tilt_deg)?;
         if tilt > 20.0 {
