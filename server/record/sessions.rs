@@ -254,25 +254,28 @@ mod tests {
     async fn sessions_are_bounded_and_end_when_idle_unless_watched() {
         let dir = tempfile::tempdir().unwrap();
         let path = small_file(dir.path());
-        let sessions = ReplaySessions::new(2, Duration::from_millis(150));
-        let a = sessions
-            .insert(1, "a".into(), playback(&path).await)
-            .unwrap();
-        let b = sessions
-            .insert(1, "b".into(), playback(&path).await)
-            .unwrap();
+        // The playbacks are opened first: opening one can take longer than the idle time on
+        // a loaded machine, and the inserts must follow each other before anything is idle.
+        let (pa, pb, pc) = (
+            playback(&path).await,
+            playback(&path).await,
+            playback(&path).await,
+        );
+        let sessions = ReplaySessions::new(2, Duration::from_millis(300));
+        let a = sessions.insert(1, "a".into(), pa).unwrap();
+        let b = sessions.insert(1, "b".into(), pb).unwrap();
         assert_ne!(a.id, b.id);
         // Full: refused, with the count and how to make room.
-        let full = sessions.insert(1, "c".into(), playback(&path).await);
+        let full = sessions.insert(1, "c".into(), pc);
         assert_eq!(full.err(), Some(SessionError::Full { open: 2, idle_s: 0 }));
         assert!(sessions.check_room().is_err());
         // b has a stream client: a ends when idle, b stays while watched.
         let watching = b.client();
-        tokio::time::sleep(Duration::from_millis(400)).await;
+        tokio::time::sleep(Duration::from_millis(1500)).await;
         assert!(sessions.get(a.id).is_none(), "an idle session ends");
         assert!(sessions.get(b.id).is_some(), "a watched session stays");
         drop(watching);
-        tokio::time::sleep(Duration::from_millis(400)).await;
+        tokio::time::sleep(Duration::from_millis(1500)).await;
         assert!(sessions.get(b.id).is_none(), "then ends once unwatched");
         assert!(sessions.check_room().is_ok());
     }
