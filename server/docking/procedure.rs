@@ -1233,6 +1233,9 @@ fn robust_hand_eye(
 ) -> Result<crate::engine::calibration::HandEyeCalibration, String> {
     let all = solve_hand_eye_near(observations, Some(nominal)).map_err(|e| e.to_string())?;
     let bad = implausible_mount(&all.flange_from_camera, nominal);
+    if bad.is_none() && all.chi2_per_dof <= MAX_HAND_EYE_CHI2 {
+        return Ok(all);
+    }
     let mut best: Option<(usize, crate::engine::calibration::HandEyeCalibration)> = None;
     if observations.len() > 3 {
         for leave in 0..observations.len() {
