@@ -294,10 +294,11 @@ pub fn solve_hand_eye(
 }
 
 /// [`solve_hand_eye`], refined also from `guess` (e.g. the nominal mount), keeping the start
-/// that ends at the lower cost. Park–Martin's closed form takes the motions' rotations and
-/// translations unweighted; when the motions are small it can start the refinement in a
-/// valley away from the minimum, which a start at the drawing's mount avoids. With a guess, a
-/// degenerate closed form is not an error (the guess is refined alone).
+/// that ends at the lower cost. Park–Martin's closed form weighs every motion alike, whatever
+/// its covariance; the second start guards against a poor closed form (in the docking trials
+/// both starts have so far ended at the same minimum). With a guess, a degenerate closed form
+/// is not an error by itself (the guess is refined alone, and a singular problem is still
+/// refused at the solution).
 pub fn solve_hand_eye_near(
     observations: &[HandEyeObservation],
     guess: Option<&Isometry3<f64>>,
