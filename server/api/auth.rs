@@ -80,6 +80,29 @@ async fn audit_refusal_with(
     outcome: &str,
     details: serde_json::Value,
 ) {
+    record_audit(
+        state,
+        actor,
+        action,
+        None,
+        outcome,
+        details,
+        "a refused call",
+    )
+    .await;
+}
+
+/// Writes one audit entry; a failure to write it is logged (naming `what` was audited), not
+/// returned: the call it audits has already been answered or refused.
+pub(super) async fn record_audit(
+    state: &AppState,
+    actor: Actor,
+    action: &str,
+    target: Option<String>,
+    outcome: &str,
+    details: serde_json::Value,
+    what: &'static str,
+) {
     let action = action.to_string();
     let outcome = outcome.to_string();
     let result = state
@@ -90,7 +113,7 @@ async fn audit_refusal_with(
                 &AuditEntry {
                     actor: &actor,
                     action: &action,
-                    target: None,
+                    target: target.as_deref(),
                     outcome: &outcome,
                     details,
                 },
@@ -98,7 +121,7 @@ async fn audit_refusal_with(
         })
         .await;
     if let Err(e) = result {
-        tracing::error!(error = %e, "could not audit a refused call");
+        tracing::error!(error = %e, "could not audit {what}");
     }
 }
 

@@ -41,7 +41,7 @@ use utoipa_axum::routes;
 use super::auth::{Caller, refuse};
 use super::openapi::ErrorBody;
 use super::{ApiError, AppState};
-use crate::store::audit::{self, Actor, AuditEntry};
+use crate::store::audit::Actor;
 use crate::store::jobs;
 use crate::store::tokens::Role;
 
@@ -333,25 +333,16 @@ fn held_error(h: &Holder) -> ApiError {
 }
 
 async fn audit_as(state: &AppState, actor: Actor, action: &str, details: serde_json::Value) {
-    let action = action.to_string();
-    let result = state
-        .store
-        .call(move |c| {
-            audit::record(
-                c,
-                &AuditEntry {
-                    actor: &actor,
-                    action: &action,
-                    target: Some("lease"),
-                    outcome: "ok",
-                    details,
-                },
-            )
-        })
-        .await;
-    if let Err(e) = result {
-        tracing::error!(error = %e, "could not audit a lease change");
-    }
+    super::auth::record_audit(
+        state,
+        actor,
+        action,
+        Some("lease".into()),
+        "ok",
+        details,
+        "a lease change",
+    )
+    .await;
 }
 
 fn publish(state: &AppState, event: &str, by: &str) {

@@ -29,7 +29,6 @@ use super::{ApiError, ApiJson, AppState};
 use crate::record::catalog::{self, ListQuery, RecordingRow};
 use crate::record::replay::{ControlBody, Playback};
 use crate::record::sessions::ReplaySession;
-use crate::store::audit::{self, AuditEntry};
 
 pub fn router() -> OpenApiRouter<AppState> {
     OpenApiRouter::new()
@@ -243,26 +242,16 @@ fn session_json(s: &ReplaySession) -> Value {
 }
 
 async fn audit_ok(state: &AppState, caller: &Caller, action: &str, target: String, details: Value) {
-    let actor = caller.actor();
-    let action = action.to_string();
-    let result = state
-        .store
-        .call(move |c| {
-            audit::record(
-                c,
-                &AuditEntry {
-                    actor: &actor,
-                    action: &action,
-                    target: Some(&target),
-                    outcome: "ok",
-                    details,
-                },
-            )
-        })
-        .await;
-    if let Err(e) = result {
-        tracing::error!(error = %e, "could not audit a replay session change");
-    }
+    crate::api::auth::record_audit(
+        state,
+        caller.actor(),
+        action,
+        Some(target),
+        "ok",
+        details,
+        "a replay session change",
+    )
+    .await;
 }
 
 fn conflict(message: String) -> ApiError {

@@ -154,14 +154,7 @@ pub fn bench_record(args: BenchRecordArgs) -> anyhow::Result<Value> {
         let baseline_wall = wall0.elapsed().as_secs_f64();
 
         let (stop, stop_rx) = tokio::sync::oneshot::channel();
-        let info = RunInfo {
-            version: env!("CARGO_PKG_VERSION").into(),
-            scenario: runtime.cell.source.clone(),
-            seed: 1,
-            hardware: "sim".into(),
-            model_version: 1,
-            calibration_id: None,
-        };
+        let info = RunInfo::simulated(&runtime.cell.source);
         let cpu1 = process_cpu_s()?;
         let wall1 = Instant::now();
         let recorder = super::spawn_recorder(
@@ -240,14 +233,7 @@ pub fn bench_seek(hours: f64, seeks: usize, seed: u64) -> anyhow::Result<Value> 
     let dir = std::env::temp_dir().join(format!("tubedock-bench-seek-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let path = dir.join("long.mcap");
-    let info = RunInfo {
-        version: env!("CARGO_PKG_VERSION").into(),
-        scenario: cell.source.clone(),
-        seed: 1,
-        hardware: "sim".into(),
-        model_version: 1,
-        calibration_id: None,
-    };
+    let info = RunInfo::simulated(&cell.source);
     let written = Instant::now();
     let mut file = McapFile::create(&path, &info, 1, 0)?;
     let (js, tf) = (hub_channel("joint_state"), frame_transform_channel());

@@ -443,14 +443,7 @@ mod tests {
     /// an estop in the pause, chunks of about 16 KiB.
     fn long_file(dir: &Path) -> (PathBuf, Vec<(u64, Value)>) {
         let path = dir.join("long.mcap");
-        let info = RunInfo {
-            version: "0".into(),
-            scenario: "builtin:mockup".into(),
-            seed: 1,
-            hardware: "sim".into(),
-            model_version: 1,
-            calibration_id: None,
-        };
+        let info = RunInfo::simulated("builtin:mockup");
         let mut f = McapFile::create(&path, &info, 1, 0).unwrap();
         let mut all = Vec::new();
         let mut t_ns = 1_000_000_000_000u64;

@@ -555,14 +555,7 @@ mod tests {
     use crate::record::writer::{McapFile, RunInfo};
 
     fn info() -> RunInfo {
-        RunInfo {
-            version: "0.0.0".into(),
-            scenario: "builtin:mockup".into(),
-            seed: 1,
-            hardware: "sim".into(),
-            model_version: 1,
-            calibration_id: None,
-        }
+        RunInfo::simulated("builtin:mockup")
     }
 
     /// A file of `chunks` chunks of `per_chunk` joint states each; returns its bytes while the

@@ -154,14 +154,7 @@ mod tests {
         std::fs::create_dir_all(&rec).unwrap();
         // A file as a killed server leaves it: two job events in a written chunk, one more in
         // the chunk that never reached the disk.
-        let info = RunInfo {
-            version: "0".into(),
-            scenario: "builtin:mockup".into(),
-            seed: 1,
-            hardware: "sim".into(),
-            model_version: 1,
-            calibration_id: None,
-        };
+        let info = RunInfo::simulated("builtin:mockup");
         let mut f = McapFile::create(&rec.join("a.mcap"), &info, 1, 0).unwrap();
         for (id, t) in [(4, 5_000_000_000u64), (9, 6_000_000_000)] {
             let e = serde_json::json!({"type": "job_event", "job_id": id, "state": "running"});

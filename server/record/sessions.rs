@@ -224,14 +224,7 @@ mod tests {
     /// A closed file of ten joint states 20 ms apart.
     fn small_file(dir: &std::path::Path) -> std::path::PathBuf {
         let path = dir.join("small.mcap");
-        let info = RunInfo {
-            version: "0".into(),
-            scenario: "builtin:mockup".into(),
-            seed: 1,
-            hardware: "sim".into(),
-            model_version: 1,
-            calibration_id: None,
-        };
+        let info = RunInfo::simulated("builtin:mockup");
         let mut f = McapFile::create(&path, &info, 1, 0).unwrap();
         for i in 0..10u64 {
             let v = serde_json::json!({"type": "joint_state", "t_s": i, "joints_rad": [0.1 * i as f64, 0, 0, 0, 0, 0], "moving": true});

@@ -33,6 +33,19 @@ pub struct RunInfo {
 }
 
 impl RunInfo {
+    /// A simulated run of `scenario` (seed 1, model version 1, the nominal camera), as the
+    /// benchmarks and tests write their files.
+    pub fn simulated(scenario: &str) -> RunInfo {
+        RunInfo {
+            version: env!("CARGO_PKG_VERSION").into(),
+            scenario: scenario.into(),
+            seed: 1,
+            hardware: "sim".into(),
+            model_version: 1,
+            calibration_id: None,
+        }
+    }
+
     fn metadata(&self, part: u32, started_ms: i64) -> BTreeMap<String, String> {
         BTreeMap::from([
             ("version".into(), self.version.clone()),
