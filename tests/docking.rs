@@ -36,9 +36,10 @@ async fn submit(addr: std::net::SocketAddr, token: &str, body: &str) -> i64 {
         .unwrap()
 }
 
-/// Waits until the job is in one of `states` (120 s at most: debug builds are slow).
+/// Waits until the job is in one of `states` (300 s at most: a hang guard; debug builds are
+/// slow, and calibrate renders 30 views).
 async fn wait_state(addr: std::net::SocketAddr, token: &str, id: i64, states: &[&str]) -> Value {
-    for _ in 0..1200 {
+    for _ in 0..3000 {
         let job = get_json(addr, token, &format!("/api/v1/jobs/{id}")).await;
         if states.contains(&job["state"].as_str().unwrap()) {
             return job;

@@ -74,7 +74,10 @@ async fn submit_and_wait(addr: std::net::SocketAddr, token: &str, body: &str) ->
     let id = serde_json::from_str::<Value>(&resp).unwrap()["id"]
         .as_i64()
         .unwrap();
-    for _ in 0..600 {
+    // A hang guard, not a speed test: a debug-build calibrate (30 views, each rendered) takes
+    // tens of seconds when the other tests share the cores.
+    let deadline = std::time::Instant::now() + Duration::from_secs(300);
+    while std::time::Instant::now() < deadline {
         let (_, body) =
             common::http_auth(addr, "GET", &format!("/api/v1/jobs/{id}"), None, token).await;
         let job: Value = serde_json::from_str(&body).unwrap();
@@ -83,7 +86,7 @@ async fn submit_and_wait(addr: std::net::SocketAddr, token: &str, body: &str) ->
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    panic!("job {id} did not end");
+    panic!("job {id} did not end within 300 s");
 }
 
 #[tokio::test]
