@@ -75,15 +75,29 @@ fn invalid(message: String) -> ApiError {
     ApiError::new(StatusCode::UNPROCESSABLE_ENTITY, "invalid_field", message)
 }
 
-fn check(filter: &AuditFilter) -> Result<(), ApiError> {
-    if let (Some(a), Some(b)) = (filter.since_ms, filter.until_ms)
+/// The filter both the list and the export take from their query; an empty time range is
+/// refused.
+fn filter_of(
+    action: Option<String>,
+    actor: Option<String>,
+    since_ms: Option<i64>,
+    until_ms: Option<i64>,
+    refused: Option<bool>,
+) -> Result<AuditFilter, ApiError> {
+    if let (Some(a), Some(b)) = (since_ms, until_ms)
         && a > b
     {
         return Err(invalid(format!(
             "since_ms ({a}) is after until_ms ({b}): the range is empty"
         )));
     }
-    Ok(())
+    Ok(AuditFilter {
+        action,
+        actor,
+        since_ms,
+        until_ms,
+        refused,
+    })
 }
 
 fn query(filter: &AuditFilter, after_id: Option<i64>, limit: usize) -> AuditQuery {
@@ -119,14 +133,7 @@ async fn list(
     q: Result<Query<ListParams>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Json<AuditPage>, ApiError> {
     let Query(q) = q?;
-    let filter = AuditFilter {
-        action: q.action,
-        actor: q.actor,
-        since_ms: q.since_ms,
-        until_ms: q.until_ms,
-        refused: q.refused,
-    };
-    check(&filter)?;
+    let filter = filter_of(q.action, q.actor, q.since_ms, q.until_ms, q.refused)?;
     let limit = q.limit.unwrap_or(100);
     if !(1..=1000).contains(&limit) {
         return Err(invalid(format!("limit: must be 1..1000 (got {limit})")));
@@ -253,14 +260,7 @@ async fn export(
     q: Result<Query<ExportParams>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
-    let filter = AuditFilter {
-        action: q.action,
-        actor: q.actor,
-        since_ms: q.since_ms,
-        until_ms: q.until_ms,
-        refused: q.refused,
-    };
-    check(&filter)?;
+    let filter = filter_of(q.action, q.actor, q.since_ms, q.until_ms, q.refused)?;
     let format = q.format.unwrap_or_default();
     let end = state.store.call(audit::last_id).await?;
     let store = state.store.clone();

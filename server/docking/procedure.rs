@@ -789,6 +789,23 @@ impl<'a, I: CellIo> Procedure<'a, I> {
         self.guarded_move(&path, "undock")
     }
 
+    /// Drops the views (and their hand–eye observations) that have a reason in `why`, logging
+    /// each reason.
+    fn drop_views(
+        &mut self,
+        views: &mut Vec<CalibrationView>,
+        observations: &mut Vec<HandEyeObservation>,
+        why: &[Option<String>],
+    ) {
+        for reason in why.iter().flatten() {
+            self.event("calibration", reason, json!({}));
+        }
+        let mut keep = why.iter().map(Option::is_none);
+        let mut keep2 = why.iter().map(Option::is_none);
+        views.retain(|_| keep.next().unwrap_or(true));
+        observations.retain(|_| keep2.next().unwrap_or(true));
+    }
+
     /// The calibrate procedure (module docs).
     pub fn calibrate(&mut self) -> Result<CalibrationReport, Failure> {
         let s = self.scenario;
@@ -955,29 +972,22 @@ impl<'a, I: CellIo> Procedure<'a, I> {
         // dots close in a tilted view): its pose is biased though its residual is small in
         // pixels. The others' median residual says what this camera's noise gives.
         if !views.is_empty() {
-            let mut rms: Vec<f64> = views
+            let rms: Vec<f64> = views
                 .iter()
                 .map(|v| v.calibration.residuals.rms_px)
                 .collect();
-            rms.sort_by(f64::total_cmp);
-            let limit = (VIEW_RMS_OVER_MEDIAN * rms[rms.len() / 2]).max(MIN_VIEW_RMS_LIMIT_PX);
-            let mut k = 0;
-            while k < views.len() {
-                let r = views[k].calibration.residuals.rms_px;
-                if r > limit {
-                    self.event(
-                        "calibration",
-                        &format!(
+            let limit = (VIEW_RMS_OVER_MEDIAN * median_of(&rms)).max(MIN_VIEW_RMS_LIMIT_PX);
+            let why: Vec<Option<String>> = rms
+                .iter()
+                .map(|r| {
+                    (*r > limit).then(|| {
+                        format!(
                             "a view dropped: rms {r:.3} px, more than {VIEW_RMS_OVER_MEDIAN}× the views' median ({limit:.3} px)"
-                        ),
-                        json!({"rms_px": r, "limit_px": limit}),
-                    );
-                    views.remove(k);
-                    observations.remove(k);
-                } else {
-                    k += 1;
-                }
-            }
+                        )
+                    })
+                })
+                .collect();
+            self.drop_views(&mut views, &mut observations, &why);
         }
         // Every view places the target (through the nominal mount) within a millimetre or so
         // of the others; a view a dot pitch away registered the grid one column or row off.
@@ -992,33 +1002,22 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                     .vector
                 })
                 .collect();
-            let med = |i: usize| {
-                let mut c: Vec<f64> = placed.iter().map(|p| p[i]).collect();
-                c.sort_by(f64::total_cmp);
-                c[c.len() / 2]
-            };
-            let centre = Vector3::new(med(0), med(1), med(2));
-            let mut k = 0;
-            let mut i = 0;
-            while k < views.len() {
-                let off = (placed[i] - centre).norm();
-                i += 1;
-                if off > MAX_TARGET_DISAGREEMENT_M {
-                    self.event(
-                        "calibration",
-                        &format!(
+            let axis = |i: usize| median_of(&placed.iter().map(|p| p[i]).collect::<Vec<_>>());
+            let centre = Vector3::new(axis(0), axis(1), axis(2));
+            let why: Vec<Option<String>> = placed
+                .iter()
+                .map(|p| {
+                    let off = (p - centre).norm();
+                    (off > MAX_TARGET_DISAGREEMENT_M).then(|| {
+                        format!(
                             "a view dropped: it places the target {:.1} mm from where the others do (at most {:.0} mm): its dots were registered off by a pitch",
                             off * 1e3,
                             MAX_TARGET_DISAGREEMENT_M * 1e3
-                        ),
-                        json!({"offset_mm": off * 1e3}),
-                    );
-                    views.remove(k);
-                    observations.remove(k);
-                } else {
-                    k += 1;
-                }
-            }
+                        )
+                    })
+                })
+                .collect();
+            self.drop_views(&mut views, &mut observations, &why);
         }
         if views.len() < 3 {
             return Err(Failure::abort(
@@ -1033,14 +1032,12 @@ impl<'a, I: CellIo> Procedure<'a, I> {
         // Each intrinsic parameter is the median over the views: one view's centre is weakly
         // determined (the target is small), and a median ignores the one that strayed.
         let median = |f: &dyn Fn(&TsaiIntrinsics) -> f64| {
-            let mut v: Vec<f64> = views.iter().map(|w| f(&w.calibration.intrinsics)).collect();
-            v.sort_by(f64::total_cmp);
-            let n = v.len();
-            if n % 2 == 1 {
-                v[n / 2]
-            } else {
-                0.5 * (v[n / 2 - 1] + v[n / 2])
-            }
+            median_of(
+                &views
+                    .iter()
+                    .map(|w| f(&w.calibration.intrinsics))
+                    .collect::<Vec<_>>(),
+            )
         };
         let mut intrinsics = views[0].calibration.intrinsics;
         intrinsics.f_mm = median(&|k| k.f_mm);
@@ -1048,11 +1045,10 @@ impl<'a, I: CellIo> Procedure<'a, I> {
         intrinsics.kappa2 = median(&|k| k.kappa2);
         intrinsics.sx = median(&|k| k.sx);
         intrinsics.center_px = [median(&|k| k.center_px[0]), median(&|k| k.center_px[1])];
-        // Then every view again with those intrinsics shared (one f fixes every view's
-        // distance, which a view alone leaves loose along Tsai's f–Tz valley); the hand–eye
-        // stage takes the jointly refined poses.
-        // f, κ1, sx and the centre are refined jointly (the views' spread of tilts fixes the
-        // centre, which one view leaves loose); κ2 when most views supported it.
+        // Then every view again with those intrinsics as the start, shared (one f fixes every
+        // view's distance, which a view alone leaves loose along Tsai's f–Tz valley; the
+        // views' spread of tilts fixes the centre): f, κ1, sx and the centre, κ2 when most
+        // views supported it. The hand–eye stage takes the jointly refined poses.
         let kappa2_supported = views
             .iter()
             .filter(|v| v.calibration.refined[crate::engine::calibration::P_K2])
@@ -1168,6 +1164,18 @@ impl<'a, I: CellIo> Procedure<'a, I> {
             hand_eye_rms_translation_m: he.rms_translation_m,
             stats,
         })
+    }
+}
+
+/// The median (the mean of the middle two for an even count); NaN for none.
+fn median_of(values: &[f64]) -> f64 {
+    let mut v = values.to_vec();
+    v.sort_by(f64::total_cmp);
+    let n = v.len();
+    match n {
+        0 => f64::NAN,
+        _ if n % 2 == 1 => v[n / 2],
+        _ => 0.5 * (v[n / 2 - 1] + v[n / 2]),
     }
 }
 

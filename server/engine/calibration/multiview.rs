@@ -364,13 +364,13 @@ mod tests {
     #[test]
     fn covariance_matches_the_spread_over_noisy_repetitions() {
         let sigma_px = 0.1;
-        let (truths, _) = views(7, 8, 0.0);
+        let (truths, clean) = views(7, 8, 0.0);
         let t = truths[0].intrinsics;
         let (mut f_sq, mut f_var, mut tz_sq, mut tz_var) = (0.0, 0.0, 0.0, 0.0);
         let runs = 60;
         for run in 0..runs {
-            let (_, mut input) = views(7, 8, 0.0);
             // Same cameras, fresh noise per run.
+            let mut input = clean.clone();
             let mut rng = ChaCha8Rng::seed_from_u64(1000 + run);
             for view in &mut input {
                 for p in &mut view.points {
