@@ -790,15 +790,15 @@ impl<'a, I: CellIo> Procedure<'a, I> {
     }
 
     /// Drops the views (and their hand–eye observations) that have a reason in `why`, logging
-    /// each reason.
+    /// each reason with its figures.
     fn drop_views(
         &mut self,
         views: &mut Vec<CalibrationView>,
         observations: &mut Vec<HandEyeObservation>,
-        why: &[Option<String>],
+        why: &[Option<(String, Value)>],
     ) {
-        for reason in why.iter().flatten() {
-            self.event("calibration", reason, json!({}));
+        for (reason, data) in why.iter().flatten() {
+            self.event("calibration", reason, data.clone());
         }
         let mut keep = why.iter().map(Option::is_none);
         let mut keep2 = why.iter().map(Option::is_none);
@@ -977,13 +977,13 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                 .map(|v| v.calibration.residuals.rms_px)
                 .collect();
             let limit = (VIEW_RMS_OVER_MEDIAN * median_of(&rms)).max(MIN_VIEW_RMS_LIMIT_PX);
-            let why: Vec<Option<String>> = rms
+            let why: Vec<Option<(String, Value)>> = rms
                 .iter()
                 .map(|r| {
                     (*r > limit).then(|| {
-                        format!(
+                        (format!(
                             "a view dropped: rms {r:.3} px, more than {VIEW_RMS_OVER_MEDIAN}× the views' median ({limit:.3} px)"
-                        )
+                        ), json!({"rms_px": r, "limit_px": limit}))
                     })
                 })
                 .collect();
@@ -1004,16 +1004,16 @@ impl<'a, I: CellIo> Procedure<'a, I> {
                 .collect();
             let axis = |i: usize| median_of(&placed.iter().map(|p| p[i]).collect::<Vec<_>>());
             let centre = Vector3::new(axis(0), axis(1), axis(2));
-            let why: Vec<Option<String>> = placed
+            let why: Vec<Option<(String, Value)>> = placed
                 .iter()
                 .map(|p| {
                     let off = (p - centre).norm();
                     (off > MAX_TARGET_DISAGREEMENT_M).then(|| {
-                        format!(
+                        (format!(
                             "a view dropped: it places the target {:.1} mm from where the others do (at most {:.0} mm): its dots were registered off by a pitch",
                             off * 1e3,
                             MAX_TARGET_DISAGREEMENT_M * 1e3
-                        )
+                        ), json!({"offset_mm": off * 1e3}))
                     })
                 })
                 .collect();
