@@ -15,6 +15,12 @@ pub const DEFAULT_ADDR: &str = "127.0.0.1:8080";
 pub const DEFAULT_DB: &str = "tubedock.db";
 /// Default time the control lease outlives its holder's connection, seconds.
 pub const DEFAULT_LEASE_TIMEOUT_S: f64 = 10.0;
+/// Default requests per second from one source address without a valid token.
+pub const DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S: f64 = 20.0;
+/// Default requests per second per token.
+pub const DEFAULT_RATE_LIMIT_TOKEN_PER_S: f64 = 100.0;
+/// Default time an idempotency key is remembered: a day.
+pub const DEFAULT_IDEMPOTENCY_TTL_S: f64 = 86_400.0;
 
 /// Options of `tubedock serve`, as the user gave them (flag or environment).
 #[derive(Debug, Clone, Default, clap::Args)]
@@ -61,6 +67,17 @@ pub struct ServeArgs {
         value_name = "true|false"
     )]
     pub scheduler_needs_acceptance: Option<bool>,
+    /// Requests per second a source address may make without a valid token before it is
+    /// answered 429 (burst: twice this) [default: 20].
+    #[arg(long, env = "TUBEDOCK_RATE_LIMIT_ANONYMOUS_PER_S", value_name = "N")]
+    pub rate_limit_anonymous_per_s: Option<f64>,
+    /// Requests per second one token may make before it is answered 429 (burst: twice this;
+    /// the e-stop is never limited) [default: 100].
+    #[arg(long, env = "TUBEDOCK_RATE_LIMIT_TOKEN_PER_S", value_name = "N")]
+    pub rate_limit_token_per_s: Option<f64>,
+    /// Seconds an `Idempotency-Key` is remembered for its caller [default: 86400].
+    #[arg(long, env = "TUBEDOCK_IDEMPOTENCY_TTL_S", value_name = "S")]
+    pub idempotency_ttl_s: Option<f64>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -78,6 +95,9 @@ pub struct ConfigFile {
     pub record_chunk_ms: Option<u64>,
     pub lease_timeout_s: Option<f64>,
     pub scheduler_needs_acceptance: Option<bool>,
+    pub rate_limit_anonymous_per_s: Option<f64>,
+    pub rate_limit_token_per_s: Option<f64>,
+    pub idempotency_ttl_s: Option<f64>,
 }
 
 /// The resolved configuration the server runs with.
@@ -95,6 +115,32 @@ pub struct ServeConfig {
     pub lease_timeout_s: f64,
     /// Whether a scheduler's jobs wait for the lease holder to accept them.
     pub scheduler_needs_acceptance: bool,
+    /// Requests per second without a valid token, per source address (burst twice this).
+    pub rate_limit_anonymous_per_s: f64,
+    /// Requests per second per token (burst twice this); the e-stop is exempt.
+    pub rate_limit_token_per_s: f64,
+    /// How long an idempotency key is remembered, seconds.
+    pub idempotency_ttl_s: f64,
+}
+
+impl Default for ServeConfig {
+    /// The defaults `serve` runs with when nothing is configured (tests start from these and
+    /// change what they need: `ServeConfig { db, ..ServeConfig::default() }`).
+    fn default() -> Self {
+        ServeConfig {
+            addr: DEFAULT_ADDR.parse().expect("the default address parses"),
+            db: PathBuf::from(DEFAULT_DB),
+            scenario: None,
+            seed: 1,
+            sim_speed: 1.0,
+            record: crate::record::RecordConfig::default(),
+            lease_timeout_s: DEFAULT_LEASE_TIMEOUT_S,
+            scheduler_needs_acceptance: true,
+            rate_limit_anonymous_per_s: DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S,
+            rate_limit_token_per_s: DEFAULT_RATE_LIMIT_TOKEN_PER_S,
+            idempotency_ttl_s: DEFAULT_IDEMPOTENCY_TTL_S,
+        }
+    }
 }
 
 /// A configuration that cannot be used; the message names the source and the field.
@@ -115,6 +161,13 @@ pub enum ConfigError {
     SimSpeed { value: f64, origin: &'static str },
     #[error("invalid {message}")]
     Record { message: String },
+    #[error("invalid {key} {value} (from {origin}): expected {expected}")]
+    Range {
+        key: &'static str,
+        value: f64,
+        origin: &'static str,
+        expected: &'static str,
+    },
     #[error("invalid lease_timeout_s {value} (from {origin}): expected seconds from 0.1 to 86400")]
     LeaseTimeout { value: f64, origin: &'static str },
 }
@@ -225,6 +278,48 @@ impl ServeConfig {
             file.scheduler_needs_acceptance,
             true,
         );
+        let ranged = |key: &'static str,
+                      given: Option<f64>,
+                      in_file: Option<f64>,
+                      default: f64,
+                      range: std::ops::RangeInclusive<f64>,
+                      expected: &'static str| {
+            let (value, origin) = pick(given, in_file, default);
+            if range.contains(&value) {
+                Ok(value)
+            } else {
+                Err(ConfigError::Range {
+                    key,
+                    value,
+                    origin,
+                    expected,
+                })
+            }
+        };
+        let rate_limit_anonymous_per_s = ranged(
+            "rate_limit_anonymous_per_s",
+            args.rate_limit_anonymous_per_s,
+            file.rate_limit_anonymous_per_s,
+            DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S,
+            0.1..=100_000.0,
+            "requests per second from 0.1 to 100000",
+        )?;
+        let rate_limit_token_per_s = ranged(
+            "rate_limit_token_per_s",
+            args.rate_limit_token_per_s,
+            file.rate_limit_token_per_s,
+            DEFAULT_RATE_LIMIT_TOKEN_PER_S,
+            0.1..=100_000.0,
+            "requests per second from 0.1 to 100000",
+        )?;
+        let idempotency_ttl_s = ranged(
+            "idempotency_ttl_s",
+            args.idempotency_ttl_s,
+            file.idempotency_ttl_s,
+            DEFAULT_IDEMPOTENCY_TTL_S,
+            1.0..=31_536_000.0,
+            "seconds from 1 to 31536000 (a year)",
+        )?;
         Ok(ServeConfig {
             addr,
             db,
@@ -234,6 +329,9 @@ impl ServeConfig {
             record,
             lease_timeout_s,
             scheduler_needs_acceptance,
+            rate_limit_anonymous_per_s,
+            rate_limit_token_per_s,
+            idempotency_ttl_s,
         })
     }
 }

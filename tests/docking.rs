@@ -19,6 +19,7 @@ fn config(dir: &tempfile::TempDir, sim_speed: f64) -> ServeConfig {
         lease_timeout_s: 600.0,
         scheduler_needs_acceptance: true,
         record: Default::default(),
+        ..ServeConfig::default()
     }
 }
 

@@ -15,6 +15,7 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
         record: Default::default(),
         lease_timeout_s: 10.0,
         scheduler_needs_acceptance: true,
+        ..ServeConfig::default()
     }
 }
 

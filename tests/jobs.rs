@@ -22,6 +22,7 @@ fn config(
         record: Default::default(),
         lease_timeout_s: 10.0,
         scheduler_needs_acceptance: true,
+        ..ServeConfig::default()
     }
 }
 

@@ -20,6 +20,7 @@ async fn model_versions_holes_and_audit() {
         record: Default::default(),
         lease_timeout_s: 10.0,
         scheduler_needs_acceptance: true,
+        ..ServeConfig::default()
     };
     // A first run stores version 1; add version 2 (a measured hole) as a vision update
     // would, then restart so the server works from it.

@@ -27,6 +27,7 @@ fn config(dir: &tempfile::TempDir, record: RecordConfig) -> ServeConfig {
         lease_timeout_s: 600.0,
         scheduler_needs_acceptance: true,
         record,
+        ..ServeConfig::default()
     }
 }
 

@@ -28,6 +28,7 @@ fn config(
         lease_timeout_s,
         scheduler_needs_acceptance,
         record: Default::default(),
+        ..ServeConfig::default()
     }
 }
 

@@ -312,6 +312,7 @@ async fn fixture(dir: &tempfile::TempDir, lease_held: bool) -> Fixture {
         lease_timeout_s: 600.0,
         scheduler_needs_acceptance: true,
         record: Default::default(),
+        ..ServeConfig::default()
     };
     let server = tubedock::serve::start(&config, false).await.unwrap();
     let admin = server.initial_admin_token.clone().unwrap();
