@@ -78,6 +78,10 @@ pub struct ServeArgs {
     /// Seconds an `Idempotency-Key` is remembered for its caller [default: 86400].
     #[arg(long, env = "TUBEDOCK_IDEMPOTENCY_TTL_S", value_name = "S")]
     pub idempotency_ttl_s: Option<f64>,
+    /// Refused calls of one source written one audit row each per minute; the rest are
+    /// counted and written as one summary row per kind [default: 20].
+    #[arg(long, env = "TUBEDOCK_AUDIT_REFUSALS_PER_SOURCE", value_name = "N")]
+    pub audit_refusals_per_source: Option<u32>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -98,6 +102,7 @@ pub struct ConfigFile {
     pub rate_limit_anonymous_per_s: Option<f64>,
     pub rate_limit_token_per_s: Option<f64>,
     pub idempotency_ttl_s: Option<f64>,
+    pub audit_refusals_per_source: Option<u32>,
 }
 
 /// The resolved configuration the server runs with.
@@ -121,6 +126,8 @@ pub struct ServeConfig {
     pub rate_limit_token_per_s: f64,
     /// How long an idempotency key is remembered, seconds.
     pub idempotency_ttl_s: f64,
+    /// Refusals of one source audited one row each per minute (the rest counted).
+    pub audit_refusals_per_source: u32,
 }
 
 impl Default for ServeConfig {
@@ -139,6 +146,7 @@ impl Default for ServeConfig {
             rate_limit_anonymous_per_s: DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S,
             rate_limit_token_per_s: DEFAULT_RATE_LIMIT_TOKEN_PER_S,
             idempotency_ttl_s: DEFAULT_IDEMPOTENCY_TTL_S,
+            audit_refusals_per_source: crate::store::audit_queue::IMMEDIATE_PER_SOURCE,
         }
     }
 }
@@ -332,6 +340,12 @@ impl ServeConfig {
             rate_limit_anonymous_per_s,
             rate_limit_token_per_s,
             idempotency_ttl_s,
+            audit_refusals_per_source: pick(
+                args.audit_refusals_per_source,
+                file.audit_refusals_per_source,
+                crate::store::audit_queue::IMMEDIATE_PER_SOURCE,
+            )
+            .0,
         })
     }
 }

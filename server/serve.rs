@@ -159,6 +159,10 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         },
         recorder_stop_rx,
     )?;
+    let audit_queue = crate::store::audit_queue::AuditQueue::start_with(
+        store.clone(),
+        config.audit_refusals_per_source,
+    );
     let publisher = runtime.spawn_joint_publisher();
     let runner = runtime.spawn_job_runner(store.clone());
     let state = AppState {
@@ -174,6 +178,13 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             crate::record::sessions::MAX_SESSIONS,
             crate::record::sessions::IDLE_TIMEOUT,
         ),
+        tokens: api::tokens::TokenCache::start(&store)?,
+        audit: audit_queue.clone(),
+        limits: std::sync::Arc::new(api::Limits::new(
+            config.rate_limit_anonymous_per_s,
+            config.rate_limit_token_per_s,
+        )),
+        idempotency_ttl_ms: (config.idempotency_ttl_s * 1000.0) as i64,
     };
     let lease_watcher = api::lease::spawn_watcher(state.clone());
     let shutdown_runtime = state.runtime.clone();
@@ -197,9 +208,12 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
                 "shutting down: no new connections, finishing requests in flight"
             );
         };
-        let served = axum::serve(listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await;
+        let served = axum::serve(
+            listener,
+            app.into_make_service_with_connect_info::<SocketAddr>(),
+        )
+        .with_graceful_shutdown(shutdown)
+        .await;
         publisher.abort();
         runner.abort();
         lease_watcher.abort();
@@ -214,6 +228,14 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         }
         let served_ok = served.is_ok();
         let stopped = tokio::task::spawn_blocking(move || {
+            // Every audit entry still in memory is written before the database closes.
+            let unwritten = audit_queue.shutdown(std::time::Duration::from_secs(10));
+            if unwritten > 0 {
+                tracing::error!(
+                    unwritten,
+                    "audit entries could not be written before shutdown (logged above)"
+                );
+            }
             if let Some(id) = running {
                 task_store.with_conn(|c| {
                     jobs::finish(

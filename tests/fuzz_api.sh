@@ -47,7 +47,10 @@ new_token() {
 }
 token="$(new_token admin)"
 viewer_token="$(new_token viewer)"
+# The rate limits are lifted: the fuzzer checks every answer against the document, and the
+# limits (429) are tested on their own in tests/faults.
 RUST_LOG=warn "$bin" serve --addr 127.0.0.1:0 --db "$work/fuzz.db" --sim-speed 100 \
+  --rate-limit-token-per-s 100000 --rate-limit-anonymous-per-s 100000 \
   >"$work/serve.out" 2>"$work/serve.err" &
 server_pid=$!
 url=""

@@ -312,6 +312,10 @@ async fn fixture(dir: &tempfile::TempDir, lease_held: bool) -> Fixture {
         lease_timeout_s: 600.0,
         scheduler_needs_acceptance: true,
         record: Default::default(),
+        // Every refusal of the matrix is checked for its own audit row.
+        audit_refusals_per_source: 100_000,
+        rate_limit_anonymous_per_s: 100_000.0,
+        rate_limit_token_per_s: 100_000.0,
         ..ServeConfig::default()
     };
     let server = tubedock::serve::start(&config, false).await.unwrap();

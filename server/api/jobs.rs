@@ -23,7 +23,6 @@ use super::auth::{Caller, refuse};
 use super::lease;
 use super::openapi::ErrorBody;
 use super::{ApiError, ApiJson, AppState};
-use crate::store::audit::{self, AuditEntry};
 use crate::store::jobs::{self, EventRow, JobQuery, JobRow};
 use crate::store::tokens::Role;
 
@@ -118,23 +117,16 @@ pub(crate) async fn audit_ok(
     target: String,
     details: Value,
 ) -> Result<(), ApiError> {
-    let actor = caller.actor();
-    let action = action.to_string();
-    state
-        .store
-        .call(move |c| {
-            audit::record(
-                c,
-                &AuditEntry {
-                    actor: &actor,
-                    action: &action,
-                    target: Some(&target),
-                    outcome: "ok",
-                    details,
-                },
-            )
-        })
-        .await?;
+    super::auth::record_audit(
+        state,
+        caller.actor(),
+        action,
+        Some(target),
+        "ok",
+        details,
+        "an accepted call",
+    )
+    .await;
     Ok(())
 }
 
@@ -155,7 +147,7 @@ pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, mess
     tag = "jobs",
     request_body = Submit,
     params(("Idempotency-Key" = Option<String>, Header,
-        description = "1 to 200 visible ASCII characters: a retry with the same key returns the first job")),
+        description = "1 to 200 visible ASCII characters: a retry with the same key (the same caller, kind and params, within the server's idempotency_ttl_s) returns the first job; the same key with another body is refused 422")),
     responses(
         (status = 202, description = "Accepted: the job, queued or waiting for acceptance", body = JobRow),
         (status = 400, description = "Malformed JSON or a bad Idempotency-Key", body = ErrorBody),
@@ -164,7 +156,8 @@ pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, mess
         (status = 409, description = "The control lease is held by someone else (or, for a scheduler without acceptance, by nobody)", body = ErrorBody),
         (status = 413, description = "Body over 1 MiB", body = ErrorBody),
         (status = 415, description = "Body not JSON", body = ErrorBody),
-        (status = 422, description = "Unknown kind, unknown field, wrong type or value out of range, named", body = ErrorBody),
+        (status = 422, description = "Unknown kind, unknown field, wrong type or value out of range, named; or an Idempotency-Key reused with another body", body = ErrorBody),
+        (status = 429, description = "Too many requests from this token (Retry-After says when to retry)", body = ErrorBody),
     )
 )]
 async fn submit(
@@ -208,11 +201,41 @@ async fn submit(
         ),
         None => None,
     };
+    // Keys are the caller's own (token names cannot hold ':'), and stand for one request.
+    let key = key.map(|k| format!("{}:{k}", caller.name));
+    let fingerprint = key
+        .as_ref()
+        .map(|_| crate::store::tokens::hash_token(&format!("{}\n{}", req.kind, params)));
     // A retry returns the first job, whatever the lease says now.
-    if let Some(k) = key.clone()
-        && let Some(first) = state.store.call(move |c| jobs::find_by_key(c, &k)).await?
-    {
-        return Ok((StatusCode::ACCEPTED, Json(first)));
+    if let Some(k) = key.clone() {
+        let ttl_ms = state.idempotency_ttl_ms;
+        let found = state
+            .store
+            .call(move |c| {
+                let found = jobs::find_keyed(c, &k)?;
+                match found {
+                    Some(f) if crate::store::now_ms() - f.created_ms > ttl_ms => {
+                        jobs::expire_key(c, &k)?;
+                        Ok(None)
+                    }
+                    other => Ok(other),
+                }
+            })
+            .await?;
+        if let Some(first) = found {
+            if first.fingerprint != fingerprint {
+                let e = ApiError::new(
+                    StatusCode::UNPROCESSABLE_ENTITY,
+                    "idempotency_key_reused",
+                    format!(
+                        "this Idempotency-Key was used for another request (job {}); a retry must repeat the same kind and params, a new request needs a new key",
+                        first.job.id
+                    ),
+                );
+                return Err(refuse(&state, caller.actor(), "job.submit", e).await);
+            }
+            return Ok((StatusCode::ACCEPTED, Json(first.job)));
+        }
     }
     let gate = state.lease.gate().await;
     let first_state = if caller.role == Role::Scheduler {
@@ -255,6 +278,7 @@ async fn submit(
                     params: &p,
                     submitted_by: &who,
                     idempotency_key: key.as_deref(),
+                    idempotency_fingerprint: fingerprint.as_deref(),
                     scenario_seed: None,
                     state: first_state,
                 },
@@ -593,16 +617,17 @@ async fn estop(
     caller
         .require(&state, Role::Operator, "estop", "press e-stop")
         .await?;
+    // The stop owns nothing it can wait on: the arm stops from memory, the audit row is
+    // queued (written when the database takes it, never lost) and not waited for.
     let job = state.runtime.current_job();
     state.runtime.estop(&caller.name);
-    audit_ok(
+    super::auth::audit_later(
         &state,
-        &caller,
+        &caller.actor(),
         "estop",
-        "arm".into(),
+        Some("arm"),
         json!({"running_job": job}),
-    )
-    .await?;
+    );
     Ok(Json(EstopPressed {
         estop: "latched".into(),
         by: caller.name,
@@ -680,7 +705,7 @@ pub struct AnswerResult {
         (status = 400, description = "The id is not an integer, or the body is not JSON", body = ErrorBody),
         (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
         (status = 403, description = "Below the operator role", body = ErrorBody),
-        (status = 409, description = "The job has no open prompt", body = ErrorBody),
+        (status = 409, description = "The job has no open prompt, or the caller does not hold the control lease", body = ErrorBody),
         (status = 413, description = "The body is too large", body = ErrorBody),
         (status = 415, description = "The body is not JSON", body = ErrorBody),
         (status = 422, description = "A field of the wrong type, missing or unknown", body = ErrorBody),
@@ -702,6 +727,25 @@ async fn answer(
             "answer a job's prompt",
         )
         .await?;
+    // An answer moves the arm (or makes a calibration active): only the lease holder's.
+    {
+        let _gate = state.lease.gate().await;
+        lease::expire_due(&state).await;
+    }
+    let holder = state.lease.lock().holder().map(|h| h.name.clone());
+    if holder.as_deref() != Some(caller.name.as_str()) {
+        let message = match holder {
+            Some(h) => format!(
+                "job {id}'s prompt is answered by the control lease's holder ({h}), not {}",
+                caller.name
+            ),
+            None => format!(
+                "job {id}'s prompt is answered by the control lease's holder, and nobody holds it: take the lease first (POST /api/v1/lease)"
+            ),
+        };
+        let e = ApiError::new(StatusCode::CONFLICT, "lease_held", message);
+        return Err(refuse(&state, caller.actor(), "job.answer", e).await);
+    }
     if !state.runtime.answer_prompt(id, a.accept, &caller.name) {
         let e = ApiError::new(
             StatusCode::CONFLICT,

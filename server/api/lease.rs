@@ -364,7 +364,16 @@ pub struct Ended {
 /// `reason`. Call with the gate held.
 pub async fn end_lease(state: &AppState, holder: &Holder, reason: &str) -> Ended {
     let mut ended = Ended::default();
+    // The stop first, from memory: the running job's arm stops before anything is written.
     for &id in &holder.jobs {
+        if state.runtime.abort(id, format!("stopped: {reason}")) {
+            ended.stopped = Some(id);
+        }
+    }
+    for &id in &holder.jobs {
+        if ended.stopped == Some(id) {
+            continue;
+        }
         let why = reason.to_string();
         let cancelled = state
             .store
@@ -681,11 +690,32 @@ async fn release(
     }))
 }
 
+/// Ends the lease of `name` at once because its token was revoked (its jobs stopped and
+/// cancelled, audited `lease.revoked`). Call with the gate held.
+async fn revoke_holder(state: &AppState, name: &str) {
+    let holder = state.lease.lock().release(name).ok().flatten();
+    let Some(holder) = holder else {
+        return;
+    };
+    let reason = format!("the token of {name}, who held the control lease, was revoked");
+    let ended = end_lease(state, &holder, &reason).await;
+    tracing::warn!(holder = %name, stopped = ?ended.stopped, "control lease ended: its token was revoked");
+    audit_as(
+        state,
+        Actor::system(),
+        "lease.revoked",
+        json!({"holder": name, "cancelled": ended.cancelled, "stopped": ended.stopped}),
+    )
+    .await;
+    publish(state, "revoked", "system");
+}
+
 /// Expires the lease when its holder has been gone for the timeout, and forgets jobs as they
 /// finish. One task per server, for as long as it runs.
 pub fn spawn_watcher(state: AppState) -> tokio::task::JoinHandle<()> {
     tokio::spawn(async move {
         let mut rx = state.runtime.hub.subscribe();
+        let mut tokens = state.tokens.changes();
         let tick = (state.lease.lock().timeout() / 10)
             .clamp(Duration::from_millis(10), Duration::from_millis(250));
         let mut interval = tokio::time::interval(tick);
@@ -696,6 +726,18 @@ pub fn spawn_watcher(state: AppState) -> tokio::task::JoinHandle<()> {
                     if state.lease.lock().expires_in(Instant::now()) == Some(Duration::ZERO) {
                         let _gate = state.lease.gate().await;
                         expire_due(&state).await;
+                    }
+                }
+                changed = tokens.changed() => {
+                    if changed.is_err() {
+                        continue;
+                    }
+                    let holder = state.lease.lock().holder().map(|h| h.name.clone());
+                    if let Some(name) = holder
+                        && !state.tokens.is_active(&name)
+                    {
+                        let _gate = state.lease.gate().await;
+                        revoke_holder(&state, &name).await;
                     }
                 }
                 message = rx.recv() => match message {

@@ -11,12 +11,14 @@ pub mod error;
 pub mod health;
 pub mod jobs;
 pub mod lease;
+pub mod limits;
 pub mod model;
 pub mod openapi;
 pub mod recordings;
 pub mod scene;
 pub mod static_files;
 pub mod stream;
+pub mod tokens;
 
 use std::time::Instant;
 
@@ -46,7 +48,36 @@ pub struct AppState {
     pub scheduler_needs_acceptance: bool,
     /// Recordings opened for replay in the browser (see `record::sessions`).
     pub replays: std::sync::Arc<crate::record::sessions::ReplaySessions>,
+    /// The tokens the server honours, in memory (authentication never waits on the database).
+    pub tokens: std::sync::Arc<tokens::TokenCache>,
+    /// The audit writer: entries queued in memory, written in order, never lost.
+    pub audit: crate::store::audit_queue::AuditQueue,
+    /// Rate limits per source (without a valid token) and per token.
+    pub limits: std::sync::Arc<Limits>,
+    /// How long an idempotency key is remembered, ms.
+    pub idempotency_ttl_ms: i64,
 }
+
+/// The server's rate limits.
+#[derive(Debug)]
+pub struct Limits {
+    /// Per source address, for calls without a valid token.
+    pub anonymous: limits::RateLimiter,
+    /// Per token name, every call but the e-stop.
+    pub per_token: limits::RateLimiter,
+}
+
+impl Limits {
+    pub fn new(anonymous_per_s: f64, per_token_per_s: f64) -> Limits {
+        Limits {
+            anonymous: limits::RateLimiter::new(anonymous_per_s),
+            per_token: limits::RateLimiter::new(per_token_per_s),
+        }
+    }
+}
+
+/// Longest request path (with its query) accepted, bytes; longer is answered 414.
+pub const MAX_URI_BYTES: usize = 8192;
 
 /// Every `/api/v1` route, each with its OpenAPI description (see [`openapi`]).
 pub fn api_router() -> utoipa_axum::router::OpenApiRouter<AppState> {
@@ -71,12 +102,53 @@ pub fn app(state: AppState) -> Router {
     api.fallback(fallback)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(axum::middleware::from_fn_with_state(
+            state.clone(),
+            refuse_long_uris,
+        ))
         .layer(
             TraceLayer::new_for_http()
                 .make_span_with(DefaultMakeSpan::new().level(Level::INFO))
                 .on_response(DefaultOnResponse::new().level(Level::INFO)),
         )
         .with_state(state)
+}
+
+/// Answers 414 to a request whose path and query exceed [`MAX_URI_BYTES`] (audited, bounded
+/// like every refusal), before any route sees it.
+async fn refuse_long_uris(
+    axum::extract::State(state): axum::extract::State<AppState>,
+    request: axum::extract::Request,
+    next: axum::middleware::Next,
+) -> axum::response::Response {
+    use axum::response::IntoResponse;
+    let len = request
+        .uri()
+        .path_and_query()
+        .map(|p| p.as_str().len())
+        .unwrap_or(0);
+    if len <= MAX_URI_BYTES {
+        return next.run(request).await;
+    }
+    let source = request
+        .extensions()
+        .get::<axum::extract::ConnectInfo<std::net::SocketAddr>>()
+        .map(|c| c.0.ip().to_string())
+        .unwrap_or_else(|| "unknown".into());
+    let action = format!("{} {}", request.method(), request.uri().path());
+    let anonymous = crate::store::audit::Actor {
+        name: "anonymous".into(),
+        role: None,
+    };
+    auth::audit_refusal(&state, &source, anonymous, &action, "414 uri_too_long").await;
+    ApiError::new(
+        axum::http::StatusCode::URI_TOO_LONG,
+        "uri_too_long",
+        format!(
+            "the request's path and query are {len} bytes; at most {MAX_URI_BYTES} are accepted"
+        ),
+    )
+    .into_response()
 }
 
 async fn method_not_allowed(

@@ -68,7 +68,7 @@ pub(super) async fn authenticate(
         _ => None,
     };
     let caller = match token {
-        Some(t) => super::auth::verify_token(state, t).await.ok().flatten(),
+        Some(t) => super::auth::verify_token(state, &t).await,
         None => None,
     };
     if caller.is_none() {
@@ -76,8 +76,14 @@ pub(super) async fn authenticate(
             name: "anonymous".into(),
             role: None,
         };
-        super::auth::audit_refusal(state, anonymous, "GET /api/v1/stream", "401 no valid token")
-            .await;
+        super::auth::audit_refusal(
+            state,
+            "stream",
+            anonymous,
+            "GET /api/v1/stream",
+            "401 no valid token",
+        )
+        .await;
         let refusal = serde_json::json!({"type": "error", "error": {"code": "unauthorized",
             "message": "send {\"type\":\"auth\",\"token\":\"...\"} first with a valid token"}});
         let _ = socket.send(Message::Text(refusal.to_string().into())).await;
@@ -97,11 +103,16 @@ async fn serve_client(mut socket: WebSocket, state: AppState) {
     };
     // While this stream is open it is its token's connection (it keeps a lease alive).
     let _presence = state.lease.presence(&caller.name);
-    stream_runtime(socket, state.runtime.clone(), std::future::pending()).await;
+    // A revoked token's stream closes at once (the token view announces it within 200 ms).
+    let tokens = state.tokens.clone();
+    let name = caller.name.clone();
+    let revoked = async move { tokens.revoked(&name).await };
+    stream_runtime(socket, state.runtime.clone(), revoked).await;
 }
 
 /// The stream after authentication: `runtime`'s snapshot, then its hub's messages, until the
-/// client leaves or `stop` resolves (then closed with 1001, going away). A replay session
+/// client leaves or `stop` resolves (then closed with 1001, going away: a replay session
+/// ended, or the stream's token was revoked). A replay session
 /// streams its own cell through this too.
 pub(super) async fn stream_runtime(
     mut socket: WebSocket,

@@ -485,6 +485,13 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         scheduler_needs_acceptance: true,
         // A replay server opens no replay sessions of its own (its POSTs are refused).
         replays: super::sessions::ReplaySessions::new(0, Duration::from_secs(1)),
+        tokens: crate::api::tokens::TokenCache::start(&store)?,
+        audit: crate::store::audit_queue::AuditQueue::start(store.clone()),
+        limits: Arc::new(crate::api::Limits::new(
+            crate::config::DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S,
+            crate::config::DEFAULT_RATE_LIMIT_TOKEN_PER_S,
+        )),
+        idempotency_ttl_ms: 0,
     };
     let replay_routes = Router::new()
         .route("/api/v1/replay", get(get_status).post(post_control))

@@ -66,10 +66,15 @@ pub struct AuditRow {
 
 /// Appends an entry; returns its id.
 pub fn record(conn: &Connection, entry: &AuditEntry<'_>) -> Result<i64, StoreError> {
+    record_at(conn, entry, now_ms())
+}
+
+/// Appends an entry that happened at `t_ms` (the audit writer's queued entries); returns its id.
+pub fn record_at(conn: &Connection, entry: &AuditEntry<'_>, t_ms: i64) -> Result<i64, StoreError> {
     conn.execute(
         "INSERT INTO audit_log (t_ms, actor, role, action, target, outcome, details) VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
         params![
-            now_ms(),
+            t_ms,
             entry.actor.name,
             entry.actor.role,
             entry.action,

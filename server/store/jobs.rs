@@ -97,6 +97,7 @@ pub fn insert(
             params,
             submitted_by,
             idempotency_key,
+            idempotency_fingerprint: None,
             scenario_seed,
             state: "queued",
         },
@@ -110,6 +111,8 @@ pub struct NewJob<'a> {
     pub params: &'a serde_json::Value,
     pub submitted_by: &'a str,
     pub idempotency_key: Option<&'a str>,
+    /// What the key stands for (the request's hash), compared when the key is reused.
+    pub idempotency_fingerprint: Option<&'a str>,
     pub scenario_seed: Option<i64>,
     /// `queued`, or `waiting_for_operator` (a scheduler's job waiting for acceptance).
     pub state: &'a str,
@@ -124,8 +127,8 @@ pub fn insert_in_state(conn: &Connection, job: &NewJob<'_>) -> Result<(JobRow, b
         return Ok((existing, false));
     }
     conn.execute(
-        "INSERT INTO jobs (kind, state, params, submitted_by, idempotency_key, scenario_seed, created_ms)
-         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7)",
+        "INSERT INTO jobs (kind, state, params, submitted_by, idempotency_key, scenario_seed, created_ms, idempotency_fingerprint)
+         VALUES (?1, ?2, ?3, ?4, ?5, ?6, ?7, ?8)",
         params![
             job.kind,
             job.state,
@@ -133,7 +136,8 @@ pub fn insert_in_state(conn: &Connection, job: &NewJob<'_>) -> Result<(JobRow, b
             job.submitted_by,
             job.idempotency_key,
             job.scenario_seed,
-            now_ms()
+            now_ms(),
+            job.idempotency_fingerprint
         ],
     )?;
     let id = conn.last_insert_rowid();
@@ -141,6 +145,41 @@ pub fn insert_in_state(conn: &Connection, job: &NewJob<'_>) -> Result<(JobRow, b
         get(conn, id)?.ok_or_else(|| StoreError::Worker("job vanished".into()))?,
         true,
     ))
+}
+
+/// A stored idempotency key: the job it returned, what it stood for, when it was used first.
+#[derive(Debug, Clone)]
+pub struct KeyedJob {
+    pub job: JobRow,
+    pub fingerprint: Option<String>,
+    pub created_ms: i64,
+}
+
+/// The job stored under an idempotency key, with the key's fingerprint and age.
+pub fn find_keyed(conn: &Connection, key: &str) -> Result<Option<KeyedJob>, StoreError> {
+    let sql = format!(
+        "SELECT {}, idempotency_fingerprint, created_ms FROM jobs WHERE idempotency_key = ?1",
+        columns()
+    );
+    let n = 13; // the columns() count
+    Ok(conn
+        .query_row(&sql, [key], |r| {
+            Ok(KeyedJob {
+                job: row(r)?,
+                fingerprint: r.get(n)?,
+                created_ms: r.get(n + 1)?,
+            })
+        })
+        .optional()?)
+}
+
+/// Forgets an idempotency key (it expired): the job stays, the key can be used again.
+pub fn expire_key(conn: &Connection, key: &str) -> Result<(), StoreError> {
+    conn.execute(
+        "UPDATE jobs SET idempotency_key = NULL WHERE idempotency_key = ?1",
+        [key],
+    )?;
+    Ok(())
 }
 
 /// The job submitted with this idempotency key.

@@ -9,6 +9,7 @@
 //! instead of being migrated.
 
 pub mod audit;
+pub mod audit_queue;
 pub mod calibrations;
 pub mod jobs;
 pub mod models;
@@ -32,6 +33,11 @@ const MIGRATIONS: &[(&str, &str)] = &[
     (
         "0002_recordings",
         include_str!("../../migrations/0002_recordings.sql"),
+    ),
+    // 0003 is the audit chain (another branch); this slot is filled when it lands.
+    (
+        "0004_idempotency_scope",
+        include_str!("../../migrations/0004_idempotency_scope.sql"),
     ),
 ];
 

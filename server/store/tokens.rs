@@ -146,6 +146,61 @@ pub fn verify(conn: &Connection, token: &str) -> Result<Option<(String, Role)>, 
     }
 }
 
+/// An active (not revoked) token as the server's in-memory view holds it.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ActiveToken {
+    pub name: String,
+    pub role: Role,
+    /// The SHA-256 of the token, hex (what is stored; never the token).
+    pub token_hash: String,
+}
+
+/// Every active token, for the server's in-memory view (a row with an unknown role is left
+/// out and logged: it cannot be honoured).
+pub fn load_active(conn: &Connection) -> Result<Vec<ActiveToken>, StoreError> {
+    let mut stmt = conn.prepare(
+        "SELECT name, role, token_hash FROM api_tokens WHERE revoked_ms IS NULL ORDER BY id",
+    )?;
+    let rows = stmt.query_map([], |r| {
+        Ok((
+            r.get::<_, String>(0)?,
+            r.get::<_, String>(1)?,
+            r.get::<_, String>(2)?,
+        ))
+    })?;
+    let mut out = Vec::new();
+    for row in rows {
+        let (name, role, token_hash) = row?;
+        match Role::parse(&role) {
+            Some(role) => out.push(ActiveToken {
+                name,
+                role,
+                token_hash,
+            }),
+            None => {
+                tracing::warn!(token = %name, role = %role, "a token with an unknown role is not honoured")
+            }
+        }
+    }
+    Ok(out)
+}
+
+/// Writes the last-use times the server collected in memory (`(name, ms)`), in one
+/// transaction; a time never moves back.
+pub fn record_usage(conn: &Connection, used: &[(String, i64)]) -> Result<(), StoreError> {
+    let tx = conn.unchecked_transaction()?;
+    {
+        let mut stmt = tx.prepare(
+            "UPDATE api_tokens SET last_used_ms = max(coalesce(last_used_ms, 0), ?1) WHERE name = ?2",
+        )?;
+        for (name, ms) in used {
+            stmt.execute(params![ms, name])?;
+        }
+    }
+    tx.commit()?;
+    Ok(())
+}
+
 /// Revokes a token by name.
 pub fn revoke(conn: &Connection, name: &str) -> Result<(), TokenError> {
     let n = conn
