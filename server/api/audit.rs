@@ -139,7 +139,7 @@ async fn list(
         return Err(invalid(format!("limit: must be 1..1000 (got {limit})")));
     }
     let query = query(&filter, q.cursor, limit);
-    let entries = state.store.call(move |c| audit::query(c, &query)).await?;
+    let entries = state.store.read(move |c| audit::query(c, &query)).await?;
     let next_cursor = (entries.len() == limit)
         .then(|| entries.last().map(|r| r.id))
         .flatten();
@@ -262,7 +262,7 @@ async fn export(
     let Query(q) = q?;
     let filter = filter_of(q.action, q.actor, q.since_ms, q.until_ms, q.refused)?;
     let format = q.format.unwrap_or_default();
-    let end = state.store.call(audit::last_id).await?;
+    let end = state.store.read(audit::last_id).await?;
     let store = state.store.clone();
     // (cursor, header sent, finished)
     let pages = futures_util::stream::unfold(
@@ -279,7 +279,7 @@ async fn export(
                 }
                 let mut query = query(&filter, cursor, EXPORT_PAGE);
                 query.up_to_id = Some(end);
-                let rows = match store.call(move |c| audit::query(c, &query)).await {
+                let rows = match store.read(move |c| audit::query(c, &query)).await {
                     Ok(rows) => rows,
                     Err(e) => {
                         // The status is sent already: end the body short, and say why in the log.

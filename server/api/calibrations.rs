@@ -41,7 +41,7 @@ async fn list(
     _caller: Caller,
     State(state): State<AppState>,
 ) -> Result<Json<JsonObject>, ApiError> {
-    let rows = state.store.call(calibrations::list).await?;
+    let rows = state.store.read(calibrations::list).await?;
     let items: Vec<Value> = rows.iter().map(|r| r.to_json(false)).collect();
     Ok(Json(JsonObject(json!({"items": items}))))
 }
@@ -66,7 +66,7 @@ async fn show(
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
 ) -> Result<Json<JsonObject>, ApiError> {
     let Path(id) = id?;
-    match state.store.call(move |c| calibrations::get(c, id)).await? {
+    match state.store.read(move |c| calibrations::get(c, id)).await? {
         Some(r) => Ok(Json(JsonObject(r.to_json(true)))),
         None => Err(ApiError::not_found(format!("no calibration {id}"))),
     }
@@ -110,7 +110,7 @@ async fn activate(
         );
         return Err(refuse(&state, caller.actor(), "calibration.activate", e).await);
     }
-    let Some(row) = state.store.call(move |c| calibrations::get(c, id)).await? else {
+    let Some(row) = state.store.read(move |c| calibrations::get(c, id)).await? else {
         return Err(ApiError::not_found(format!("no calibration {id}")));
     };
     let camera = crate::docking::procedure::CameraCalibration::from_stored(id, &row.params)

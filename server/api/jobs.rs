@@ -266,47 +266,54 @@ async fn submit(
         }
         "queued"
     };
+    // The job, its first event and its audit row in one transaction: one trip to the
+    // database, and nothing half-applied.
     let (kind, who) = (req.kind.clone(), caller.name.clone());
-    let p = params.clone();
+    let actor = caller.actor();
+    let waiting_message = "waiting for an operator holding the control lease to accept it";
     let (job, created) = state
         .store
         .call(move |c| {
-            jobs::insert_in_state(
-                c,
+            let tx = c.unchecked_transaction()?;
+            let (job, created) = jobs::insert_in_state(
+                &tx,
                 &jobs::NewJob {
                     kind: &kind,
-                    params: &p,
+                    params: &params,
                     submitted_by: &who,
                     idempotency_key: key.as_deref(),
                     idempotency_fingerprint: fingerprint.as_deref(),
                     scenario_seed: None,
                     state: first_state,
                 },
-            )
+            )?;
+            if created {
+                crate::store::audit::record(
+                    &tx,
+                    &crate::store::audit::AuditEntry {
+                        actor: &actor,
+                        action: "job.submit",
+                        target: Some(&format!("job/{}", job.id)),
+                        outcome: "ok",
+                        details: json!({"kind": job.kind, "params": params, "state": job.state}),
+                    },
+                )?;
+                if job.state != "queued" {
+                    jobs::add_event(&tx, job.id, "submitted", waiting_message, &json!({}))?;
+                }
+            }
+            tx.commit().map_err(crate::store::StoreError::from)?;
+            Ok((job, created))
         })
         .await?;
     if created {
-        audit_ok(
-            &state,
-            &caller,
-            "job.submit",
-            format!("job/{}", job.id),
-            json!({"kind": job.kind, "params": params, "state": job.state}),
-        )
-        .await?;
         if job.state == "queued" {
             if lease::moves_arm(&job.kind) {
                 state.lease.lock().add_job(job.id);
             }
             state.runtime.enqueue(job.id);
         } else {
-            let message = "waiting for an operator holding the control lease to accept it";
-            let id = job.id;
-            state
-                .store
-                .call(move |c| jobs::add_event(c, id, "submitted", message, &json!({})))
-                .await?;
-            publish_job_event(&state, &job, "submitted", Some(message));
+            publish_job_event(&state, &job, "submitted", Some(waiting_message));
         }
     }
     drop(gate);
@@ -388,7 +395,7 @@ async fn list(
         before_id: q.cursor,
         limit,
     };
-    let rows = state.store.call(move |c| jobs::list(c, &query)).await?;
+    let rows = state.store.read(move |c| jobs::list(c, &query)).await?;
     let next = (rows.len() == limit)
         .then(|| rows.last().map(|r| r.id))
         .flatten();
@@ -420,7 +427,7 @@ async fn show(
     let Path(id) = id?;
     let found = state
         .store
-        .call(move |c| Ok(jobs::get(c, id)?.map(|j| (j, jobs::events(c, id)))))
+        .read(move |c| Ok(jobs::get(c, id)?.map(|j| (j, jobs::events(c, id)))))
         .await?;
     let Some((job, events)) = found else {
         return Err(ApiError::not_found(format!("no job {id}")));

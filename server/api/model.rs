@@ -222,7 +222,7 @@ async fn versions(
     let limit = page_limit(q.limit)?;
     let rows = state
         .store
-        .call(move |c| models::list(c, q.cursor, limit))
+        .read(move |c| models::list(c, q.cursor, limit))
         .await?;
     let next = (rows.len() == limit)
         .then(|| rows.last().map(|r| r.version))
@@ -383,7 +383,7 @@ async fn hole(
     // The versions whose change named this hole.
     let history = state
         .store
-        .call(move |c| {
+        .read(move |c| {
             let all = models::list(c, None, 100_000)?;
             Ok(all
                 .into_iter()

@@ -111,7 +111,7 @@ async fn list(
         before_id: q.cursor,
         limit,
     };
-    let rows = state.store.call(move |c| catalog::list(c, &query)).await?;
+    let rows = state.store.read(move |c| catalog::list(c, &query)).await?;
     let next = (rows.len() == limit)
         .then(|| rows.last().map(|r| r.id))
         .flatten();
@@ -124,7 +124,7 @@ async fn list(
 async fn find(state: &AppState, id: i64) -> Result<RecordingRow, ApiError> {
     state
         .store
-        .call(move |c| catalog::get(c, id))
+        .read(move |c| catalog::get(c, id))
         .await?
         .ok_or_else(|| ApiError::not_found(format!("no recording {id}")))
 }

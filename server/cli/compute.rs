@@ -118,6 +118,18 @@ pub enum BenchCommand {
     Record(super::recording::BenchRecordArgs),
     /// Seek times in a one-hour recording, through the summary and without one.
     Seek(super::recording::BenchSeekArgs),
+    /// Job submission under REST load: CLIENTS readers at RATE_PER_CLIENT reads/s each (0: as
+    /// fast as they are answered), one job submitted every 50 ms; latency of both.
+    Load {
+        #[arg(long, default_value_t = 200)]
+        clients: usize,
+        #[arg(long, default_value_t = 10.0)]
+        rate_per_client: f64,
+        #[arg(long, default_value_t = 20.0)]
+        seconds: f64,
+        #[arg(long)]
+        json: bool,
+    },
     /// Hole detection on simulator images with known truth (or the detector's own synthetic
     /// generator with --synthetic).
     Vision {
@@ -265,6 +277,23 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
     match cmd {
         BenchCommand::Record(args) => super::recording::bench(args)?,
         BenchCommand::Seek(args) => super::recording::bench_seek(args)?,
+        BenchCommand::Load {
+            clients,
+            rate_per_client,
+            seconds,
+            json,
+        } => {
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .enable_all()
+                .build()?;
+            let report =
+                runtime.block_on(tools::load::bench_load(clients, rate_per_client, seconds))?;
+            if json {
+                println!("{}", serde_json::to_string_pretty(&report)?);
+            } else {
+                println!("{}", report.text());
+            }
+        }
         BenchCommand::Vision {
             images,
             seed,

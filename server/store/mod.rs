@@ -2,7 +2,8 @@
 //!
 //! The database is one file (WAL mode, foreign keys on, a busy timeout) owned by [`Store`],
 //! which serialises access to a single connection. Async callers use [`Store::call`], which
-//! runs the closure on tokio's blocking pool so a query never stalls the runtime.
+//! runs the closure on tokio's blocking pool so a query never stalls the runtime; reads that
+//! need no write use [`Store::read`], on a small pool of read-only connections of their own.
 //!
 //! Schema versions: migration `N` (`migrations/000N_*.sql`) sets `PRAGMA user_version = N`;
 //! `PRAGMA application_id` marks the file as tubedock's, so a stranger's SQLite file is refused
@@ -82,6 +83,20 @@ pub fn known_schema_version() -> i64 {
 pub struct Store {
     conn: Arc<Mutex<Option<Connection>>>,
     path: PathBuf,
+    /// Read-only connections for [`Store::read`], so reads never queue behind writes.
+    readers: Arc<ReadPool>,
+}
+
+/// Most read-only connections a store opens.
+pub const READERS: usize = 4;
+
+struct ReadPool {
+    /// One permit per connection: a read waits here, parked, not on a blocking thread.
+    permits: tokio::sync::Semaphore,
+    idle: Mutex<Vec<Connection>>,
+    open: std::sync::atomic::AtomicUsize,
+    freed: std::sync::Condvar,
+    closed: std::sync::atomic::AtomicBool,
 }
 
 impl std::fmt::Debug for Store {
@@ -156,6 +171,13 @@ impl Store {
         Ok(Store {
             conn: Arc::new(Mutex::new(Some(conn))),
             path: path.to_path_buf(),
+            readers: Arc::new(ReadPool {
+                permits: tokio::sync::Semaphore::new(READERS),
+                idle: Mutex::new(Vec::new()),
+                open: Default::default(),
+                freed: Default::default(),
+                closed: Default::default(),
+            }),
         })
     }
 
@@ -191,6 +213,74 @@ impl Store {
             .map_err(|e| StoreError::Worker(e.to_string()))?
     }
 
+    /// Runs a read-only `f` on the blocking pool with one of up to [`READERS`] read-only
+    /// connections of its own (WAL mode: readers see the last commit and never wait for the
+    /// writer). For the API's reads, so that a page of jobs never queues behind a write.
+    pub async fn read<T: Send + 'static>(
+        &self,
+        f: impl FnOnce(&Connection) -> Result<T, StoreError> + Send + 'static,
+    ) -> Result<T, StoreError> {
+        let _permit = self
+            .readers
+            .permits
+            .acquire()
+            .await
+            .map_err(|e| StoreError::Worker(e.to_string()))?;
+        let store = self.clone();
+        tokio::task::spawn_blocking(move || store.with_reader(f))
+            .await
+            .map_err(|e| StoreError::Worker(e.to_string()))?
+    }
+
+    fn with_reader<T>(
+        &self,
+        f: impl FnOnce(&Connection) -> Result<T, StoreError>,
+    ) -> Result<T, StoreError> {
+        use std::sync::atomic::Ordering;
+        let pool = &self.readers;
+        if pool.closed.load(Ordering::SeqCst) {
+            return Err(StoreError::Worker("database is closed".into()));
+        }
+        let conn = {
+            let mut idle = pool.idle.lock().unwrap_or_else(|p| p.into_inner());
+            loop {
+                if let Some(c) = idle.pop() {
+                    break Some(c);
+                }
+                if pool.open.load(Ordering::SeqCst) < READERS {
+                    pool.open.fetch_add(1, Ordering::SeqCst);
+                    break None;
+                }
+                idle = pool.freed.wait(idle).unwrap_or_else(|p| p.into_inner());
+            }
+        };
+        let conn = match conn {
+            Some(c) => c,
+            None => {
+                let opened = Connection::open_with_flags(
+                    &self.path,
+                    OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+                )
+                .and_then(|c| c.busy_timeout(Duration::from_secs(5)).map(|_| c));
+                match opened {
+                    Ok(c) => c,
+                    Err(e) => {
+                        pool.open.fetch_sub(1, Ordering::SeqCst);
+                        pool.freed.notify_one();
+                        return Err(StoreError::Sql(e));
+                    }
+                }
+            }
+        };
+        let result = f(&conn);
+        pool.idle
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .push(conn);
+        pool.freed.notify_one();
+        result
+    }
+
     /// Checks the database answers (for the health endpoint).
     pub fn ping(&self) -> Result<(), StoreError> {
         self.with_conn(|c| {
@@ -206,6 +296,15 @@ impl Store {
             .conn
             .lock()
             .map_err(|_| StoreError::Worker("database lock poisoned".into()))?;
+        // The readers first, so the checkpoint can truncate the WAL.
+        self.readers
+            .closed
+            .store(true, std::sync::atomic::Ordering::SeqCst);
+        self.readers
+            .idle
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clear();
         if let Some(conn) = guard.take() {
             conn.execute_batch("PRAGMA wal_checkpoint(TRUNCATE);")?;
             conn.close().map_err(|(_, e)| StoreError::Sql(e))?;

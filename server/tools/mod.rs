@@ -3,6 +3,7 @@
 //! time things and read what they are handed; they print nothing (the binary does).
 
 pub mod calibration;
+pub mod load;
 pub mod plan;
 pub mod range;
 pub mod range_sim;
