@@ -78,6 +78,22 @@ pub struct ServeArgs {
     /// Seconds an `Idempotency-Key` is remembered for its caller [default: 86400].
     #[arg(long, env = "TUBEDOCK_IDEMPOTENCY_TTL_S", value_name = "S")]
     pub idempotency_ttl_s: Option<f64>,
+    // Degraded operation (docking::health).
+    /// Free space (bytes) below which the database's or the recordings' folder degrades the
+    /// server (`disk`); 0 turns the check off [default: 268435456].
+    #[arg(long, env = "TUBEDOCK_MIN_FREE_BYTES", value_name = "BYTES")]
+    pub min_free_bytes: Option<u64>,
+    /// Seconds between free-space checks [default: 5].
+    #[arg(long, env = "TUBEDOCK_FREE_SPACE_CHECK_S", value_name = "S")]
+    pub free_space_check_s: Option<f64>,
+    /// Whether new motion jobs are refused (503) while the run cannot be recorded or audited
+    /// [default: true].
+    #[arg(
+        long,
+        env = "TUBEDOCK_REFUSE_MOTION_WHEN_DEGRADED",
+        value_name = "true|false"
+    )]
+    pub refuse_motion_when_degraded: Option<bool>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -98,6 +114,10 @@ pub struct ConfigFile {
     pub rate_limit_anonymous_per_s: Option<f64>,
     pub rate_limit_token_per_s: Option<f64>,
     pub idempotency_ttl_s: Option<f64>,
+    // Degraded operation.
+    pub min_free_bytes: Option<u64>,
+    pub free_space_check_s: Option<f64>,
+    pub refuse_motion_when_degraded: Option<bool>,
 }
 
 /// The resolved configuration the server runs with.
@@ -121,6 +141,8 @@ pub struct ServeConfig {
     pub rate_limit_token_per_s: f64,
     /// How long an idempotency key is remembered, seconds.
     pub idempotency_ttl_s: f64,
+    /// Degraded operation: free-space threshold and check period, motion refused or not.
+    pub health: crate::docking::health::HealthConfig,
 }
 
 impl Default for ServeConfig {
@@ -139,6 +161,7 @@ impl Default for ServeConfig {
             rate_limit_anonymous_per_s: DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S,
             rate_limit_token_per_s: DEFAULT_RATE_LIMIT_TOKEN_PER_S,
             idempotency_ttl_s: DEFAULT_IDEMPOTENCY_TTL_S,
+            health: crate::docking::health::HealthConfig::default(),
         }
     }
 }
@@ -320,6 +343,30 @@ impl ServeConfig {
             1.0..=31_536_000.0,
             "seconds from 1 to 31536000 (a year)",
         )?;
+        // Degraded operation.
+        let health_defaults = crate::docking::health::HealthConfig::default();
+        let health = crate::docking::health::HealthConfig {
+            min_free_bytes: pick(
+                args.min_free_bytes,
+                file.min_free_bytes,
+                health_defaults.min_free_bytes,
+            )
+            .0,
+            free_space_check_s: ranged(
+                "free_space_check_s",
+                args.free_space_check_s,
+                file.free_space_check_s,
+                health_defaults.free_space_check_s,
+                0.05..=3600.0,
+                "seconds from 0.05 to 3600",
+            )?,
+            refuse_motion_when_degraded: pick(
+                args.refuse_motion_when_degraded,
+                file.refuse_motion_when_degraded,
+                health_defaults.refuse_motion_when_degraded,
+            )
+            .0,
+        };
         Ok(ServeConfig {
             addr,
             db,
@@ -332,6 +379,7 @@ impl ServeConfig {
             rate_limit_anonymous_per_s,
             rate_limit_token_per_s,
             idempotency_ttl_s,
+            health,
         })
     }
 }
@@ -412,6 +460,34 @@ mod tests {
             err.contains("lease_timeout_s") && err.contains("0.1"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn degraded_operation_settings_resolve_and_are_checked() {
+        let c = ServeConfig::resolve(&ServeArgs::default()).unwrap();
+        assert_eq!(c.health, crate::docking::health::HealthConfig::default());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(
+            &path,
+            "min_free_bytes = 0\nrefuse_motion_when_degraded = false\nfree_space_check_s = 1.5\n",
+        )
+        .unwrap();
+        let args = ServeArgs {
+            config: Some(path),
+            min_free_bytes: Some(1024),
+            ..Default::default()
+        };
+        let c = ServeConfig::resolve(&args).unwrap();
+        assert_eq!(c.health.min_free_bytes, 1024);
+        assert!(!c.health.refuse_motion_when_degraded);
+        assert_eq!(c.health.free_space_check_s, 1.5);
+        let bad = ServeArgs {
+            free_space_check_s: Some(0.0),
+            ..Default::default()
+        };
+        let err = ServeConfig::resolve(&bad).unwrap_err().to_string();
+        assert!(err.contains("free_space_check_s"), "{err}");
     }
 
     #[test]

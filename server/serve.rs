@@ -146,7 +146,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     let recorder = crate::record::spawn_recorder(
         runtime.clone(),
         store.clone(),
-        recordings_dir,
+        recordings_dir.clone(),
         config.record,
         crate::record::writer::RunInfo {
             version: env!("CARGO_PKG_VERSION").to_string(),
@@ -160,6 +160,18 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         recorder_stop_rx,
     )?;
     let publisher = runtime.spawn_joint_publisher();
+    // Degraded operation: the policy, free space watched, job writes the database refused
+    // retried (docking::health, docking::journal).
+    runtime
+        .health
+        .set_refuse_motion(config.health.refuse_motion_when_degraded);
+    let watched = vec![db_folder(&config.db), recordings_dir.clone()];
+    let free_space = crate::docking::health::spawn_free_space_watcher(
+        runtime.health.clone(),
+        watched,
+        config.health,
+    );
+    let reconciler = runtime.journal.spawn_reconciler(store.clone());
     let runner = runtime.spawn_job_runner(store.clone());
     let state = AppState {
         store: store.clone(),
@@ -203,6 +215,8 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         publisher.abort();
         runner.abort();
         lease_watcher.abort();
+        free_space.abort();
+        reconciler.abort();
         let _ = recorder_stop.send(());
         if recorder.await.is_err() {
             tracing::error!("the recorder task failed; its file may lack a summary");
@@ -213,7 +227,17 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             shutdown_runtime.hardware.arm.stop();
         }
         let served_ok = served.is_ok();
+        let journal = shutdown_runtime.journal.clone();
         let stopped = tokio::task::spawn_blocking(move || {
+            // Job writes the database refused earlier: a last try (what is still refused is
+            // lost; the next start marks such jobs interrupted).
+            let kept = journal.flush(&task_store);
+            if kept > 0 {
+                tracing::error!(
+                    kept,
+                    "job writes kept in memory could not be written before the database closed"
+                );
+            }
             if let Some(id) = running {
                 task_store.with_conn(|c| {
                     jobs::finish(
@@ -261,6 +285,14 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         stop: Some(stop_tx),
         task,
     })
+}
+
+/// The folder holding the database file (its free space is watched).
+fn db_folder(db: &std::path::Path) -> std::path::PathBuf {
+    db.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(|p| p.to_path_buf())
+        .unwrap_or_else(|| std::path::PathBuf::from("."))
 }
 
 /// Loads the scenario and starts the simulated cell (the only hardware for now).

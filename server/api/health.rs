@@ -1,4 +1,6 @@
-//! `GET /api/v1/health`: liveness, version, database and hardware state. No token needed.
+//! `GET /api/v1/health`: liveness, version, database and hardware state, and why the server is
+//! degraded (the runtime's [`crate::docking::health::Health`] reasons). No token needed; the
+//! answer is 200 while the server answers at all, degraded or not (a degraded server is up).
 
 use axum::Json;
 use axum::extract::State;
@@ -8,11 +10,19 @@ use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
 use super::AppState;
+use crate::docking::health::Reason;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Health {
-    /// `ok`, or `degraded` when the database does not answer.
+    /// `ok`, or `degraded` when the database does not answer or any reason is listed.
     pub status: &'static str,
+    /// Why it is degraded (empty when `ok`): `recording` (the recorder cannot write and
+    /// retries), `database` (job writes kept in memory until the database takes them), `disk`
+    /// (free space below `min_free_bytes`), `audit`, ...
+    pub reasons: Vec<Reason>,
+    /// Whether new motion jobs are refused now (a reason among `recording`, `audit`,
+    /// `database`, `disk` while `refuse_motion_when_degraded` is on).
+    pub motion_refused: bool,
     /// The server's version.
     pub version: &'static str,
     /// `ok` or `error`.
@@ -33,7 +43,7 @@ pub fn router() -> OpenApiRouter<AppState> {
     path = "/health",
     tag = "system",
     security(()),
-    responses((status = 200, description = "The server answers", body = Health))
+    responses((status = 200, description = "The server answers (`status` says whether it is degraded, and why)", body = Health))
 )]
 async fn health(State(state): State<AppState>) -> Json<Health> {
     let db = match state
@@ -48,8 +58,16 @@ async fn health(State(state): State<AppState>) -> Json<Health> {
             "error".to_string()
         }
     };
+    let health = &state.runtime.health;
+    let reasons = health.reasons();
     Json(Health {
-        status: if db == "ok" { "ok" } else { "degraded" },
+        status: if db == "ok" && reasons.is_empty() {
+            "ok"
+        } else {
+            "degraded"
+        },
+        reasons,
+        motion_refused: health.motion_refusal().is_some(),
         version: env!("CARGO_PKG_VERSION"),
         db,
         hardware: state.hardware,

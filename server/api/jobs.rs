@@ -73,6 +73,8 @@ pub struct JobList {
 pub struct JobDetail {
     #[serde(flatten)]
     pub job: JobRow,
+    /// In order; an event with id 0 happened but is not in the database yet (it refused the
+    /// write; it is kept in memory and written when the database takes writes again).
     pub events: Vec<EventRow>,
 }
 
@@ -165,6 +167,7 @@ pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, mess
         (status = 413, description = "Body over 1 MiB", body = ErrorBody),
         (status = 415, description = "Body not JSON", body = ErrorBody),
         (status = 422, description = "Unknown kind, unknown field, wrong type or value out of range, named", body = ErrorBody),
+        (status = 503, description = "`degraded`: a motion job while the run cannot be recorded or audited (the reasons named; `refuse_motion_when_degraded`)", body = ErrorBody),
     )
 )]
 async fn submit(
@@ -213,6 +216,18 @@ async fn submit(
         && let Some(first) = state.store.call(move |c| jobs::find_by_key(c, &k)).await?
     {
         return Ok((StatusCode::ACCEPTED, Json(first)));
+    }
+    // While the run cannot be recorded or audited, no new motion (configurable).
+    if lease::moves_arm(&req.kind)
+        && let Some(why) = state.runtime.health.motion_refusal()
+    {
+        return Err(refuse(
+            &state,
+            caller.actor(),
+            "job.submit",
+            ApiError::new(StatusCode::SERVICE_UNAVAILABLE, "degraded", why),
+        )
+        .await);
     }
     let gate = state.lease.gate().await;
     let first_state = if caller.role == Role::Scheduler {
@@ -364,7 +379,18 @@ async fn list(
         before_id: q.cursor,
         limit,
     };
-    let rows = state.store.call(move |c| jobs::list(c, &query)).await?;
+    let journal = state.runtime.journal.clone();
+    let rows = state
+        .store
+        .call(move |c| {
+            let mut rows = jobs::list(c, &query)?;
+            // Writes the database refused are kept in memory: show them.
+            for row in &mut rows {
+                journal.overlay(c, row, None);
+            }
+            Ok(rows)
+        })
+        .await?;
     let next = (rows.len() == limit)
         .then(|| rows.last().map(|r| r.id))
         .flatten();
@@ -394,17 +420,23 @@ async fn show(
     id: Result<Path<i64>, axum::extract::rejection::PathRejection>,
 ) -> Result<Json<JobDetail>, ApiError> {
     let Path(id) = id?;
+    let journal = state.runtime.journal.clone();
     let found = state
         .store
-        .call(move |c| Ok(jobs::get(c, id)?.map(|j| (j, jobs::events(c, id)))))
+        .call(move |c| {
+            let Some(mut job) = jobs::get(c, id)? else {
+                return Ok(None);
+            };
+            let mut events = jobs::events(c, id)?;
+            // Writes the database refused are kept in memory (events with id 0): show them.
+            journal.overlay(c, &mut job, Some(&mut events));
+            Ok(Some((job, events)))
+        })
         .await?;
     let Some((job, events)) = found else {
         return Err(ApiError::not_found(format!("no job {id}")));
     };
-    Ok(Json(JobDetail {
-        job,
-        events: events?,
-    }))
+    Ok(Json(JobDetail { job, events }))
 }
 
 /// Cancels a job: one not started is cancelled now; a running one stops the arm at the next

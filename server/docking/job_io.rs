@@ -10,6 +10,7 @@ use serde_json::{Value, json};
 use tokio::runtime::Handle;
 
 use super::Runtime;
+use super::journal::{JobWrite, Written};
 use super::procedure::{CellIo, Image, Stop};
 use crate::drivers::MotionOutcome;
 use crate::engine::collision::TrajectoryCheck;
@@ -17,7 +18,7 @@ use crate::engine::geometry::TubesheetModel;
 use crate::engine::geometry::tubesheet::ModelChange;
 use crate::engine::kinematics::Joints;
 use crate::engine::planning::trajectory::TimedTrajectory;
-use crate::store::{Store, jobs, models};
+use crate::store::{Store, models};
 
 /// How long a prompt waits for an answer before the job fails.
 pub const PROMPT_TIMEOUT: Duration = Duration::from_secs(30 * 60);
@@ -73,15 +74,19 @@ impl JobIo {
     }
 
     fn publish_event(&self, state: &str, phase: &str, message: &str, data: Value) {
-        let (id, p, m, d) = (
-            self.id,
-            phase.to_string(),
-            message.to_string(),
-            data.clone(),
+        // Through the journal: a step the database refuses is kept, in order, and the job is
+        // stopped (a job whose state cannot be written does not go on).
+        let written = self.runtime.journal.write(
+            &self.store,
+            JobWrite::Event {
+                id: self.id,
+                phase: phase.to_string(),
+                message: message.to_string(),
+                data: data.clone(),
+                t_ms: crate::store::now_ms(),
+            },
         );
-        if let Err(e) = self.store.with_conn(|c| jobs::add_event(c, id, &p, &m, &d)) {
-            tracing::error!(job = id, error = %e, "could not store a job event");
-        }
+        self.runtime.stop_unrecorded(self.id, &written);
         self.runtime.hub.publish(
             json!({"type": "job_event", "job_id": self.id, "kind": self.kind,
             "state": state, "phase": phase, "message": message,
@@ -203,7 +208,13 @@ impl CellIo for JobIo {
         let prompt_id = format!("p{}", self.prompts);
         let rx = self.runtime.open_prompt(self.id);
         let id = self.id;
-        if let Err(e) = self.store.with_conn(|c| jobs::set_waiting(c, id, true)) {
+        let written = self
+            .runtime
+            .journal
+            .write(&self.store, JobWrite::Waiting { id, waiting: true });
+        if let Written::Kept(e) | Written::Dropped(e) = &written {
+            self.runtime.close_prompt(id);
+            self.runtime.stop_unrecorded(id, &written);
             return Err(Stop::Device(format!("could not record the prompt: {e}")));
         }
         let mut d = data;
@@ -234,7 +245,11 @@ impl CellIo for JobIo {
             }
         };
         self.runtime.close_prompt(self.id);
-        let _ = self.store.with_conn(|c| jobs::set_waiting(c, id, false));
+        let written = self
+            .runtime
+            .journal
+            .write(&self.store, JobWrite::Waiting { id, waiting: false });
+        self.runtime.stop_unrecorded(id, &written);
         let accepted = answer?;
         self.publish_event(
             "running",

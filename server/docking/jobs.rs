@@ -28,6 +28,7 @@ use crate::engine::planning::trajectory::TimedTrajectory;
 use crate::store::{Store, calibrations, jobs};
 
 use super::job_io::JobIo;
+use super::journal::{JobWrite, Written};
 use super::procedure::{CalibrationReport, CameraCalibration, Failure, Procedure, Stop};
 use std::collections::HashMap;
 
@@ -355,6 +356,8 @@ impl Runtime {
         })
     }
 
+    /// Writes a step (through the journal: kept in memory, in order, when the database
+    /// refuses it; the job is then stopped) and publishes it.
     async fn event(
         &self,
         store: &Store,
@@ -363,13 +366,38 @@ impl Runtime {
         phase: &str,
         message: String,
         data: Value,
-    ) -> Result<(), crate::store::StoreError> {
-        let (p, m, d) = (phase.to_string(), message.clone(), data.clone());
-        store
-            .call(move |c| jobs::add_event(c, id, &p, &m, &d))
-            .await?;
+    ) {
+        let write = JobWrite::Event {
+            id,
+            phase: phase.to_string(),
+            message: message.clone(),
+            data: data.clone(),
+            t_ms: crate::store::now_ms(),
+        };
+        let written = self.journal.write_async(store, write).await;
         self.publish_event((id, kind), state, phase, &message, data);
-        Ok(())
+        self.stop_unrecorded(id, &written);
+    }
+
+    /// A job whose state could not be written is not allowed to go on: the running job `id`
+    /// is stopped (the arm at once) and fails with the reason, unless it is stopping already.
+    pub(crate) fn stop_unrecorded(&self, id: i64, written: &Written) {
+        let why = match written {
+            Written::Stored => return,
+            Written::Kept(why) | Written::Dropped(why) => why,
+        };
+        let aborting = lock(&self.jobs.abort)
+            .as_ref()
+            .is_some_and(|(job, _)| *job == id);
+        if !aborting {
+            self.abort(
+                id,
+                format!(
+                    "stopped: the job's state could not be written to the database ({why}); \
+                     its record is kept in memory and written when the database takes writes again"
+                ),
+            );
+        }
     }
 
     fn publish_event(
@@ -385,7 +413,9 @@ impl Runtime {
     }
 
     /// Ends a job: its final state and its `finished` event in one transaction, so that a
-    /// reader who sees the state also sees the event.
+    /// reader who sees the state also sees the event (through the journal: kept in memory when
+    /// the database refuses it, and published either way, so the lease and viewers learn the
+    /// job ended).
     async fn finish(
         &self,
         store: &Store,
@@ -394,27 +424,20 @@ impl Runtime {
         state: &str,
         reason: Option<String>,
         result: Option<Value>,
-    ) -> Result<(), crate::store::StoreError> {
+    ) {
         let message = reason.clone().unwrap_or_else(|| "done".into());
         let data = json!({"progress": 1.0, "result": result});
-        let (s, r, res, m, d) = (
-            state.to_string(),
-            reason.clone(),
-            result.clone(),
-            message.clone(),
-            data.clone(),
-        );
-        store
-            .call(move |c| {
-                let tx = c.unchecked_transaction()?;
-                jobs::add_event(&tx, id, "finished", &m, &d)?;
-                jobs::finish(&tx, id, &s, r.as_deref(), res.as_ref())?;
-                tx.commit()?;
-                Ok(())
-            })
-            .await?;
+        let write = JobWrite::Finish {
+            id,
+            state: state.to_string(),
+            reason,
+            result,
+            message: message.clone(),
+            data: data.clone(),
+            t_ms: crate::store::now_ms(),
+        };
+        self.journal.write_async(store, write).await;
         self.publish_event((id, kind), state, "finished", &message, data);
-        Ok(())
     }
 
     async fn run_job(
@@ -432,23 +455,41 @@ impl Runtime {
         let spec = match validate(self, &job.kind, &job.params) {
             Ok(s) => s,
             Err(reason) => {
-                return self
-                    .finish(store, id, &kind, "failed", Some(reason), None)
+                self.finish(store, id, &kind, "failed", Some(reason), None)
                     .await;
+                return Ok(());
             }
         };
         if let Some(who) = self.estopped_by() {
             let reason = format!(
                 "refused before any motion: the e-stop is latched (by {who}); reset it first"
             );
-            return self
-                .finish(store, id, &kind, "failed", Some(reason), None)
+            self.finish(store, id, &kind, "failed", Some(reason), None)
                 .await;
+            return Ok(());
+        }
+        // Every kind moves the arm: none starts while the run cannot be recorded or audited.
+        if let Some(why) = self.health.motion_refusal() {
+            let reason = format!("refused before any motion: {why}");
+            self.finish(store, id, &kind, "failed", Some(reason), None)
+                .await;
+            return Ok(());
         }
         let version = self.model().version;
-        store.call(move |c| jobs::start(c, id, version)).await?;
         let cancel = Arc::new(AtomicBool::new(false));
         *lock(&self.jobs.current) = Some((id, cancel.clone()));
+        let started = self
+            .journal
+            .write_async(
+                store,
+                JobWrite::Start {
+                    id,
+                    model_version: version,
+                    t_ms: crate::store::now_ms(),
+                },
+            )
+            .await;
+        self.stop_unrecorded(id, &started);
         self.event(
             store,
             (id, &kind),
@@ -457,7 +498,7 @@ impl Runtime {
             format!("{kind} started on model version {version}"),
             json!({"progress": 0.0, "model_version": version}),
         )
-        .await?;
+        .await;
         let outcome = match spec {
             JobSpec::Move { joints_rad } => self.run_move(store, id, joints_rad, &cancel).await,
             other => {
@@ -470,21 +511,13 @@ impl Runtime {
         if cancel.load(Ordering::SeqCst) && self.estopped_by().is_none() {
             self.hardware.arm.reset_stop();
         }
-        match outcome {
-            Ok(Ok(result)) => {
-                self.finish(store, id, &kind, "succeeded", None, Some(result))
-                    .await
-            }
-            Ok(Err((state, reason))) => {
-                self.finish(store, id, &kind, state, Some(reason), None)
-                    .await
-            }
-            Err(e) => {
-                let reason = format!("internal error: {e}");
-                self.finish(store, id, &kind, "failed", Some(reason), None)
-                    .await
-            }
-        }
+        let (state, reason, result) = match outcome {
+            Ok(Ok(result)) => ("succeeded", None, Some(result)),
+            Ok(Err((state, reason))) => (state, Some(reason), None),
+            Err(e) => ("failed", Some(format!("internal error: {e}")), None),
+        };
+        self.finish(store, id, &kind, state, reason, result).await;
+        Ok(())
     }
 
     /// A docking procedure ([`super::procedure`]) on a blocking thread.
@@ -496,10 +529,17 @@ impl Runtime {
         cancel: Arc<AtomicBool>,
     ) -> Result<Result<Value, (&'static str, String)>, crate::store::StoreError> {
         let camera = self.camera();
-        let cal_id = camera.id;
-        store
-            .call(move |c| jobs::set_calibration(c, id, cal_id))
-            .await?;
+        let written = self
+            .journal
+            .write_async(
+                store,
+                JobWrite::Calibration {
+                    id,
+                    calibration_id: camera.id,
+                },
+            )
+            .await;
+        self.stop_unrecorded(id, &written);
         let me = self.clone();
         let store2 = store.clone();
         let handle = tokio::runtime::Handle::current();
@@ -715,7 +755,7 @@ impl Runtime {
                 reason.clone(),
                 json!({"check": check, "progress": 0.1}),
             )
-            .await?;
+            .await;
             return Ok(Err(("failed", reason)));
         }
         self.event(
@@ -726,7 +766,7 @@ impl Runtime {
             "collision check passed".into(),
             json!({"check": check, "progress": 0.1}),
         )
-        .await?;
+        .await;
         self.event(
             store,
             (id, "move"),
@@ -735,7 +775,7 @@ impl Runtime {
             format!("moving for {:.2} s", trajectory.duration_s()),
             json!({"duration_s": trajectory.duration_s(), "progress": 0.2}),
         )
-        .await?;
+        .await;
         let outcome = self.hardware.arm.follow(trajectory).await;
         match outcome {
             Ok(MotionOutcome::Completed { joints }) => Ok(Ok(json!({"joints_rad": joints}))),

@@ -3,8 +3,10 @@
 //! The one place that owns these tasks and channels (docking procedures will run here).
 //! The procedures' sans-I/O cores live in submodules: [`ranging`] (range sensing, report §6.1).
 
+pub mod health;
 pub mod job_io;
 pub mod jobs;
+pub mod journal;
 pub mod procedure;
 pub mod ranging;
 
@@ -30,6 +32,10 @@ pub struct Runtime {
     pub jobs: jobs::JobState,
     /// The active camera calibration.
     pub camera: RwLock<procedure::CameraCalibration>,
+    /// Why the server is degraded, if it is (`health::Health::set` / `clear`).
+    pub health: health::Health,
+    /// Every job write, in order; the ones the database refused are kept until it takes them.
+    pub journal: Arc<journal::JobJournal>,
 }
 
 impl std::fmt::Debug for Runtime {
@@ -49,6 +55,7 @@ impl Runtime {
     ) -> Arc<Runtime> {
         let model = cell.scenario.nominal_model();
         let camera = procedure::CameraCalibration::nominal(&cell.scenario);
+        let health = health::Health::new();
         Arc::new(Runtime {
             cell,
             hardware,
@@ -57,6 +64,8 @@ impl Runtime {
             truth,
             jobs: jobs::JobState::new(),
             camera: RwLock::new(camera),
+            journal: Arc::new(journal::JobJournal::new(health.clone())),
+            health,
         })
     }
 

@@ -352,3 +352,50 @@ pub fn set_calibration(
     )?;
     Ok(())
 }
+
+/// [`start`] at a given time (the job journal writes a start kept in memory with the time it
+/// happened).
+pub fn start_at(
+    conn: &Connection,
+    id: i64,
+    model_version: u64,
+    t_ms: i64,
+) -> Result<(), StoreError> {
+    conn.execute(
+        "UPDATE jobs SET state = 'running', started_ms = ?2, model_version = ?3 WHERE id = ?1",
+        params![id, t_ms, model_version as i64],
+    )?;
+    Ok(())
+}
+
+/// [`finish`] at a given time.
+pub fn finish_at(
+    conn: &Connection,
+    id: i64,
+    state: &str,
+    reason: Option<&str>,
+    result: Option<&serde_json::Value>,
+    t_ms: i64,
+) -> Result<(), StoreError> {
+    conn.execute(
+        "UPDATE jobs SET state = ?2, reason = ?3, result = ?4, finished_ms = ?5 WHERE id = ?1",
+        params![id, state, reason, result.map(|r| r.to_string()), t_ms],
+    )?;
+    Ok(())
+}
+
+/// [`add_event`] at a given time.
+pub fn add_event_at(
+    conn: &Connection,
+    id: i64,
+    phase: &str,
+    message: &str,
+    data: &serde_json::Value,
+    t_ms: i64,
+) -> Result<(), StoreError> {
+    conn.execute(
+        "INSERT INTO job_events (job_id, t_ms, phase, message, data) VALUES (?1, ?2, ?3, ?4, ?5)",
+        params![id, t_ms, phase, message, data.to_string()],
+    )?;
+    Ok(())
+}
