@@ -3,6 +3,13 @@
 //! and rotates to a new file — each with its own `recordings` row — on the size or time limit
 //! of [`RecordConfig`]. Closing a file (summary, hash, row) runs on the blocking pool so the
 //! next file's messages are not held up.
+//!
+//! A write error (the file cannot be created, written or flushed: descriptors exhausted, the
+//! folder gone or read-only, the disk full; or its row cannot be listed) does not end
+//! recording: the file ends (its row's note says why), the health reason `recording` is set,
+//! the hub is still consumed (what could not be recorded is counted), and a new file (and row)
+//! is tried after [`RETRY_FIRST`], doubling up to [`RETRY_MAX`]; the reason clears when a file
+//! is being written again. Files are created owner-only (0600), the folder 0700.
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::PathBuf;
@@ -22,6 +29,23 @@ use crate::docking::Runtime;
 use crate::docking::procedure::CameraCalibration;
 use crate::store::{Store, now_ms};
 
+/// The health key the recorder sets while it cannot write.
+pub const HEALTH_KEY: &str = "recording";
+/// First retry after a write error, then doubling up to [`RETRY_MAX`].
+pub const RETRY_FIRST: Duration = Duration::from_secs(1);
+/// Longest wait between retries after a write error.
+pub const RETRY_MAX: Duration = Duration::from_secs(10);
+
+/// Recording is stopped by a write error and retried.
+struct Failure {
+    error: String,
+    since: Instant,
+    next_try: Instant,
+    wait: Duration,
+    /// Hub messages and log lines received since, not recorded.
+    lost: u64,
+}
+
 /// The file being written.
 struct Current {
     file: McapFile,
@@ -32,6 +56,8 @@ struct Current {
     skipped: u64,
     /// The calibration last attached (`None`: the scenario's nominal camera).
     calibration_id: Option<i64>,
+    /// Opened after a write error: how many messages were not recorded before it, and why.
+    after_gap: Option<(u64, String)>,
 }
 
 /// Everything the task owns.
@@ -49,6 +75,7 @@ pub struct Session {
     part: u32,
     current: Option<Current>,
     closing: Vec<tokio::task::JoinHandle<()>>,
+    failure: Option<Failure>,
 }
 
 impl Session {
@@ -60,10 +87,6 @@ impl Session {
         runtime: Arc<Runtime>,
         info: RunInfo,
     ) -> Result<Session, RecordError> {
-        std::fs::create_dir_all(&dir).map_err(|source| RecordError::Create {
-            path: dir.clone(),
-            source,
-        })?;
         let frames = Frames::new(
             runtime.cell.arm.clone(),
             &runtime.cell.scenario.end_effector,
@@ -82,6 +105,7 @@ impl Session {
             part: 0,
             current: None,
             closing: Vec::new(),
+            failure: None,
         };
         session.current = Some(session.new_file()?);
         Ok(session)
@@ -93,17 +117,61 @@ impl Session {
     }
 
     fn new_file(&mut self) -> Result<Current, RecordError> {
-        self.part += 1;
+        // The folder again: it may have been removed since the last file.
+        super::writer::create_folder(&self.dir)?;
+        let part = self.part + 1;
         let started_ms = now_ms();
         let name = format!(
             "tubedock-{started_ms}-{}-{:04}.mcap",
             std::process::id(),
-            self.part
+            part
         );
         let path = self.dir.join(&name);
+        let camera = self.runtime.camera();
+        let file = match self.start_file(&path, part, started_ms, &camera) {
+            Ok(f) => f,
+            Err(e) => {
+                // Half a file with no row would never be listed: take it away.
+                let _ = std::fs::remove_file(&path);
+                return Err(e);
+            }
+        };
+        let row_name = name.clone();
+        let row_id = match self
+            .store
+            .with_conn(|c| catalog::insert_open(c, &row_name, started_ms))
+        {
+            Ok(id) => id,
+            Err(e) => {
+                drop(file);
+                let _ = std::fs::remove_file(&path);
+                return Err(e.into());
+            }
+        };
+        self.part = part;
+        Ok(Current {
+            file,
+            row_id,
+            name,
+            opened: Instant::now(),
+            jobs: BTreeSet::new(),
+            skipped: 0,
+            calibration_id: camera.id,
+            after_gap: None,
+        })
+    }
+
+    /// Creates a file and writes what opens it: metadata, the URDF, the static frames, the
+    /// calibration, the tubesheet scene.
+    fn start_file(
+        &mut self,
+        path: &std::path::Path,
+        part: u32,
+        started_ms: i64,
+        camera: &CameraCalibration,
+    ) -> Result<McapFile, RecordError> {
         let model = self.runtime.model();
         self.info.model_version = model.version;
-        let camera = self.runtime.camera();
         self.info.calibration_id = camera.id;
         // Where the arm is as the file opens, so a replay can show it before (or without) any
         // joint state in the file: the arm reports only while it moves.
@@ -111,11 +179,11 @@ impl Session {
         let extra = BTreeMap::from([(
             "joints_rad".to_string(),
             serde_json::to_string(&joints).map_err(|e| RecordError::Mcap {
-                path: path.clone(),
+                path: path.to_path_buf(),
                 message: format!("cannot encode the joints: {e}"),
             })?,
         )]);
-        let mut file = McapFile::create_with(&path, &self.info, self.part, started_ms, extra)?;
+        let mut file = McapFile::create_with(path, &self.info, part, started_ms, extra)?;
         // The arm model the frames come from, and the frames that do not follow the joints,
         // so every file has the whole tree.
         let t_ns = now_ns();
@@ -131,26 +199,96 @@ impl Session {
         {
             file.write(&self.tf, t_ns, &bytes)?;
         }
-        attach_calibration(&mut file, &camera, t_ns)?;
+        attach_calibration(&mut file, camera, t_ns)?;
         // The tubesheet as a 3-D scene (again on every model_update).
         if let Some(bytes) =
             super::derive::scene_update_json(t_ns, &self.runtime.scene()["tubesheet"])
         {
             file.write(&self.scene, t_ns, &bytes)?;
         }
-        let row_name = name.clone();
-        let row_id = self
-            .store
-            .with_conn(|c| catalog::insert_open(c, &row_name, started_ms))?;
-        Ok(Current {
-            file,
-            row_id,
-            name,
-            opened: Instant::now(),
-            jobs: BTreeSet::new(),
-            skipped: 0,
-            calibration_id: camera.id,
-        })
+        Ok(file)
+    }
+
+    /// A write error: the file being written ends (its row says why), the health reason is
+    /// set, and a new file is tried after a wait that doubles with every failed try.
+    pub fn fail(&mut self, error: &RecordError) {
+        let error = error.to_string();
+        let now = Instant::now();
+        match self.failure.as_mut() {
+            Some(f) => {
+                f.wait = (f.wait * 2).min(RETRY_MAX);
+                f.next_try = now + f.wait;
+                f.error = error.clone();
+            }
+            None => {
+                tracing::error!(error = %error, "recording stopped by a write error; retrying with a new file");
+                self.failure = Some(Failure {
+                    error: error.clone(),
+                    since: now,
+                    next_try: now + RETRY_FIRST,
+                    wait: RETRY_FIRST,
+                    lost: 0,
+                });
+            }
+        }
+        if let Some(old) = self.current.take() {
+            self.closing.push(close_in_background(
+                self.store.clone(),
+                old,
+                format!("ended after a write error: {error}; recording went on in a new file"),
+            ));
+        }
+        self.say_degraded();
+    }
+
+    fn say_degraded(&self) {
+        if let Some(f) = &self.failure {
+            self.runtime.health.set(
+                HEALTH_KEY,
+                format!(
+                    "the run is not being recorded: {}; {} messages not recorded in {:.0} s; \
+                     a new file is tried every {} s at most",
+                    f.error,
+                    f.lost,
+                    f.since.elapsed().as_secs_f64(),
+                    f.wait.as_secs()
+                ),
+            );
+        }
+    }
+
+    /// Whether recording is stopped by a write error (and retried).
+    pub fn is_failing(&self) -> bool {
+        self.failure.is_some()
+    }
+
+    /// After a write error, when the wait is over: a new file; the reason clears once it is
+    /// open.
+    fn retry(&mut self) {
+        let Some(f) = self.failure.as_ref() else {
+            return;
+        };
+        if Instant::now() < f.next_try {
+            self.say_degraded();
+            return;
+        }
+        match self.new_file() {
+            Ok(mut next) => {
+                let f = self.failure.take();
+                let (lost, error) = f.map(|f| (f.lost, f.error)).unwrap_or_default();
+                tracing::info!(file = %next.name, lost, "recording resumed in a new file");
+                next.after_gap = Some((lost, error));
+                self.current = Some(next);
+                self.runtime.health.clear(HEALTH_KEY);
+            }
+            Err(e) => self.fail(&e),
+        }
+    }
+
+    fn note_lost(&mut self) {
+        if let Some(f) = self.failure.as_mut() {
+            f.lost += 1;
+        }
     }
 
     fn current(&mut self) -> Result<&mut Current, RecordError> {
@@ -162,6 +300,10 @@ impl Session {
 
     /// Writes one hub message stamped `t_ns`.
     pub fn write_hub(&mut self, message: &Value, t_ns: u64) -> Result<(), RecordError> {
+        if self.current.is_none() {
+            self.note_lost();
+            return Ok(());
+        }
         let kind = message["type"].as_str().unwrap_or("unknown");
         let data = serde_json::to_vec(message).map_err(|e| RecordError::Mcap {
             path: PathBuf::new(),
@@ -197,6 +339,10 @@ impl Session {
 
     /// Writes one log line.
     pub fn write_log(&mut self, line: &LogLine) -> Result<(), RecordError> {
+        if self.current.is_none() {
+            self.note_lost();
+            return Ok(());
+        }
         let bytes = super::derive::log_json(line);
         let spec = &self.log;
         let current = self.current.as_mut().ok_or_else(|| RecordError::Mcap {
@@ -211,6 +357,8 @@ impl Session {
     pub fn note_skipped(&mut self, n: u64) {
         if let Some(c) = self.current.as_mut() {
             c.skipped += n;
+        } else if let Some(f) = self.failure.as_mut() {
+            f.lost += n;
         }
     }
 
@@ -227,6 +375,10 @@ impl Session {
     /// Ends a chunk that has waited long enough and rotates a file that is due; called on a
     /// timer.
     pub fn tick(&mut self) -> Result<(), RecordError> {
+        if self.failure.is_some() {
+            self.retry();
+            return Ok(());
+        }
         let chunk_ns = self.config.chunk_ms * 1_000_000;
         let camera = self.runtime.camera();
         let current = self.current()?;
@@ -263,7 +415,22 @@ impl Session {
         } else {
             return Ok(());
         };
-        let next = self.new_file()?;
+        let next = match self.new_file() {
+            Ok(next) => next,
+            Err(e) => {
+                // The old file is due and whole: it closes with the reason, then recording
+                // waits for a new file like after any write error.
+                if let Some(old) = self.current.take() {
+                    self.closing.push(close_in_background(
+                        self.store.clone(),
+                        old,
+                        format!("closed: {reason}; the next file could not be created: {e}"),
+                    ));
+                }
+                self.fail(&e);
+                return Ok(());
+            }
+        };
         if let Some(old) = self.current.replace(next) {
             let next_name = self
                 .current
@@ -282,6 +449,9 @@ impl Session {
 
     /// Closes the file being written and waits for every close in flight.
     pub async fn close(mut self, note: &str) {
+        if let Some(f) = &self.failure {
+            tracing::error!(lost = f.lost, error = %f.error, "the server stopped while recording was stopped by a write error");
+        }
         if let Some(current) = self.current.take() {
             self.closing.push(close_in_background(
                 self.store.clone(),
@@ -346,11 +516,17 @@ fn close_file(store: &Store, current: Current, note: String) {
         name,
         jobs,
         skipped,
+        after_gap,
         ..
     } = current;
     let messages = file.messages;
     let path = file.path().to_path_buf();
     let mut note = note;
+    if let Some((lost, error)) = after_gap {
+        note.push_str(&format!(
+            "; opened after a write error ({error}) stopped recording: {lost} messages before this file were not recorded"
+        ));
+    }
     if skipped > 0 {
         note.push_str(&format!(
             "; {skipped} hub messages were skipped (the recorder fell behind)"
@@ -405,7 +581,7 @@ pub fn spawn_recorder(
     Ok(tokio::spawn(async move {
         let mut tick = tokio::time::interval(period);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let mut note = "closed: server stopped".to_string();
+        let note = "closed: server stopped".to_string();
         loop {
             let result = tokio::select! {
                 m = rx.recv() => match m {
@@ -426,9 +602,7 @@ pub fn spawn_recorder(
                 _ = &mut stop => break,
             };
             if let Err(e) = result {
-                tracing::error!(error = %e, "recording stopped");
-                note = format!("closed after a write error: {e}");
-                break;
+                session.fail(&e);
             }
         }
         session.close(&note).await;

@@ -110,7 +110,7 @@ impl McapFile {
     ) -> Result<McapFile, RecordError> {
         let mut metadata = extra;
         metadata.extend(info.metadata(part, started_ms));
-        let file = File::create_new(path).map_err(|source| RecordError::Create {
+        let file = create_owner_only(path).map_err(|source| RecordError::Create {
             path: path.to_path_buf(),
             source,
         })?;
@@ -287,6 +287,29 @@ impl McapFile {
         }
         hash_file(&self.path)
     }
+}
+
+/// Creates `path` (which must not exist) readable and writable by its owner only (0600 on
+/// Unix): a recording holds the whole run.
+fn create_owner_only(path: &Path) -> std::io::Result<File> {
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create_new(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+    options.open(path)
+}
+
+/// Creates a recordings folder and its missing parents, the folder itself owner-only (0700
+/// on Unix); an existing folder is left as it is.
+pub fn create_folder(dir: &Path) -> Result<(), RecordError> {
+    let mut builder = std::fs::DirBuilder::new();
+    builder.recursive(true);
+    #[cfg(unix)]
+    std::os::unix::fs::DirBuilderExt::mode(&mut builder, 0o700);
+    builder.create(dir).map_err(|source| RecordError::Create {
+        path: dir.to_path_buf(),
+        source,
+    })
 }
 
 /// Size and SHA-256 (hex) of a file.
