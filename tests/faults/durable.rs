@@ -19,6 +19,7 @@ use crate::common;
 
 /// About 1.4 s of motion in real time.
 const MOVE_LONG: &str = r#"{"kind":"move","params":{"joints_deg":[60,-30,60,0,60,0]}}"#;
+const MOVE_HOME: &str = r#"{"kind":"move","params":{"joints_deg":[0,-30,60,0,60,0]}}"#;
 
 fn config(dir: &tempfile::TempDir) -> ServeConfig {
     ServeConfig {
@@ -146,6 +147,11 @@ async fn a_job_whose_end_cannot_be_written_ends_and_is_written_when_the_database
     let (status, job) = call(addr, "POST", "/api/v1/jobs", Some(MOVE_LONG), &op).await;
     assert_eq!(status, 202, "{job}");
     let id = job["id"].as_i64().unwrap();
+    // Queued behind it: when its turn comes the run's record cannot be written, so the runner
+    // must not start it.
+    let (status, second) = call(addr, "POST", "/api/v1/jobs", Some(MOVE_HOME), &op).await;
+    assert_eq!(status, 202, "{second}");
+    let second = second["id"].as_i64().unwrap();
     wait_for(Duration::from_secs(20), "the arm moving", || async {
         let (_, scene) = call(addr, "GET", "/api/v1/scene", None, &op).await;
         scene["arm"]["joints_rad"][0].as_f64().unwrap_or(0.0) > 0.05
@@ -177,7 +183,27 @@ async fn a_job_whose_end_cannot_be_written_ends_and_is_written_when_the_database
             .contains("database"),
         "{refused}"
     );
-    // The lease learnt the job ended.
+    wait_for(Duration::from_secs(20), "the second job ending", || async {
+        let (_, job) = call(addr, "GET", &format!("/api/v1/jobs/{second}"), None, &op).await;
+        job["state"] == "failed"
+    })
+    .await;
+    let (_, job2) = call(addr, "GET", &format!("/api/v1/jobs/{second}"), None, &op).await;
+    assert!(
+        job2["reason"]
+            .as_str()
+            .unwrap()
+            .starts_with("refused before any motion")
+            && job2["reason"].as_str().unwrap().contains("database"),
+        "{job2}"
+    );
+    let (_, scene) = call(addr, "GET", "/api/v1/scene", None, &op).await;
+    let j1 = scene["arm"]["joints_rad"][0].as_f64().unwrap();
+    assert!(
+        (j1 - 60f64.to_radians()).abs() < 0.01,
+        "the arm stayed where the first move left it: {j1}"
+    );
+    // The lease learnt both jobs ended.
     let (status, released) = call(addr, "DELETE", "/api/v1/lease", None, &op).await;
     assert_eq!(status, 200, "{released}");
     assert_eq!(released["released"], true, "{released}");
@@ -213,6 +239,12 @@ async fn a_job_whose_end_cannot_be_written_ends_and_is_written_when_the_database
     .await;
     let (_, job) = call(addr, "GET", &format!("/api/v1/jobs/{id}"), None, &op).await;
     assert_eq!(job["events"].as_array().unwrap().len(), 4, "{job}");
+    let (state, events) = stored(&server, second);
+    assert_eq!(state, "failed");
+    assert_eq!(
+        events.iter().map(|(p, _)| p.as_str()).collect::<Vec<_>>(),
+        ["finished"]
+    );
     server.shutdown().await.unwrap();
 }
 
