@@ -439,3 +439,88 @@ async fn free_space_below_the_threshold_degrades_and_refuses_motion() {
     assert_eq!(status, 202, "{job}");
     server.shutdown().await.unwrap();
 }
+
+// Finding 6, mid-procedure: a step of a running autodock cannot be written (the database
+// full): the job is stopped at once, the arm with it, the job fails saying why; when the
+// database returns it holds exactly the events the hub carried, in the same order.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_procedure_whose_step_cannot_be_written_stops_the_arm_and_is_reconciled() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir), false).await.unwrap();
+    let addr = server.addr;
+    let op = token(&server, "op", Role::Operator);
+    let mut hub = server.hub.subscribe();
+    let (status, job) = call(
+        addr,
+        "POST",
+        "/api/v1/jobs",
+        Some(r#"{"kind":"autodock"}"#),
+        &op,
+    )
+    .await;
+    assert_eq!(status, 202, "{job}");
+    let id = job["id"].as_i64().unwrap();
+    wait_for(Duration::from_secs(30), "autodock under way", || async {
+        stored(&server, id).1.len() >= 3
+    })
+    .await;
+    fill_database(&server);
+    wait_for(Duration::from_secs(30), "the job stopped", || async {
+        let (_, job) = call(addr, "GET", &format!("/api/v1/jobs/{id}"), None, &op).await;
+        job["state"] == "failed"
+    })
+    .await;
+    let (_, job) = call(addr, "GET", &format!("/api/v1/jobs/{id}"), None, &op).await;
+    let reason = job["reason"].as_str().unwrap();
+    assert!(reason.contains("could not be written"), "{job}");
+    assert_eq!(
+        stored(&server, id).0,
+        "running",
+        "the database really refused"
+    );
+    // The arm does not go on.
+    let joints = || async {
+        let (_, scene) = call(addr, "GET", "/api/v1/scene", None, &op).await;
+        scene["arm"]["joints_rad"].clone()
+    };
+    let before = joints().await;
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert_eq!(joints().await, before, "the arm stopped");
+    assert!(has_reason(&health(addr).await, "database"));
+    server
+        .store
+        .with_conn(|c| {
+            let _: i64 = c.query_row("PRAGMA max_page_count = 1073741823", [], |r| r.get(0))?;
+            Ok(())
+        })
+        .unwrap();
+    wait_for(
+        Duration::from_secs(20),
+        "the kept writes stored",
+        || async { stored(&server, id).0 == "failed" },
+    )
+    .await;
+    let mut published = Vec::new();
+    while let Ok(m) = hub.try_recv() {
+        if m["type"] == "job_event" && m["job_id"] == id {
+            published.push((
+                m["phase"].as_str().unwrap().to_string(),
+                m["message"].as_str().unwrap().to_string(),
+            ));
+        }
+    }
+    let in_db: Vec<(String, String)> = server
+        .store
+        .with_conn(|c| {
+            let mut s =
+                c.prepare("SELECT phase, message FROM job_events WHERE job_id = ?1 ORDER BY id")?;
+            let rows = s
+                .query_map([id], |r| Ok((r.get(0)?, r.get(1)?)))?
+                .collect::<Result<Vec<_>, _>>()?;
+            Ok(rows)
+        })
+        .unwrap();
+    assert_eq!(in_db, published, "the same events in the same order");
+    assert_eq!(in_db.last().unwrap().0, "finished");
+    server.shutdown().await.unwrap();
+}
