@@ -235,7 +235,9 @@ impl Session {
             self.closing.push(close_in_background(
                 self.store.clone(),
                 old,
-                format!("ended after a write error: {error}; recording went on in a new file"),
+                format!(
+                    "ended after a write error: {error}; recording goes on in a new file once one can be written"
+                ),
             ));
         }
         self.say_degraded();
@@ -247,7 +249,7 @@ impl Session {
                 HEALTH_KEY,
                 format!(
                     "the run is not being recorded: {}; {} messages not recorded in {:.0} s; \
-                     a new file is tried every {} s at most",
+                     a new file is tried again within {} s",
                     f.error,
                     f.lost,
                     f.since.elapsed().as_secs_f64(),
@@ -375,6 +377,8 @@ impl Session {
     /// Ends a chunk that has waited long enough and rotates a file that is due; called on a
     /// timer.
     pub fn tick(&mut self) -> Result<(), RecordError> {
+        // Closes that are done need not be awaited at the end.
+        self.closing.retain(|task| !task.is_finished());
         if self.failure.is_some() {
             self.retry();
             return Ok(());
