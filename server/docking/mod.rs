@@ -2,6 +2,8 @@
 //! current tubesheet model, and the tasks that publish what the hardware reports to the hub.
 //! The one place that owns these tasks and channels (docking procedures will run here).
 //! The procedures' sans-I/O cores live in submodules: [`ranging`] (range sensing, report §6.1).
+//! Degraded operation: [`health`] (named reasons, the motion policy, the free-space watcher)
+//! and [`journal`] (job writes the database refused, kept in order and reconciled).
 
 pub mod health;
 pub mod job_io;
