@@ -445,8 +445,27 @@ impl Runtime {
         store: &Store,
         id: i64,
     ) -> Result<(), crate::store::StoreError> {
-        let Some(job) = store.call(move |c| jobs::get(c, id)).await? else {
-            return Ok(());
+        // A job that cannot be read is tried again; then it ends (kept in the journal and
+        // published), so that it is not left queued with the lease unable to let go of it.
+        let mut read = store.call(move |c| jobs::get(c, id)).await;
+        for wait_ms in [250, 1000] {
+            if read.is_ok() {
+                break;
+            }
+            tokio::time::sleep(std::time::Duration::from_millis(wait_ms)).await;
+            read = store.call(move |c| jobs::get(c, id)).await;
+        }
+        let job = match read {
+            Ok(Some(job)) => job,
+            Ok(None) => return Ok(()),
+            Err(e) => {
+                let reason = format!(
+                    "refused before any motion: the job could not be read from the database ({e})"
+                );
+                self.finish(store, id, "", "failed", Some(reason), None)
+                    .await;
+                return Err(e);
+            }
         };
         if job.state != "queued" {
             return Ok(());
