@@ -146,7 +146,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     let recorder = crate::record::spawn_recorder(
         runtime.clone(),
         store.clone(),
-        recordings_dir,
+        recordings_dir.clone(),
         config.record,
         crate::record::writer::RunInfo {
             version: env!("CARGO_PKG_VERSION").to_string(),
@@ -163,7 +163,34 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         store.clone(),
         config.audit_refusals_per_source,
     );
+    // Audit rows waiting in memory because the database refuses them: the run is degraded
+    // (and, by the motion policy, new motion refused) until they are written.
+    let audit_health = runtime.health.clone();
+    audit_queue.on_status(move |s| match &s.failing {
+        Some((_, error)) => audit_health.set(
+            "audit",
+            format!(
+                "{} audit entries kept in memory: the database refuses them ({error})",
+                s.pending
+            ),
+        ),
+        None => {
+            audit_health.clear("audit");
+        }
+    });
     let publisher = runtime.spawn_joint_publisher();
+    // Degraded operation: the policy, free space watched, job writes the database refused
+    // retried (docking::health, docking::journal).
+    runtime
+        .health
+        .set_refuse_motion(config.health.refuse_motion_when_degraded);
+    let watched = vec![db_folder(&config.db), recordings_dir.clone()];
+    let free_space = crate::docking::health::spawn_free_space_watcher(
+        runtime.health.clone(),
+        watched,
+        config.health,
+    );
+    let reconciler = runtime.journal.spawn_reconciler(store.clone());
     let runner = runtime.spawn_job_runner(store.clone());
     let state = AppState {
         store: store.clone(),
@@ -217,6 +244,8 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         publisher.abort();
         runner.abort();
         lease_watcher.abort();
+        free_space.abort();
+        reconciler.abort();
         let _ = recorder_stop.send(());
         if recorder.await.is_err() {
             tracing::error!("the recorder task failed; its file may lack a summary");
@@ -227,6 +256,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             shutdown_runtime.hardware.arm.stop();
         }
         let served_ok = served.is_ok();
+        let journal = shutdown_runtime.journal.clone();
         let stopped = tokio::task::spawn_blocking(move || {
             // Every audit entry still in memory is written before the database closes.
             let unwritten = audit_queue.shutdown(std::time::Duration::from_secs(10));
@@ -234,6 +264,15 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
                 tracing::error!(
                     unwritten,
                     "audit entries could not be written before shutdown (logged above)"
+                );
+            }
+            // Job writes the database refused earlier: a last try (what is still refused is
+            // lost; the next start marks such jobs interrupted).
+            let kept = journal.flush(&task_store);
+            if kept > 0 {
+                tracing::error!(
+                    kept,
+                    "job writes kept in memory could not be written before the database closed"
                 );
             }
             if let Some(id) = running {
@@ -283,6 +322,14 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         stop: Some(stop_tx),
         task,
     })
+}
+
+/// The folder holding the database file (its free space is watched).
+fn db_folder(db: &std::path::Path) -> std::path::PathBuf {
+    db.parent()
+        .filter(|p| !p.as_os_str().is_empty())
+        .map(|p| p.to_path_buf())
+        .unwrap_or_else(|| std::path::PathBuf::from("."))
 }
 
 /// Loads the scenario and starts the simulated cell (the only hardware for now).
