@@ -171,21 +171,7 @@ async fn estop_stops_the_arm_with_the_database_full() {
     let operator = token(&server, "op", Role::Operator);
     let mut rx = server.hub.subscribe();
     start_long_move(&server, &operator, &mut rx).await;
-    let full_at: i64 = server
-        .store
-        .with_conn(|c| {
-            let pages: i64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
-            c.execute_batch(&format!("PRAGMA max_page_count = {pages};"))?;
-            // Fill what free space is left, so the next write that needs a page fails.
-            c.execute_batch("CREATE TABLE IF NOT EXISTS filler (b BLOB);")
-                .ok();
-            while c
-                .execute("INSERT INTO filler VALUES (zeroblob(1000))", [])
-                .is_ok()
-            {}
-            Ok(pages)
-        })
-        .unwrap();
+    let full_at = make_database_full(&server);
     let (_, took) = press_estop(&server, &operator, &mut rx).await;
     println!("e-stop with the database full: arm stopped {took:?} after the press");
     assert!(
@@ -208,6 +194,54 @@ async fn estop_stops_the_arm_with_the_database_full() {
         1
     );
     server.shutdown().await.unwrap();
+}
+
+/// Makes the server's database full, as a full disk would: `max_page_count` at the pages it
+/// has, the free pages taken by a filler table, and the audit log's last page packed, so the
+/// next audit row needs a page it cannot have. Returns the page count.
+fn make_database_full(server: &RunningServer) -> i64 {
+    use tubedock::store::audit::{self, Actor, AuditEntry};
+    server
+        .store
+        .with_conn(|c| {
+            c.execute_batch("CREATE TABLE IF NOT EXISTS filler (b BLOB);")?;
+            let pages: i64 = c.query_row("PRAGMA page_count", [], |r| r.get(0))?;
+            c.execute_batch(&format!("PRAGMA max_page_count = {pages};"))?;
+            for size in [4000, 1000, 100, 10, 1] {
+                while c
+                    .execute("INSERT INTO filler VALUES (zeroblob(?1))", [size])
+                    .is_ok()
+                {}
+            }
+            for pad in [200, 20, 0] {
+                while audit::record(
+                    c,
+                    &AuditEntry {
+                        actor: &Actor::system(),
+                        action: "test.fill",
+                        target: None,
+                        outcome: "ok",
+                        details: serde_json::json!({"pad": "x".repeat(pad)}),
+                    },
+                )
+                .is_ok()
+                {}
+            }
+            // Full: a small audit row is refused.
+            let refused = audit::record(
+                c,
+                &AuditEntry {
+                    actor: &Actor::system(),
+                    action: "test.probe",
+                    target: None,
+                    outcome: "ok",
+                    details: serde_json::json!({}),
+                },
+            );
+            assert!(refused.is_err(), "the database is not full");
+            Ok(pages)
+        })
+        .unwrap()
 }
 
 fn db_bytes(path: &std::path::Path) -> u64 {
