@@ -18,7 +18,9 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
     ServeConfig {
         addr: "127.0.0.1:0".parse().unwrap(),
         db: dir.path().join("tubedock.db"),
-        sim_speed: 0.5,
+        // Real time: the simulated controller steps at 50 Hz, so a stop is reported at most
+        // 20 ms after it is commanded.
+        sim_speed: 1.0,
         lease_timeout_s: 600.0,
         ..ServeConfig::default()
     }
