@@ -78,6 +78,14 @@ pub struct ServeArgs {
     /// Seconds an `Idempotency-Key` is remembered for its caller [default: 86400].
     #[arg(long, env = "TUBEDOCK_IDEMPOTENCY_TTL_S", value_name = "S")]
     pub idempotency_ttl_s: Option<f64>,
+    /// Serve a database that fails `PRAGMA quick_check` (logged loudly) instead of refusing
+    /// to start [default: false].
+    #[arg(long, env = "TUBEDOCK_ALLOW_DAMAGED_DB", value_name = "true|false", num_args = 0..=1, default_missing_value = "true")]
+    pub allow_damaged_db: Option<bool>,
+    /// Serve even though the audit log's hash chain is broken (logged loudly and audited as
+    /// `audit.chain_broken`) instead of refusing to start [default: false].
+    #[arg(long, env = "TUBEDOCK_ALLOW_BROKEN_AUDIT", value_name = "true|false", num_args = 0..=1, default_missing_value = "true")]
+    pub allow_broken_audit: Option<bool>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -98,6 +106,8 @@ pub struct ConfigFile {
     pub rate_limit_anonymous_per_s: Option<f64>,
     pub rate_limit_token_per_s: Option<f64>,
     pub idempotency_ttl_s: Option<f64>,
+    pub allow_damaged_db: Option<bool>,
+    pub allow_broken_audit: Option<bool>,
 }
 
 /// The resolved configuration the server runs with.
@@ -121,6 +131,10 @@ pub struct ServeConfig {
     pub rate_limit_token_per_s: f64,
     /// How long an idempotency key is remembered, seconds.
     pub idempotency_ttl_s: f64,
+    /// Serve a database that fails `PRAGMA quick_check` instead of refusing to start.
+    pub allow_damaged_db: bool,
+    /// Serve although the audit chain is broken instead of refusing to start.
+    pub allow_broken_audit: bool,
 }
 
 impl Default for ServeConfig {
@@ -139,6 +153,8 @@ impl Default for ServeConfig {
             rate_limit_anonymous_per_s: DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S,
             rate_limit_token_per_s: DEFAULT_RATE_LIMIT_TOKEN_PER_S,
             idempotency_ttl_s: DEFAULT_IDEMPOTENCY_TTL_S,
+            allow_damaged_db: false,
+            allow_broken_audit: false,
         }
     }
 }
@@ -332,6 +348,8 @@ impl ServeConfig {
             rate_limit_anonymous_per_s,
             rate_limit_token_per_s,
             idempotency_ttl_s,
+            allow_damaged_db: pick(args.allow_damaged_db, file.allow_damaged_db, false).0,
+            allow_broken_audit: pick(args.allow_broken_audit, file.allow_broken_audit, false).0,
         })
     }
 }

@@ -43,6 +43,10 @@ enum Command {
     /// Full autodocks (calibrate, range, vision, insertion) on randomised simulated worlds,
     /// judged against the truth; prints one JSON summary.
     Trial(cli::compute::TrialArgs),
+    /// The tamper-evident audit log: sign a checkpoint of its hash chain, or verify the chain
+    /// (against a checkpoint).
+    #[command(subcommand)]
+    Audit(cli::audit::AuditCommand),
     /// API tokens: create (printed once), list, revoke.
     #[command(subcommand)]
     Token(cli::token::TokenCommand),
@@ -105,6 +109,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Bench(cmd) => cli::compute::bench(cmd),
         Command::Trial(args) => cli::compute::trial(args),
         Command::Token(cmd) => cli::token::run(cmd),
+        Command::Audit(cmd) => cli::audit::run(cmd),
         Command::Recording(cmd) => cli::recording::run(cmd),
         Command::Replay(args) => cli::recording::replay(args),
     }

@@ -67,9 +67,20 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     // a bad scenario is refused before anything is written.
     let runtime = start_cell(config)?;
     let db_path = config.db.clone();
-    let store = tokio::task::spawn_blocking(move || Store::open(&db_path))
+    let open_options = crate::store::OpenOptions {
+        allow_damaged: config.allow_damaged_db,
+    };
+    let store = tokio::task::spawn_blocking(move || Store::open_with(&db_path, open_options))
         .await
         .context("database worker failed")??;
+    // The audit chain is checked before anything is added to it.
+    let chain_store = store.clone();
+    let allow_broken = config.allow_broken_audit;
+    tokio::task::spawn_blocking(move || {
+        chain_store.with_conn(|c| audit::check_chain_at_start(c, allow_broken))
+    })
+    .await
+    .context("database worker failed")??;
     store.with_conn(|c| {
         audit::record(
             c,
@@ -92,20 +103,18 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         if tokens::count(c)? > 0 {
             return Ok(None);
         }
-        let token = tokens::create(c, "admin", Role::Admin).map_err(|e| match e {
+        // The token and its `token.create` row (carrying the token's hash) in one transaction.
+        let token = tokens::create_by(
+            c,
+            "admin",
+            Role::Admin,
+            &Actor::system(),
+            serde_json::json!({"reason": "first start with no tokens"}),
+        )
+        .map_err(|e| match e {
             TokenError::Store(e) => e,
             other => StoreError::Worker(other.to_string()),
         })?;
-        audit::record(
-            c,
-            &AuditEntry {
-                actor: &Actor::system(),
-                action: "token.create",
-                target: Some("token/admin"),
-                outcome: "ok",
-                details: serde_json::json!({"role": "admin", "reason": "first start with no tokens"}),
-            },
-        )?;
         Ok(Some(token))
     })?;
     let model_version = runtime.restore_or_persist_model(&store)?;

@@ -10,7 +10,9 @@
 //! plays, pauses, sets the speed or seeks, `DELETE /replays/{id}` ends it, and `GET
 //! /replays/{id}/stream` is its WebSocket (the live stream's protocol and token handshake, fed
 //! by the session's own cell). A session moves nothing: the live cell, its hub and its lease
-//! are never touched. Every refusal here is audited (`recording.replay`, `replay.control`, ...).
+//! are never touched. A session belongs to its opener: another viewer controlling, ending or
+//! streaming it is refused 403 (admins excepted). Every refusal here is audited
+//! (`recording.replay`, `replay.control`, `replay.close`, `replay.stream`, ...).
 
 use axum::body::{Body, Bytes};
 use axum::extract::{Path, Query, State};
@@ -343,6 +345,24 @@ fn session_of(
     })
 }
 
+/// Refuses (403) anyone but the session's opener or an admin; `what` says what was refused.
+fn check_owner(caller: &Caller, s: &ReplaySession, what: &str) -> Result<(), ApiError> {
+    if s.may_be_used_by(
+        &caller.name,
+        caller.role == crate::store::tokens::Role::Admin,
+    ) {
+        return Ok(());
+    }
+    Err(ApiError::new(
+        StatusCode::FORBIDDEN,
+        "forbidden",
+        format!(
+            "{} may not {what} replay session {}: it was opened by {} (only its opener or an admin may)",
+            caller.name, s.id, s.opened_by
+        ),
+    ))
+}
+
 /// A replay session: where playback is (`status`: file, start/end/position in ms since the
 /// epoch, playing, speed, ended, jobs with their phases), who opened it, its stream clients.
 #[utoipa::path(
@@ -383,6 +403,7 @@ async fn show_replay(
         (status = 200, description = "The session with its new status", body = JsonObject),
         (status = 400, description = "The id is not a non-negative integer, or malformed JSON", body = ErrorBody),
         (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "The session was opened by another caller (only its opener or an admin may control it)", body = ErrorBody),
         (status = 404, description = "No such session (ended, or never opened)", body = ErrorBody),
         (status = 413, description = "Body over 1 MiB", body = ErrorBody),
         (status = 415, description = "Body not JSON", body = ErrorBody),
@@ -398,6 +419,7 @@ async fn control_replay(
     const ACTION: &str = "replay.control";
     let done = async {
         let session = session_of(&state, p)?;
+        check_owner(&caller, &session, "control")?;
         let ApiJson(body) = body?;
         session.playback.apply(&body).await?;
         Ok::<_, ApiError>((session, body.action))
@@ -424,6 +446,7 @@ async fn control_replay(
         (status = 200, description = "Ended: `{closed}`", body = JsonObject),
         (status = 400, description = "The id is not a non-negative integer", body = ErrorBody),
         (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
+        (status = 403, description = "The session was opened by another caller (only its opener or an admin may end it)", body = ErrorBody),
         (status = 404, description = "No such session (ended, or never opened)", body = ErrorBody),
     )
 )]
@@ -433,9 +456,10 @@ async fn close_replay(
     p: Result<Path<u64>, axum::extract::rejection::PathRejection>,
 ) -> Result<axum::Json<JsonObject>, ApiError> {
     const ACTION: &str = "replay.close";
-    let closed = session_of(&state, p).map(|s| {
+    let closed = session_of(&state, p).and_then(|s| {
+        check_owner(&caller, &s, "end")?;
         state.replays.remove(s.id);
-        s.id
+        Ok(s.id)
     });
     match closed {
         Ok(id) => {
@@ -448,7 +472,9 @@ async fn close_replay(
 
 /// A replay session's stream (WebSocket): the live stream's protocol — send
 /// `{"type":"auth","token":"..."}` first; then a `snapshot` and the recording's messages as
-/// playback reaches them. Closed when the session ends.
+/// playback reaches them. Closed when the session ends. Only the session's opener (or an
+/// admin) may stream it: anyone else gets an `error` message with code `forbidden` (403) and
+/// the close code 4403.
 #[utoipa::path(
     get,
     path = "/replays/{id}/stream",
@@ -480,10 +506,23 @@ async fn replay_stream(
         )
     })?;
     Ok(ws.on_upgrade(move |mut socket| async move {
-        if super::stream::authenticate(&mut socket, &state)
-            .await
-            .is_none()
-        {
+        let Some(caller) = super::stream::authenticate(&mut socket, &state).await else {
+            return;
+        };
+        if let Err(e) = check_owner(&caller, &session, "stream") {
+            let refusal = json!({"type": "error", "error": {"code": e.code, "message": e.message}});
+            refuse(&state, caller.actor(), "replay.stream", e).await;
+            let _ = socket
+                .send(axum::extract::ws::Message::Text(refusal.to_string().into()))
+                .await;
+            let _ = socket
+                .send(axum::extract::ws::Message::Close(Some(
+                    axum::extract::ws::CloseFrame {
+                        code: 4403,
+                        reason: "forbidden".into(),
+                    },
+                )))
+                .await;
             return;
         }
         let _client = session.client();

@@ -1,5 +1,6 @@
 //! The binary's subcommands, each a thin layer over the library.
 
+pub mod audit;
 pub mod compute;
 pub mod recording;
 pub mod scenario;

@@ -73,14 +73,10 @@ pub fn run(cmd: TokenCommand) -> anyhow::Result<()> {
             json,
         } => {
             let store = Store::open(&db.db)?;
+            // The token and its `token.create` row (with the token's hash, which vouches for
+            // it in the audit chain) are written in one transaction.
             let token = store.with_conn(|c| Ok(tokens::create(c, &name, role)))?;
             let token = token?;
-            audit_cli(
-                &store,
-                "token.create",
-                &format!("token/{name}"),
-                serde_json::json!({"role": role.as_str()}),
-            )?;
             if json {
                 println!(
                     "{}",

@@ -67,8 +67,34 @@ pub struct Outcome {
     pub note: String,
 }
 
-/// Marks a row `closed` or `recovered` with what is known about its file.
+/// Marks a row `closed` or `recovered` with what is known about its file, and enters the
+/// file in the audit chain in the same transaction: a `recording.closed` or
+/// `recording.recovered` row (actor `system`, target `recording/{id}`) with its path, size,
+/// SHA-256 and message count, so a file replaced later no longer matches the chain.
 pub fn finish(c: &Connection, id: i64, state: &str, o: &Outcome) -> Result<(), StoreError> {
+    crate::store::audit::write_transaction(c, |c| {
+        let path = update_finished(c, id, state, o)?;
+        crate::store::audit::record(
+            c,
+            &crate::store::audit::AuditEntry {
+                actor: &crate::store::audit::Actor::system(),
+                action: &format!("recording.{state}"),
+                target: Some(&format!("recording/{id}")),
+                outcome: "ok",
+                details: serde_json::json!({"path": path, "size_bytes": o.size_bytes,
+                    "sha256": o.sha256, "messages": o.messages, "note": o.note}),
+            },
+        )?;
+        Ok(())
+    })
+}
+
+fn update_finished(
+    c: &Connection,
+    id: i64,
+    state: &str,
+    o: &Outcome,
+) -> Result<Option<String>, StoreError> {
     let jobs = serde_json::to_string(&o.jobs).unwrap_or_else(|_| "[]".into());
     c.execute(
         "UPDATE recordings SET ended_ms = ?2, size_bytes = ?3, sha256 = ?4, jobs = ?5, status = ?6,
@@ -84,7 +110,12 @@ pub fn finish(c: &Connection, id: i64, state: &str, o: &Outcome) -> Result<(), S
             o.note
         ],
     )?;
-    Ok(())
+    Ok(
+        c.query_row("SELECT path FROM recordings WHERE id = ?1", [id], |r| {
+            r.get(0)
+        })
+        .optional()?,
+    )
 }
 
 /// Rows still `open` (files being written, or left by a run that died).

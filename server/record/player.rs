@@ -3,8 +3,15 @@
 //! summary), and a [`Player`] that seeks by binary search over that index, decodes only the
 //! chunk it lands in, and then hands out the file's hub messages (`/tubedock/<type>`) in log
 //! time order, one chunk at a time. No clock here: the replay server paces it.
+//!
+//! Memory is bounded by the chunk limit ([`ReadLimits::max_chunk_bytes`]), whatever the file
+//! says (issue 21, finding 10): one chunk is held at a time, decompressed once, with 24 bytes
+//! per hub message saying where its JSON lies; a message is decoded only when it is handed
+//! out, and one over [`ReadLimits::max_message_bytes`] is skipped. Before, every message of a
+//! chunk was copied out and decoded at once, and a 2 KB chunk of a million tiny messages took
+//! `tubedock replay` past 1 GB.
 
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::io::{Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
@@ -14,7 +21,9 @@ use mcap::records::{Record, op};
 use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 use serde_json::Value;
 
-use super::read::{ChannelInfo, ChunkRef, Damage, ReadLimits, chunk_records, scan_file};
+use super::read::{
+    ChannelInfo, ChunkRef, Damage, ReadLimits, decompress_chunk, scan_file, walk_records,
+};
 
 /// Why a file cannot be replayed at all.
 #[derive(Debug, thiserror::Error)]
@@ -261,6 +270,34 @@ pub struct ReplayMessage {
     pub value: Arc<Value>,
 }
 
+/// The chunk being played: its decompressed records, and where each hub message's JSON lies
+/// in them, in log time order. 24 bytes per message beside the chunk itself; a message is
+/// decoded only when it is handed out.
+struct LoadedChunk {
+    records: Vec<u8>,
+    /// (log time, start, end) of each hub message's JSON in `records`.
+    messages: Vec<(u64, usize, usize)>,
+    /// The next message to hand out.
+    next: usize,
+}
+
+impl LoadedChunk {
+    fn value(&self, k: usize) -> Option<ReplayMessage> {
+        let (t_ns, start, end) = *self.messages.get(k)?;
+        let value = serde_json::from_slice::<Value>(self.records.get(start..end)?).ok()?;
+        Some(ReplayMessage {
+            t_ns,
+            value: Arc::new(value),
+        })
+    }
+
+    fn is_joint_state(&self, k: usize) -> bool {
+        let (_, start, end) = self.messages[k];
+        let text = &self.records[start..end];
+        text.windows(13).any(|w| w == b"\"joint_state\"")
+    }
+}
+
 /// Hands out a file's hub messages from any point.
 pub struct Player {
     index: Arc<FileIndex>,
@@ -269,7 +306,7 @@ pub struct Player {
     channels: BTreeMap<u16, ChannelInfo>,
     /// Next chunk to load.
     next_chunk: usize,
-    buffered: VecDeque<ReplayMessage>,
+    chunk: Option<LoadedChunk>,
     /// A chunk that could not be decoded (replay stops there).
     pub damage: Option<Damage>,
 }
@@ -286,7 +323,7 @@ impl Player {
             file,
             limits,
             next_chunk: 0,
-            buffered: VecDeque::new(),
+            chunk: None,
             damage: None,
         })
     }
@@ -295,35 +332,54 @@ impl Player {
         &self.index
     }
 
-    /// Decodes chunk `i` into hub messages, in log time order.
-    fn load(&mut self, i: usize) -> Result<Vec<ReplayMessage>, Damage> {
+    /// Reads and decompresses chunk `i` and indexes its hub messages by log time. Holds at
+    /// most the chunk limit for the chunk plus 24 bytes per message; messages over
+    /// [`ReadLimits::max_message_bytes`] and messages that are not JSON are left out.
+    fn load(&mut self, i: usize) -> Result<LoadedChunk, Damage> {
         let c = self.index.chunks[i];
         let io = |e: std::io::Error| Damage::Truncated {
             offset: c.offset,
             reason: format!("cannot read the chunk: {e}"),
         };
-        if c.length < 9 || c.length > self.limits.max_record_bytes as u64 + 9 {
+        if c.length < 9 || c.length > self.limits.max_chunk_bytes as u64 + 9 + 4096 {
             return Err(Damage::TooLarge {
                 offset: c.offset,
                 opcode: op::CHUNK,
                 len: c.length,
-                limit: self.limits.max_record_bytes,
+                limit: self.limits.max_chunk_bytes,
             });
         }
         self.file.seek(SeekFrom::Start(c.offset)).map_err(io)?;
-        let mut record = vec![0u8; c.length as usize];
-        self.file.read_exact(&mut record).map_err(io)?;
+        let mut record = Vec::new();
+        (&mut self.file)
+            .take(c.length)
+            .read_to_end(&mut record)
+            .map_err(io)?;
+        if record.len() as u64 != c.length {
+            return Err(Damage::Truncated {
+                offset: c.offset,
+                reason: format!(
+                    "the index says the chunk is {} bytes, the file holds {}",
+                    c.length,
+                    record.len()
+                ),
+            });
+        }
         if record[0] != op::CHUNK {
             return Err(Damage::Corrupt {
                 offset: c.offset,
                 reason: "the index does not point at a chunk".into(),
             });
         }
-        let mut out = Vec::new();
-        for (opcode, data) in chunk_records(&record[9..], c.offset, self.limits)? {
-            match mcap::parse_record(opcode, &data) {
+        let records = decompress_chunk(&record[9..], c.offset, self.limits)?.into_owned();
+        drop(record);
+        let mut messages = Vec::new();
+        let limits = self.limits;
+        let channels = &mut self.channels;
+        walk_records(&records, c.offset, &mut |opcode, body_at, body| {
+            match mcap::parse_record(opcode, body) {
                 Ok(Record::Channel(ch)) => {
-                    self.channels.entry(ch.id).or_insert(ChannelInfo {
+                    channels.entry(ch.id).or_insert(ChannelInfo {
                         id: ch.id,
                         topic: ch.topic,
                         message_encoding: ch.message_encoding,
@@ -331,15 +387,15 @@ impl Player {
                     });
                 }
                 Ok(Record::Message { header, data }) => {
-                    let hub = self
-                        .channels
+                    let hub = channels
                         .get(&header.channel_id)
                         .is_some_and(|ch| ch.topic.starts_with("/tubedock/"));
-                    if hub && let Ok(value) = serde_json::from_slice::<Value>(&data) {
-                        out.push(ReplayMessage {
-                            t_ns: header.log_time,
-                            value: Arc::new(value),
-                        });
+                    let start = body_at + body.len() - data.len();
+                    if hub
+                        && data.len() <= limits.max_message_bytes
+                        && serde_json::from_slice::<serde::de::IgnoredAny>(&data).is_ok()
+                    {
+                        messages.push((header.log_time, start, body_at + body.len()));
                     }
                 }
                 Ok(_) => {}
@@ -350,28 +406,38 @@ impl Player {
                     });
                 }
             }
-        }
-        out.sort_by_key(|m| m.t_ns);
-        Ok(out)
+            Ok(())
+        })?;
+        messages.sort_by_key(|m| m.0);
+        Ok(LoadedChunk {
+            records,
+            messages,
+            next: 0,
+        })
     }
 
-    /// Fills the buffer from the next chunk(s); `false` at the end (or at damage).
+    /// Makes sure a chunk with a message left is loaded; `false` at the end (or at damage).
     fn refill(&mut self) -> bool {
-        while self.buffered.is_empty() {
+        loop {
+            if let Some(chunk) = &self.chunk
+                && chunk.next < chunk.messages.len()
+            {
+                return true;
+            }
+            self.chunk = None;
             if self.damage.is_some() || self.next_chunk >= self.index.chunks.len() {
                 return false;
             }
             let i = self.next_chunk;
             self.next_chunk += 1;
             match self.load(i) {
-                Ok(messages) => self.buffered.extend(messages),
+                Ok(chunk) => self.chunk = Some(chunk),
                 Err(d) => {
                     self.damage = Some(d);
                     return false;
                 }
             }
         }
-        true
     }
 
     /// Positions at the first message at or after `t_ns`, decoding only the chunk it lies in
@@ -381,19 +447,25 @@ impl Player {
         let chunks = &self.index.chunks;
         // Chunks are in file order, which is log time order for tubedock's files.
         let i = chunks.partition_point(|c| c.end_ns < t_ns);
-        self.buffered.clear();
+        self.chunk = None;
         self.next_chunk = i;
         self.damage = None;
         let mut last_joints = None;
-        'skip: while self.refill() {
-            while let Some(m) = self.buffered.front() {
-                if m.t_ns >= t_ns {
-                    break 'skip;
+        while self.refill() {
+            let Some(chunk) = self.chunk.as_mut() else {
+                break;
+            };
+            while chunk.next < chunk.messages.len() && chunk.messages[chunk.next].0 < t_ns {
+                if chunk.is_joint_state(chunk.next)
+                    && let Some(m) = chunk.value(chunk.next)
+                    && m.value["type"] == "joint_state"
+                {
+                    last_joints = Some(m.value);
                 }
-                if m.value["type"] == "joint_state" {
-                    last_joints = Some(m.value.clone());
-                }
-                self.buffered.pop_front();
+                chunk.next += 1;
+            }
+            if chunk.next < chunk.messages.len() {
+                break;
             }
         }
         // None in the chunk before the target: look back a few chunks (the arm may have
@@ -402,12 +474,13 @@ impl Player {
         while last_joints.is_none() && back > 0 && i - back < 8 {
             back -= 1;
             match self.load(back) {
-                Ok(messages) => {
-                    last_joints = messages
-                        .iter()
+                Ok(chunk) => {
+                    last_joints = (0..chunk.messages.len())
                         .rev()
-                        .find(|m| m.t_ns < t_ns && m.value["type"] == "joint_state")
-                        .map(|m| m.value.clone());
+                        .filter(|&k| chunk.messages[k].0 < t_ns && chunk.is_joint_state(k))
+                        .filter_map(|k| chunk.value(k))
+                        .find(|m| m.value["type"] == "joint_state")
+                        .map(|m| m.value);
                 }
                 Err(_) => break,
             }
@@ -420,15 +493,23 @@ impl Player {
         if !self.refill() {
             return None;
         }
-        self.buffered.front().map(|m| m.t_ns)
+        let chunk = self.chunk.as_ref()?;
+        chunk.messages.get(chunk.next).map(|m| m.0)
     }
 
     /// The next message.
     pub fn next_message(&mut self) -> Option<ReplayMessage> {
-        if !self.refill() {
-            return None;
+        loop {
+            if !self.refill() {
+                return None;
+            }
+            let chunk = self.chunk.as_mut()?;
+            let k = chunk.next;
+            chunk.next += 1;
+            if let Some(m) = chunk.value(k) {
+                return Some(m);
+            }
         }
-        self.buffered.pop_front()
     }
 }
 

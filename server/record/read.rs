@@ -2,10 +2,15 @@
 //! built on `mcap::sans_io::LinearReader`, that checks everything it reads and stops cleanly at
 //! the first damage, saying what and where.
 //!
-//! Every length in the file is checked against [`ReadLimits::max_record_bytes`] before
-//! anything is allocated for it: a record, a chunk's compressed data and a chunk's declared
-//! uncompressed size. A chunk's records are handed out only once the whole chunk has been
-//! decompressed and its CRC checked, so a file cut off mid-chunk (a server killed with SIGKILL)
+//! Every length in the file is checked against [`ReadLimits`] before anything is allocated
+//! for it: a record ([`ReadLimits::max_record_bytes`]), a chunk's compressed data and its
+//! declared uncompressed size ([`ReadLimits::max_chunk_bytes`], the chunk limit: the largest
+//! chunk the recorder writes). A chunk is decompressed once into one buffer of its declared
+//! size and its records are visited in place, never copied, so reading a chunk holds at most
+//! its compressed and its decompressed bytes (issue 21, finding 10: a 2 KB file whose chunk
+//! inflated to hundreds of thousands of tiny records once took `tubedock replay` past 1 GB).
+//! A chunk's records are handed out only once the whole chunk has been
+//! decompressed, its CRC checked and its records' framing checked, so a file cut off mid-chunk (a server killed with SIGKILL)
 //! yields exactly its complete chunks. The scan never panics on input: a non-MCAP file, a
 //! truncated one, a bad CRC, an unknown compression or an oversized record each end it with a
 //! [`Damage`] naming the problem and the byte offset.
@@ -20,15 +25,29 @@ use mcap::sans_io::{LinearReadEvent, LinearReader, LinearReaderOptions};
 /// Bounds on what one scan may allocate.
 #[derive(Debug, Clone, Copy)]
 pub struct ReadLimits {
-    /// Largest record, compressed chunk or decompressed chunk accepted, bytes.
+    /// Largest record outside chunks accepted, bytes.
     pub max_record_bytes: usize,
+    /// Largest chunk accepted, compressed or decompressed, bytes; replay also bounds what one
+    /// chunk's messages may take once decoded by it (`player`).
+    pub max_chunk_bytes: usize,
+    /// Largest single message replay decodes (JSON), bytes; a larger one is skipped.
+    pub max_message_bytes: usize,
 }
 
+/// The chunk limit: the recorder's largest chunk (`record_chunk_bytes` is at most 32 MiB; a
+/// chunk ends after the message that reaches it) plus one message of [`MAX_MESSAGE_BYTES`].
+pub const MAX_CHUNK_BYTES: usize = (32 << 20) + MAX_MESSAGE_BYTES;
+/// The largest hub message replayed (a 640×480 camera frame is about 240 KB as base64).
+pub const MAX_MESSAGE_BYTES: usize = 4 << 20;
+
 impl Default for ReadLimits {
-    /// 64 MiB: a tubedock chunk is a few hundred KiB, one camera frame well under 2 MiB.
+    /// Records 64 MiB; chunks [`MAX_CHUNK_BYTES`] (36 MiB; a default tubedock chunk is
+    /// 256 KiB); messages [`MAX_MESSAGE_BYTES`].
     fn default() -> Self {
         ReadLimits {
             max_record_bytes: 64 << 20,
+            max_chunk_bytes: MAX_CHUNK_BYTES,
+            max_message_bytes: MAX_MESSAGE_BYTES,
         }
     }
 }
@@ -334,11 +353,10 @@ fn handle_top_record(
     let Record::Chunk { header, .. } = record else {
         return Err(corrupt(offset, "chunk record did not parse as a chunk"));
     };
-    let records = chunk_records(data, offset, limits)?;
     let chunk_index = report.chunks;
-    for (opcode, data) in &records {
-        handle_record(report, *opcode, data, offset, Some(chunk_index), visit)?;
-    }
+    for_each_chunk_record(data, offset, limits, &mut |opcode, record| {
+        handle_record(report, opcode, record, offset, Some(chunk_index), visit)
+    })?;
     report.chunks += 1;
     report.chunk_refs.push(ChunkRef {
         offset,
@@ -350,69 +368,128 @@ fn handle_top_record(
 }
 
 /// The records inside one chunk, given the chunk record's body (`data`, after opcode and
-/// length) found at `offset`: decompressed whole and CRC-checked before any is returned, with
-/// every length bounded by `limits`.
+/// length) found at `offset`, copied out (for tests and small chunks; readers use
+/// [`for_each_chunk_record`], which copies nothing).
 pub fn chunk_records(
     data: &[u8],
     offset: u64,
     limits: ReadLimits,
 ) -> Result<Vec<(u8, Vec<u8>)>, Damage> {
+    let mut records = Vec::new();
+    for_each_chunk_record(data, offset, limits, &mut |opcode, record| {
+        records.push((opcode, record.to_vec()));
+        Ok(())
+    })?;
+    Ok(records)
+}
+
+/// Calls `f(opcode, body)` for each record inside one chunk, given the chunk record's body
+/// (`data`, after opcode and length) found at `offset` (see [`decompress_chunk`]); the bodies
+/// are borrowed from the one decompressed buffer. Stops at the first error `f` returns.
+pub fn for_each_chunk_record(
+    data: &[u8],
+    offset: u64,
+    limits: ReadLimits,
+    f: &mut dyn FnMut(u8, &[u8]) -> Result<(), Damage>,
+) -> Result<(), Damage> {
+    let records = decompress_chunk(data, offset, limits)?;
+    walk_records(&records, offset, &mut |opcode, _, body| f(opcode, body))
+}
+
+/// The records of one chunk, given the chunk record's body (`data`, after opcode and length)
+/// found at `offset`: decompressed once into a buffer of the declared size (at most
+/// [`ReadLimits::max_chunk_bytes`]; the compressed data is held to the same bound), its CRC
+/// checked and its records' framing checked (a chunk whose last record is cut is refused
+/// before any record is used). Walk them with [`walk_records`].
+pub fn decompress_chunk(
+    data: &[u8],
+    offset: u64,
+    limits: ReadLimits,
+) -> Result<std::borrow::Cow<'_, [u8]>, Damage> {
     let record = mcap::parse_record(op::CHUNK, data)
         .map_err(|e| corrupt(offset, format!("chunk header: {e}")))?;
-    let Record::Chunk { header, .. } = record else {
+    let Record::Chunk {
+        header,
+        data: compressed,
+    } = record
+    else {
         return Err(corrupt(offset, "chunk record did not parse as a chunk"));
     };
-    if header.uncompressed_size > limits.max_record_bytes as u64 {
-        return Err(Damage::TooLarge {
-            offset,
-            opcode: op::CHUNK,
-            len: header.uncompressed_size,
-            limit: limits.max_record_bytes,
-        });
+    let too_large = |len: u64| Damage::TooLarge {
+        offset,
+        opcode: op::CHUNK,
+        len,
+        limit: limits.max_chunk_bytes,
+    };
+    if header.uncompressed_size > limits.max_chunk_bytes as u64 {
+        return Err(too_large(header.uncompressed_size));
     }
-    if !matches!(header.compression.as_str(), "" | "zstd") {
+    if compressed.len() > limits.max_chunk_bytes {
+        return Err(too_large(compressed.len() as u64));
+    }
+    let records: std::borrow::Cow<'_, [u8]> = match header.compression.as_str() {
+        "" => compressed,
+        "zstd" => std::borrow::Cow::Owned(
+            zstd::bulk::decompress(&compressed, header.uncompressed_size as usize)
+                .map_err(|e| corrupt(offset, format!("chunk: zstd: {e}")))?,
+        ),
+        other => {
+            return Err(corrupt(
+                offset,
+                format!(
+                    "chunk compression {other:?} is not supported (tubedock reads zstd and uncompressed chunks)"
+                ),
+            ));
+        }
+    };
+    if records.len() as u64 != header.uncompressed_size {
         return Err(corrupt(
             offset,
             format!(
-                "chunk compression {:?} is not supported (tubedock reads zstd and uncompressed chunks)",
-                header.compression
+                "chunk: it decompresses to {} bytes, not the {} its header declares",
+                records.len(),
+                header.uncompressed_size
             ),
         ));
     }
-    // A reader of its own for the chunk: it decompresses the whole chunk and checks its CRC
-    // before handing out any record, with the same length limit.
-    let mut inner = LinearReader::new_with_options(
-        LinearReaderOptions::default()
-            .with_skip_start_magic(true)
-            .with_skip_end_magic(true)
-            .with_prevalidate_chunk_crcs(true)
-            .with_record_length_limit(limits.max_record_bytes),
-    );
-    let total = 9 + data.len();
-    let buf = inner.insert(total);
-    buf[0] = op::CHUNK;
-    buf[1..9].copy_from_slice(&(data.len() as u64).to_le_bytes());
-    buf[9..].copy_from_slice(data);
-    inner.notify_read(total);
-    let mut records: Vec<(u8, Vec<u8>)> = Vec::new();
-    let mut at_eof = false;
-    loop {
-        match inner.next_event() {
-            None => break,
-            Some(Ok(LinearReadEvent::ReadRequest(_))) => {
-                if at_eof {
-                    return Err(corrupt(offset, "chunk ended in the middle of a record"));
-                }
-                inner.notify_read(0);
-                at_eof = true;
-            }
-            Some(Ok(LinearReadEvent::Record { opcode, data })) => {
-                records.push((opcode, data.to_vec()));
-            }
-            Some(Err(e)) => return Err(corrupt(offset, format!("chunk: {e}"))),
-        }
+    if header.uncompressed_crc != 0 && crc32fast::hash(&records) != header.uncompressed_crc {
+        return Err(corrupt(
+            offset,
+            format!(
+                "chunk: the CRC of its records is {:#010x}, not the {:#010x} its header declares",
+                crc32fast::hash(&records),
+                header.uncompressed_crc
+            ),
+        ));
     }
+    walk_records(&records, offset, &mut |_, _, _| Ok(()))?;
     Ok(records)
+}
+
+/// Calls `f(opcode, body_start, body)` for each record in a chunk's decompressed `records`
+/// (from [`decompress_chunk`]; `offset` is the chunk's, for errors), `body_start` being where
+/// the body begins in `records`. Stops at the first error.
+pub fn walk_records(
+    records: &[u8],
+    offset: u64,
+    f: &mut dyn FnMut(u8, usize, &[u8]) -> Result<(), Damage>,
+) -> Result<(), Damage> {
+    let mut at = 0usize;
+    while at < records.len() {
+        if records.len() - at < 9 {
+            return Err(corrupt(offset, "chunk ended in the middle of a record"));
+        }
+        let opcode = records[at];
+        let len = u64::from_le_bytes(records[at + 1..at + 9].try_into().unwrap_or([0; 8]));
+        let body_at = at + 9;
+        if len > (records.len() - body_at) as u64 {
+            return Err(corrupt(offset, "chunk ended in the middle of a record"));
+        }
+        let end = body_at + len as usize;
+        f(opcode, body_at, &records[body_at..end])?;
+        at = end;
+    }
+    Ok(())
 }
 
 /// Handles a record that is not a chunk (from the file or from inside a chunk).

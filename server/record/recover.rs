@@ -12,7 +12,6 @@ use super::catalog::{self, Outcome};
 use super::read::{ReadLimits, ScanReport, scan_file};
 use super::writer::hash_file;
 use crate::store::Store;
-use crate::store::audit::{self, Actor, AuditEntry};
 
 /// One row that was recovered.
 #[derive(Debug, Clone)]
@@ -100,20 +99,8 @@ pub fn recover_open_rows(store: &Store, dir: &Path) -> Result<Vec<Recovered>, Re
             Ok(_) => missing(&row.started_ms, "the file is missing"),
             Err(e) => missing(&row.started_ms, &e.to_string()),
         };
-        store.with_conn(|c| {
-            catalog::finish(c, row.id, "recovered", &outcome)?;
-            audit::record(
-                c,
-                &AuditEntry {
-                    actor: &Actor::system(),
-                    action: "recording.recovered",
-                    target: Some(&format!("recording/{}", row.id)),
-                    outcome: "ok",
-                    details: serde_json::json!({"path": row.path, "messages": outcome.messages,
-                                                "note": outcome.note}),
-                },
-            )
-        })?;
+        // `finish` enters the file in the audit chain (`recording.recovered`).
+        store.with_conn(|c| catalog::finish(c, row.id, "recovered", &outcome))?;
         tracing::warn!(file = %row.path, note = %outcome.note, "recovered a recording left open by the last run");
         recovered.push(Recovered {
             id: row.id,

@@ -262,12 +262,21 @@ struct ReplayState {
 /// until it is done; seeking never waits for it).
 type Timeline = Arc<Mutex<Option<Value>>>;
 
+/// The most job events the timeline keeps (beyond them it counts them): the timeline lives
+/// as long as the playback, so it is bounded whatever the file holds.
+pub const MAX_TIMELINE_EVENTS: usize = 10_000;
+/// The longest event message the timeline keeps, characters (longer ones are cut).
+const MAX_TIMELINE_MESSAGE_CHARS: usize = 200;
+
 /// Reads every `job_event` of the file: per job, its kind and each event's time, state and
-/// phase, in order.
+/// phase, in order — at most [`MAX_TIMELINE_EVENTS`] of them (the rest are counted in
+/// `events_dropped` of the job they belong to), messages cut at 200 characters.
 fn read_timeline(path: &Path) -> Value {
     let mut jobs: std::collections::BTreeMap<i64, Value> = std::collections::BTreeMap::new();
-    let scanned = super::read::scan_file(path, ReadLimits::default(), &mut |m| {
-        if m.channel.topic != "/tubedock/job_event" {
+    let mut kept = 0usize;
+    let limits = ReadLimits::default();
+    let scanned = super::read::scan_file(path, limits, &mut |m| {
+        if m.channel.topic != "/tubedock/job_event" || m.data.len() > limits.max_message_bytes {
             return;
         }
         let Ok(v) = serde_json::from_slice::<Value>(m.data) else {
@@ -276,13 +285,32 @@ fn read_timeline(path: &Path) -> Value {
         let Some(id) = v["job_id"].as_i64() else {
             return;
         };
+        if kept >= MAX_TIMELINE_EVENTS && !jobs.contains_key(&id) {
+            return;
+        }
+        let short = |x: &Value| match x.as_str() {
+            Some(s) => json!(s.chars().take(64).collect::<String>()),
+            None => Value::Null,
+        };
         let job = jobs
             .entry(id)
-            .or_insert_with(|| json!({"job_id": id, "kind": v["kind"], "events": []}));
+            .or_insert_with(|| json!({"job_id": id, "kind": short(&v["kind"]), "events": []}));
+        if kept >= MAX_TIMELINE_EVENTS {
+            let dropped = job["events_dropped"].as_u64().unwrap_or(0) + 1;
+            job["events_dropped"] = json!(dropped);
+            return;
+        }
+        let message: String = v["message"]
+            .as_str()
+            .unwrap_or("")
+            .chars()
+            .take(MAX_TIMELINE_MESSAGE_CHARS)
+            .collect();
         if let Some(events) = job["events"].as_array_mut() {
+            kept += 1;
             events.push(
-                json!({"t_ms": m.log_time_ns / 1_000_000, "state": v["state"],
-                               "phase": v["phase"], "message": v["message"]}),
+                json!({"t_ms": m.log_time_ns / 1_000_000, "state": short(&v["state"]),
+                               "phase": short(&v["phase"]), "message": message}),
             );
         }
     });

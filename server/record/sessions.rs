@@ -4,7 +4,8 @@
 //! [`ReplaySessions::max`] at once; a session with no stream client and no control call for
 //! [`ReplaySessions::idle`] ends by itself (and `DELETE /api/v1/replays/{id}` ends one at
 //! once). Nothing in a session can command anything: its only inputs are play, pause, speed
-//! and seek.
+//! and seek. A session belongs to whoever opened it: only its opener (or an admin) may drive,
+//! end or stream it ([`ReplaySession::may_be_used_by`]; issue 21, finding 10).
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
@@ -38,6 +39,12 @@ impl ReplaySession {
     pub async fn ended(&self) {
         let mut rx = self.ended.subscribe();
         let _ = rx.wait_for(|e| *e).await;
+    }
+
+    /// Whether the caller named `name` (an admin when `is_admin`) may control, end or stream
+    /// this session: its opener, or an admin.
+    pub fn may_be_used_by(&self, name: &str, is_admin: bool) -> bool {
+        is_admin || self.opened_by == name
     }
 
     /// Marks the session used now (a control call, a stream client leaving).

@@ -7,6 +7,10 @@
 //! Schema versions: migration `N` (`migrations/000N_*.sql`) sets `PRAGMA user_version = N`;
 //! `PRAGMA application_id` marks the file as tubedock's, so a stranger's SQLite file is refused
 //! instead of being migrated.
+//!
+//! A new database file is created owner-only (0600) before SQLite opens it (its `-wal` and
+//! `-shm` files take the main file's mode), and every open runs `PRAGMA quick_check`: a
+//! damaged database is refused with one line unless [`OpenOptions::allow_damaged`].
 
 pub mod audit;
 pub mod calibrations;
@@ -33,7 +37,30 @@ const MIGRATIONS: &[(&str, &str)] = &[
         "0002_recordings",
         include_str!("../../migrations/0002_recordings.sql"),
     ),
+    (
+        "0003_audit_chain",
+        include_str!("../../migrations/0003_audit_chain.sql"),
+    ),
 ];
+
+/// The Rust step of a migration, run after its SQL in the same transaction (for what SQL
+/// cannot do: migration 3 hashes the audit rows that exist).
+/// Migration 3 also vouches for the tokens that exist (their `token.create` rows, written
+/// before rows carried a `token_hash`, cannot name them).
+fn after_migration(number: i64, conn: &Connection) -> Result<(), StoreError> {
+    if number == 3 {
+        let chained = audit::chain_unchained(conn)?;
+        let vouched = audit::vouch_existing_tokens(conn)?;
+        if chained + vouched > 0 {
+            tracing::info!(
+                rows = chained,
+                tokens = vouched,
+                "chained the existing audit rows and vouched for the existing tokens"
+            );
+        }
+    }
+    Ok(())
+}
 
 /// Why the database could not be opened or used.
 #[derive(Debug, thiserror::Error)]
@@ -60,6 +87,14 @@ pub enum StoreError {
         name: &'static str,
         source: rusqlite::Error,
     },
+    #[error(
+        "database {path} is damaged (PRAGMA quick_check: {detail}); restore it from a backup, or serve it anyway with `serve --allow-damaged-db`"
+    )]
+    Damaged { path: PathBuf, detail: String },
+    #[error(
+        "the audit log's hash chain is broken: {message} ({problems} problems; `tubedock audit verify` lists them); restore the database from a backup, or serve it anyway with `serve --allow-broken-audit`"
+    )]
+    ChainBroken { message: String, problems: u64 },
     #[error("database query failed: {0}")]
     Sql(#[from] rusqlite::Error),
     #[error("database worker failed: {0}")]
@@ -84,12 +119,48 @@ impl std::fmt::Debug for Store {
     }
 }
 
+/// How [`Store::open_with`] treats what it finds.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct OpenOptions {
+    /// Open a database that fails `PRAGMA quick_check` (logged loudly) instead of refusing it.
+    pub allow_damaged: bool,
+}
+
+/// Creates an empty file readable and writable by its owner only (SQLite then makes its
+/// `-wal` and `-shm` files with the same mode).
+fn create_owner_only(path: &Path) -> std::io::Result<()> {
+    let mut options = std::fs::OpenOptions::new();
+    options.write(true).create_new(true);
+    #[cfg(unix)]
+    std::os::unix::fs::OpenOptionsExt::mode(&mut options, 0o600);
+    options.open(path).map(|_| ())
+}
+
+/// The first lines of `PRAGMA quick_check` when it finds damage (`None`: "ok").
+fn quick_check(conn: &Connection) -> Result<Option<String>, rusqlite::Error> {
+    let mut stmt = conn.prepare("PRAGMA quick_check(5)")?;
+    let lines = stmt
+        .query_map([], |r| r.get::<_, String>(0))?
+        .collect::<Result<Vec<_>, _>>()?;
+    if lines.len() == 1 && lines[0] == "ok" {
+        return Ok(None);
+    }
+    // One line: quick_check's own lines may hold line breaks ("*** in database main ***\n").
+    let text = lines.join("; ").replace(['\r', '\n'], " ");
+    Ok(Some(text.split_whitespace().collect::<Vec<_>>().join(" ")))
+}
+
 impl Store {
-    /// Opens (creating if missing) and migrates the database at `path`.
+    /// Opens (creating if missing) and migrates the database at `path`, refusing a damaged one.
     ///
     /// Refuses a file that is not SQLite, a SQLite file that belongs to something else, a
-    /// schema newer than this build, and a path that cannot be written.
+    /// schema newer than this build, a damaged database, and a path that cannot be written.
     pub fn open(path: &Path) -> Result<Store, StoreError> {
+        Store::open_with(path, OpenOptions::default())
+    }
+
+    /// [`Store::open`] with options.
+    pub fn open_with(path: &Path, options: OpenOptions) -> Result<Store, StoreError> {
         let existed = path.exists();
         if let Some(parent) = path.parent().filter(|p| !p.as_os_str().is_empty())
             && !parent.is_dir()
@@ -98,6 +169,14 @@ impl Store {
                 path: path.to_path_buf(),
                 reason: format!("folder {} does not exist", parent.display()),
             });
+        }
+        if !existed {
+            create_owner_only(path).map_err(|e| StoreError::NotWritable {
+                path: path.to_path_buf(),
+                reason: format!("cannot create the file: {e}"),
+            })?;
+        } else {
+            warn_if_readable_by_others(path);
         }
         let flags = OpenFlags::SQLITE_OPEN_READ_WRITE
             | OpenFlags::SQLITE_OPEN_CREATE
@@ -135,6 +214,31 @@ impl Store {
                 found: version,
                 known: known_schema_version(),
             });
+        }
+        // Before anything is written: a damaged file is not migrated or served unless asked.
+        if existed {
+            let damage = quick_check(&conn).map_err(|e| match e.sqlite_error_code() {
+                Some(rusqlite::ErrorCode::DatabaseCorrupt)
+                | Some(rusqlite::ErrorCode::NotADatabase) => StoreError::Damaged {
+                    path: path.to_path_buf(),
+                    detail: e.to_string(),
+                },
+                _ => classify_open_error(path, e),
+            });
+            let damage = match damage {
+                Ok(d) => d,
+                Err(StoreError::Damaged { detail, .. }) => Some(detail),
+                Err(e) => return Err(e),
+            };
+            if let Some(detail) = damage {
+                if !options.allow_damaged {
+                    return Err(StoreError::Damaged {
+                        path: path.to_path_buf(),
+                        detail,
+                    });
+                }
+                tracing::error!(path = %path.display(), quick_check = %detail, "DATABASE IS DAMAGED: serving it anyway (--allow-damaged-db)");
+            }
         }
         let wal: String = conn
             .query_row("PRAGMA journal_mode = WAL", [], |r| r.get(0))
@@ -217,12 +321,20 @@ fn migrate(conn: &Connection, path: &Path) -> Result<(), StoreError> {
             continue;
         }
         let script = format!(
-            "BEGIN IMMEDIATE;\n{sql}\nPRAGMA user_version = {number};\nPRAGMA application_id = {APPLICATION_ID};\nCOMMIT;"
+            "BEGIN IMMEDIATE;\n{sql}\nPRAGMA user_version = {number};\nPRAGMA application_id = {APPLICATION_ID};"
         );
-        if let Err(source) = conn.execute_batch(&script) {
+        let applied = conn
+            .execute_batch(&script)
+            .map_err(StoreError::Sql)
+            .and_then(|()| after_migration(number, conn))
+            .and_then(|()| conn.execute_batch("COMMIT;").map_err(StoreError::Sql));
+        if let Err(e) = applied {
             let _ = conn.execute_batch("ROLLBACK;");
-            return Err(match not_writable_or(path, source) {
-                StoreError::Sql(source) => StoreError::Migration { name, source },
+            return Err(match e {
+                StoreError::Sql(source) => match not_writable_or(path, source) {
+                    StoreError::Sql(source) => StoreError::Migration { name, source },
+                    other => other,
+                },
                 other => other,
             });
         }
@@ -264,6 +376,23 @@ fn not_writable_or(path: &Path, source: rusqlite::Error) -> StoreError {
         },
         _ => StoreError::Sql(source),
     }
+}
+
+/// Says so when an existing database file can be read by other users (files tubedock creates
+/// are owner-only; an older one may not be).
+fn warn_if_readable_by_others(path: &Path) {
+    #[cfg(unix)]
+    {
+        use std::os::unix::fs::PermissionsExt;
+        if let Ok(m) = std::fs::metadata(path)
+            && m.permissions().mode() & 0o077 != 0
+        {
+            tracing::warn!(path = %path.display(), mode = format!("{:o}", m.permissions().mode() & 0o777),
+                "the database can be read by other users: `chmod 600` it (and its -wal, -shm files)");
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = path;
 }
 
 /// Milliseconds since the Unix epoch, now. The one clock the store uses.

@@ -1,10 +1,15 @@
 //! `api_tokens`: bearer tokens, stored only as their SHA-256; the token itself is shown once,
 //! when it is created. Roles are ordered: viewer < scheduler < operator < admin.
+//!
+//! A token exists only with its `token.create` audit row, written in the same transaction
+//! and carrying its `token_hash`; [`verify`] accepts a token only when that row is in the
+//! audit chain, so a row put straight into `api_tokens` does not work (issue 21, finding 9).
 
 use rusqlite::{Connection, OptionalExtension, params};
 use serde::Serialize;
 use sha2::{Digest, Sha256};
 
+use super::audit::{self, Actor, AuditEntry};
 use super::{StoreError, iso_sql, now_ms};
 
 /// What a token may do; each role includes the ones below it.
@@ -106,34 +111,83 @@ fn valid_name(name: &str) -> bool {
             .all(|c| c.is_ascii_alphanumeric() || matches!(c, '-' | '_' | '.'))
 }
 
-/// Creates a token; returns the token (shown once).
+/// Creates a token, audited as `token.create` by the CLI; returns the token (shown once).
 pub fn create(conn: &Connection, name: &str, role: Role) -> Result<String, TokenError> {
+    create_by(conn, name, role, &Actor::cli(), serde_json::json!({}))
+}
+
+/// Creates a token and its `token.create` audit row (by `actor`, with `details` plus the
+/// role and the token's `token_hash`) in one transaction; returns the token (shown once).
+pub fn create_by(
+    conn: &Connection,
+    name: &str,
+    role: Role,
+    actor: &Actor,
+    details: serde_json::Value,
+) -> Result<String, TokenError> {
     if !valid_name(name) {
         return Err(TokenError::BadName(name.to_string()));
     }
     let token = new_token()?;
-    let inserted = conn.execute(
-        "INSERT INTO api_tokens (name, role, token_hash, created_ms) VALUES (?1, ?2, ?3, ?4)",
-        params![name, role.as_str(), hash_token(&token), now_ms()],
-    );
-    match inserted {
-        Ok(_) => Ok(token),
-        Err(e) if e.sqlite_error_code() == Some(rusqlite::ErrorCode::ConstraintViolation) => {
-            Err(TokenError::NameTaken(name.to_string()))
+    let token_hash = hash_token(&token);
+    let mut details = match details {
+        serde_json::Value::Object(m) => m,
+        _ => serde_json::Map::new(),
+    };
+    details.insert("role".into(), role.as_str().into());
+    details.insert("token_hash".into(), token_hash.clone().into());
+    let taken = std::cell::Cell::new(false);
+    let made = audit::write_transaction(conn, |c| {
+        let inserted = c.execute(
+            "INSERT INTO api_tokens (name, role, token_hash, created_ms) VALUES (?1, ?2, ?3, ?4)",
+            params![name, role.as_str(), token_hash, now_ms()],
+        );
+        match inserted {
+            Ok(_) => {}
+            Err(e) if e.sqlite_error_code() == Some(rusqlite::ErrorCode::ConstraintViolation) => {
+                taken.set(true);
+                return Err(e.into());
+            }
+            Err(e) => return Err(e.into()),
         }
-        Err(e) => Err(TokenError::Store(e.into())),
+        audit::record(
+            c,
+            &AuditEntry {
+                actor,
+                action: "token.create",
+                target: Some(&format!("token/{name}")),
+                outcome: "ok",
+                details: serde_json::Value::Object(details),
+            },
+        )
+    });
+    match made {
+        Ok(_) => Ok(token),
+        Err(_) if taken.get() => Err(TokenError::NameTaken(name.to_string())),
+        Err(e) => Err(TokenError::Store(e)),
     }
 }
 
-/// The (name, role) of an active token, recording its use.
+/// The (name, role) of an active token whose `token.create` row is in the audit chain,
+/// recording its use.
 pub fn verify(conn: &Connection, token: &str) -> Result<Option<(String, Role)>, StoreError> {
+    let token_hash = hash_token(token);
     let row: Option<(String, String)> = conn
         .query_row(
             "SELECT name, role FROM api_tokens WHERE token_hash = ?1 AND revoked_ms IS NULL",
-            [hash_token(token)],
+            [&token_hash],
             |r| Ok((r.get(0)?, r.get(1)?)),
         )
         .optional()?;
+    if let Some((name, _)) = &row
+        && !audit::token_is_vouched(conn, &token_hash)?
+    {
+        tracing::warn!(
+            token = %name,
+            "refused a token that has no token.create row in the audit chain (put straight into api_tokens?)"
+        );
+        return Ok(None);
+    }
     match row {
         Some((name, role)) => {
             conn.execute(

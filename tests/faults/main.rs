@@ -2,5 +2,6 @@
 //! reproduced as a test that failed before the fix and passes now. One module per area; each
 //! test starts its own server on port 0 with a fresh database.
 
+mod audit;
 #[path = "../common/mod.rs"]
 mod common;
