@@ -900,3 +900,146 @@ pub fn check_checkpoint(checkpoint: &Checkpoint, report: &ChainReport) -> Checkp
         problem,
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn entry<'a>(actor: &'a Actor, action: &'a str) -> AuditEntry<'a> {
+        AuditEntry {
+            actor,
+            action,
+            target: None,
+            outcome: "ok",
+            details: serde_json::json!({"n": 1}),
+        }
+    }
+
+    #[test]
+    fn the_encoding_is_unambiguous_and_the_chain_starts_at_genesis() {
+        let row = RowContent {
+            id: 1,
+            t_ms: 5,
+            actor: "ab",
+            role: None,
+            action: "c",
+            target: Some(""),
+            outcome: "ok",
+            details: "{}",
+        };
+        // Moving a byte from one field to the next, or NULL against empty, changes the leaf.
+        let moved = RowContent {
+            actor: "a",
+            action: "bc",
+            ..row
+        };
+        let null_target = RowContent {
+            target: None,
+            ..row
+        };
+        assert_ne!(leaf_hash(&row), leaf_hash(&moved));
+        assert_ne!(leaf_hash(&row), leaf_hash(&null_target));
+        // Leaf and node hashes are domain-separated: a leaf is never a node of the same bytes.
+        let leaf = leaf_hash(&row);
+        assert_ne!(chain_hash(&genesis_hash(), &leaf), leaf);
+        assert_eq!(
+            hex(&genesis_hash()),
+            hex(&Sha256::digest(b"tubedock audit log genesis v1"))
+        );
+    }
+
+    // Rows from several connections (other processes, as the CLI is) at once still form one
+    // chain: the write lock is taken before the last hash is read.
+    #[test]
+    fn concurrent_writers_never_fork_the_chain() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("t.db");
+        let store = super::super::Store::open(&path).unwrap();
+        let threads: Vec<_> = (0..4)
+            .map(|k| {
+                let path = path.clone();
+                std::thread::spawn(move || {
+                    let c = Connection::open(&path).unwrap();
+                    c.busy_timeout(std::time::Duration::from_secs(30)).unwrap();
+                    let actor = Actor {
+                        name: format!("writer-{k}"),
+                        role: None,
+                    };
+                    for _ in 0..50 {
+                        record(&c, &entry(&actor, "test.write")).unwrap();
+                    }
+                })
+            })
+            .collect();
+        for t in threads {
+            t.join().unwrap();
+        }
+        let report = store.with_conn(|c| verify_chain(c, None)).unwrap();
+        assert!(report.is_intact(), "{:?}", report.problems);
+        assert_eq!(report.rows, 200);
+        assert_eq!(report.intact_through, 200);
+    }
+
+    #[test]
+    fn a_savepoint_inside_a_callers_transaction_rolls_back_with_it() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = super::super::Store::open(&dir.path().join("t.db")).unwrap();
+        store
+            .with_conn(|c| {
+                record(c, &entry(&Actor::system(), "one"))?;
+                let tx = c.unchecked_transaction()?;
+                record(&tx, &entry(&Actor::system(), "two"))?;
+                drop(tx); // rolled back
+                record(c, &entry(&Actor::system(), "three"))?;
+                let report = verify_chain(c, Some(2))?;
+                assert!(report.is_intact(), "{:?}", report.problems);
+                assert_eq!(report.rows, 2);
+                assert_eq!(report.pinned.as_ref().map(|p| p.0), Some(2));
+                assert_eq!(report.pinned.map(|p| p.1), report.last_hash);
+                Ok(())
+            })
+            .unwrap();
+    }
+
+    // Migration 0003 on a database made before it: the rows are chained, the tokens that
+    // existed keep working (a `token.create` row now names each), and nothing else changes.
+    #[test]
+    fn migration_3_chains_old_rows_and_vouches_for_old_tokens() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("old.db");
+        {
+            let c = Connection::open(&path).unwrap();
+            c.execute_batch(include_str!("../../migrations/0001_initial.sql"))
+                .unwrap();
+            c.execute_batch(include_str!("../../migrations/0002_recordings.sql"))
+                .unwrap();
+            c.execute_batch(&format!(
+                "PRAGMA user_version = 2; PRAGMA application_id = {};
+                 INSERT INTO audit_log (t_ms, actor, action, outcome, details) VALUES
+                   (1, 'system', 'server.start', 'ok', '{{}}'),
+                   (2, 'cli', 'token.create', 'ok', '{{\"role\":\"admin\"}}');
+                 INSERT INTO api_tokens (name, role, token_hash, created_ms) VALUES
+                   ('old-admin', 'admin', 'abc123', 2);",
+                super::super::APPLICATION_ID
+            ))
+            .unwrap();
+        }
+        let store = super::super::Store::open(&path).unwrap();
+        store
+            .with_conn(|c| {
+                let report = verify_chain(c, None)?;
+                assert!(report.is_intact(), "{:?}", report.problems);
+                assert_eq!(report.rows, 3, "two old rows and one vouching row");
+                assert!(vouched_token_hashes(c)?.contains("abc123"));
+                assert!(token_is_vouched(c, "abc123")?);
+                assert!(!token_is_vouched(c, "def456")?);
+                let old: String =
+                    c.query_row("SELECT details FROM audit_log WHERE id = 2", [], |r| {
+                        r.get(0)
+                    })?;
+                assert_eq!(old, "{\"role\":\"admin\"}", "old rows are not rewritten");
+                Ok(())
+            })
+            .unwrap();
+    }
+}
