@@ -87,7 +87,13 @@ async fn health_migrations_and_audit_of_start_and_stop() {
     let store = Store::open(&cfg.db).unwrap();
     assert_eq!(
         audit_actions(&store),
-        vec!["server.start", "token.create", "server.stop"]
+        // The run's recording is entered in the audit chain when it closes (issue 21).
+        vec![
+            "server.start",
+            "token.create",
+            "recording.closed",
+            "server.stop"
+        ]
     );
     let journal: String = store
         .with_conn(|c| Ok(c.query_row("PRAGMA journal_mode", [], |r| r.get(0))?))
@@ -113,8 +119,10 @@ async fn restart_keeps_rows_and_applies_nothing_twice() {
         vec![
             "server.start",
             "token.create",
+            "recording.closed",
             "server.stop",
             "server.start",
+            "recording.closed",
             "server.stop"
         ]
     );

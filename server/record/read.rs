@@ -383,6 +383,11 @@ pub fn chunk_records(
     Ok(records)
 }
 
+/// A visitor of a chunk's records: `(opcode, body)`.
+pub type RecordVisitor<'a> = dyn FnMut(u8, &[u8]) -> Result<(), Damage> + 'a;
+/// A visitor of a chunk's records with where each body starts: `(opcode, body_start, body)`.
+pub type PlacedRecordVisitor<'a> = dyn FnMut(u8, usize, &[u8]) -> Result<(), Damage> + 'a;
+
 /// Calls `f(opcode, body)` for each record inside one chunk, given the chunk record's body
 /// (`data`, after opcode and length) found at `offset` (see [`decompress_chunk`]); the bodies
 /// are borrowed from the one decompressed buffer. Stops at the first error `f` returns.
@@ -390,7 +395,7 @@ pub fn for_each_chunk_record(
     data: &[u8],
     offset: u64,
     limits: ReadLimits,
-    f: &mut dyn FnMut(u8, &[u8]) -> Result<(), Damage>,
+    f: &mut RecordVisitor<'_>,
 ) -> Result<(), Damage> {
     let records = decompress_chunk(data, offset, limits)?;
     walk_records(&records, offset, &mut |opcode, _, body| f(opcode, body))
@@ -472,7 +477,7 @@ pub fn decompress_chunk(
 pub fn walk_records(
     records: &[u8],
     offset: u64,
-    f: &mut dyn FnMut(u8, usize, &[u8]) -> Result<(), Damage>,
+    f: &mut PlacedRecordVisitor<'_>,
 ) -> Result<(), Damage> {
     let mut at = 0usize;
     while at < records.len() {

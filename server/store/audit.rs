@@ -167,20 +167,27 @@ pub fn write_transaction<T>(
 /// row's `hash`, or — when that row was written without one (outside tubedock) — the hash
 /// it would have had, so the chain goes on and [`verify_chain`] names that row alone.
 fn chain_tip(c: &Connection) -> Result<(i64, [u8; 32]), StoreError> {
-    let last = c
+    // The id and hash alone (a row's details can be long); the whole row only when it has
+    // no usable hash.
+    let last: Option<(i64, Option<String>)> = c
         .query_row(
-            &format!("SELECT {ROW_COLUMNS} FROM audit_log ORDER BY id DESC LIMIT 1"),
+            "SELECT id, hash FROM audit_log ORDER BY id DESC LIMIT 1",
             [],
-            stored_row,
+            |r| Ok((r.get(0)?, r.get(1).ok().flatten())),
         )
         .optional()?;
-    Ok(match last {
-        None => (0, genesis_hash()),
-        Some(row) => {
-            let id = row.id;
-            (id, row.link_hash(&genesis_hash()))
-        }
-    })
+    let Some((id, hash)) = last else {
+        return Ok((0, genesis_hash()));
+    };
+    if let Some(h) = hash.as_deref().and_then(unhex32) {
+        return Ok((id, h));
+    }
+    let row = c.query_row(
+        &format!("SELECT {ROW_COLUMNS} FROM audit_log WHERE id = ?1"),
+        [id],
+        stored_row,
+    )?;
+    Ok((id, row.link_hash(&genesis_hash())))
 }
 
 // ------------------------------------------------------------------ hashing
@@ -252,7 +259,7 @@ pub fn unhex32(text: &str) -> Option<[u8; 32]> {
 /// Bytes from hex digits (either case); `None` when the text is not even-length hex.
 pub fn unhex(text: &str) -> Option<Vec<u8>> {
     let t = text.trim();
-    if t.len() % 2 != 0 || !t.is_ascii() {
+    if !t.len().is_multiple_of(2) || !t.is_ascii() {
         return None;
     }
     (0..t.len())

@@ -175,8 +175,6 @@ impl Store {
                 path: path.to_path_buf(),
                 reason: format!("cannot create the file: {e}"),
             })?;
-        } else {
-            warn_if_readable_by_others(path);
         }
         let flags = OpenFlags::SQLITE_OPEN_READ_WRITE
             | OpenFlags::SQLITE_OPEN_CREATE
@@ -217,6 +215,7 @@ impl Store {
         }
         // Before anything is written: a damaged file is not migrated or served unless asked.
         if existed {
+            warn_if_readable_by_others(path);
             let damage = quick_check(&conn).map_err(|e| match e.sqlite_error_code() {
                 Some(rusqlite::ErrorCode::DatabaseCorrupt)
                 | Some(rusqlite::ErrorCode::NotADatabase) => StoreError::Damaged {
@@ -385,6 +384,7 @@ fn warn_if_readable_by_others(path: &Path) {
     {
         use std::os::unix::fs::PermissionsExt;
         if let Ok(m) = std::fs::metadata(path)
+            && m.is_file()
             && m.permissions().mode() & 0o077 != 0
         {
             tracing::warn!(path = %path.display(), mode = format!("{:o}", m.permissions().mode() & 0o777),

@@ -14,6 +14,14 @@ use tubedock::store::tokens::{self, Role};
 
 use crate::common;
 
+/// The `tubedock` binary: Cargo's, or `TUBEDOCK_TEST_BIN` when set (worktrees that share one
+/// target directory overwrite each other's `target/debug/tubedock`).
+fn tubedock_bin() -> PathBuf {
+    std::env::var_os("TUBEDOCK_TEST_BIN")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_BIN_EXE_tubedock")))
+}
+
 fn config(db: &Path) -> ServeConfig {
     ServeConfig {
         addr: "127.0.0.1:0".parse().unwrap(),
@@ -55,7 +63,7 @@ fn copy_db(db: &Path, name: &str) -> PathBuf {
 
 /// `tubedock audit verify --json` on `db` (and a checkpoint): (exit ok, the JSON document).
 fn verify(db: &Path, checkpoint: Option<&Path>) -> (bool, Value) {
-    let mut cmd = Command::new(env!("CARGO_BIN_EXE_tubedock"));
+    let mut cmd = Command::new(tubedock_bin());
     cmd.args(["audit", "verify", "--json", "--db"]).arg(db);
     if let Some(cp) = checkpoint {
         cmd.arg("--checkpoint").arg(cp);
@@ -154,7 +162,7 @@ async fn a_rewritten_and_rechained_log_is_caught_by_a_checkpoint() {
     let db = database_of_a_run(dir.path()).await;
     let key = dir.path().join("audit.key");
     let cp = dir.path().join("checkpoint.json");
-    let out = Command::new(env!("CARGO_BIN_EXE_tubedock"))
+    let out = Command::new(tubedock_bin())
         .args(["audit", "checkpoint", "--db"])
         .arg(&db)
         .arg("--key")
@@ -343,7 +351,7 @@ async fn the_database_is_created_owner_only() {
         .arg("-c")
         .arg(format!(
             "umask 022 && exec '{}' token create --role viewer --name v --db '{}'",
-            env!("CARGO_BIN_EXE_tubedock"),
+            tubedock_bin().display(),
             cli_db.display()
         ))
         .stdout(std::process::Stdio::null())
@@ -562,7 +570,7 @@ async fn a_crafted_recording_keeps_replay_memory_bounded() {
     let file = dir.path().join("crafted.mcap");
     let size = crafted_recording(&file, 24 << 20);
     assert!(size < 8 << 10, "the crafted file is small ({size} bytes)");
-    let mut child = Command::new(env!("CARGO_BIN_EXE_tubedock"))
+    let mut child = Command::new(tubedock_bin())
         .args(["replay", "--addr", "127.0.0.1:0", "--paused"])
         .arg(&file)
         .stdout(std::process::Stdio::piped())
