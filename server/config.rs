@@ -433,6 +433,23 @@ mod tests {
     }
 
     #[test]
+    fn the_safety_overrides_are_off_unless_set() {
+        let c = ServeConfig::resolve(&ServeArgs::default()).unwrap();
+        assert!(!c.allow_damaged_db && !c.allow_broken_audit);
+        let file =
+            ConfigFile::parse("allow_damaged_db = true\nallow_broken_audit = true\n").unwrap();
+        assert_eq!(
+            (file.allow_damaged_db, file.allow_broken_audit),
+            (Some(true), Some(true))
+        );
+        let args = ServeArgs {
+            allow_broken_audit: Some(true),
+            ..Default::default()
+        };
+        assert!(ServeConfig::resolve(&args).unwrap().allow_broken_audit);
+    }
+
+    #[test]
     fn unknown_key_is_named() {
         let err = ConfigFile::parse("addr = \"127.0.0.1:1\"\nport = 3\n").unwrap_err();
         assert!(err.contains("port"), "{err}");

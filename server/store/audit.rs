@@ -247,24 +247,45 @@ pub fn chain_hash(prev: &[u8; 32], leaf: &[u8; 32]) -> [u8; 32] {
 
 /// Lowercase hex.
 pub fn hex(bytes: &[u8]) -> String {
-    bytes.iter().map(|b| format!("{b:02x}")).collect()
+    const DIGITS: &[u8; 16] = b"0123456789abcdef";
+    let mut out = String::with_capacity(bytes.len() * 2);
+    for b in bytes {
+        out.push(DIGITS[(b >> 4) as usize] as char);
+        out.push(DIGITS[(b & 0xf) as usize] as char);
+    }
+    out
 }
 
 /// 32 bytes from 64 hex digits; `None` for anything else.
 pub fn unhex32(text: &str) -> Option<[u8; 32]> {
-    let v = unhex(text)?;
-    v.try_into().ok()
+    let t = text.trim().as_bytes();
+    if t.len() != 64 {
+        return None;
+    }
+    let mut out = [0u8; 32];
+    for (i, pair) in t.chunks_exact(2).enumerate() {
+        out[i] = (nibble(pair[0])? << 4) | nibble(pair[1])?;
+    }
+    Some(out)
+}
+
+fn nibble(c: u8) -> Option<u8> {
+    match c {
+        b'0'..=b'9' => Some(c - b'0'),
+        b'a'..=b'f' => Some(c - b'a' + 10),
+        b'A'..=b'F' => Some(c - b'A' + 10),
+        _ => None,
+    }
 }
 
 /// Bytes from hex digits (either case); `None` when the text is not even-length hex.
 pub fn unhex(text: &str) -> Option<Vec<u8>> {
-    let t = text.trim();
-    if !t.len().is_multiple_of(2) || !t.is_ascii() {
+    let t = text.trim().as_bytes();
+    if !t.len().is_multiple_of(2) {
         return None;
     }
-    (0..t.len())
-        .step_by(2)
-        .map(|i| u8::from_str_radix(&t[i..i + 2], 16).ok())
+    t.chunks_exact(2)
+        .map(|pair| Some((nibble(pair[0])? << 4) | nibble(pair[1])?))
         .collect()
 }
 
@@ -545,10 +566,17 @@ pub fn check_chain_at_start(
 
 /// The `token_hash`es of the `token.create` rows in the intact part of the chain (from the
 /// first row up to the first problem): the only tokens that may be accepted. A token put
-/// straight into `api_tokens`, without its row, is not among them.
+/// straight into `api_tokens`, without its row, is not among them. One walk of the chain.
 pub fn vouched_token_hashes(conn: &Connection) -> Result<HashSet<String>, StoreError> {
+    Ok(verify_chain_and_vouch(conn)?.1)
+}
+
+/// [`verify_chain`] and [`vouched_token_hashes`] in one walk of the chain.
+pub fn verify_chain_and_vouch(
+    conn: &Connection,
+) -> Result<(ChainReport, HashSet<String>), StoreError> {
     let mut hashes = HashSet::new();
-    verify_chain_visit(conn, None, &mut |action, details| {
+    let report = verify_chain_visit(conn, None, &mut |action, details| {
         if action == "token.create"
             && let Ok(v) = serde_json::from_str::<serde_json::Value>(details)
             && let Some(h) = v["token_hash"].as_str()
@@ -556,7 +584,7 @@ pub fn vouched_token_hashes(conn: &Connection) -> Result<HashSet<String>, StoreE
             hashes.insert(h.to_string());
         }
     })?;
-    Ok(hashes)
+    Ok((report, hashes))
 }
 
 /// Whether the token whose SHA-256 is `token_hash` has its `token.create` row in the chain,
@@ -1045,6 +1073,55 @@ mod tests {
                         r.get(0)
                     })?;
                 assert_eq!(old, "{\"role\":\"admin\"}", "old rows are not rewritten");
+                Ok(())
+            })
+            .unwrap();
+    }
+
+    /// How long the start-up walk takes: `cargo test --lib store::audit::tests::chain_walk_time
+    /// -- --ignored --nocapture` (prints the figure; not a timed assertion).
+    #[test]
+    #[ignore]
+    fn chain_walk_time() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = super::super::Store::open(&dir.path().join("t.db")).unwrap();
+        let n = 100_000;
+        store
+            .with_conn(|c| {
+                let actor = Actor {
+                    name: "operator-1".into(),
+                    role: Some("operator".into()),
+                };
+                let t = std::time::Instant::now();
+                c.execute_batch("BEGIN")?;
+                for i in 0..n {
+                    record(
+                        c,
+                        &AuditEntry {
+                            actor: &actor,
+                            action: "job.submit",
+                            target: Some(&format!("job/{i}")),
+                            outcome: "ok",
+                            details: serde_json::json!({"kind": "move", "params": {"joints_deg": [1, 2, 3, 4, 5, 6]}}),
+                        },
+                    )?;
+                }
+                c.execute_batch("COMMIT")?;
+                let wrote = t.elapsed();
+                let t = std::time::Instant::now();
+                let report = verify_chain(c, None)?;
+                let walked = t.elapsed();
+                assert!(report.is_intact());
+                let t = std::time::Instant::now();
+                let vouched = vouched_token_hashes(c)?;
+                println!(
+                    "{n} rows: appended in {:.0} ms ({:.1} us/row, one transaction), verified in {:.0} ms, vouched tokens in {:.0} ms ({})",
+                    wrote.as_secs_f64() * 1e3,
+                    wrote.as_secs_f64() * 1e6 / n as f64,
+                    walked.as_secs_f64() * 1e3,
+                    t.elapsed().as_secs_f64() * 1e3,
+                    vouched.len()
+                );
                 Ok(())
             })
             .unwrap();

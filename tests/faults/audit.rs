@@ -212,6 +212,19 @@ async fn a_rewritten_and_rechained_log_is_caught_by_a_checkpoint() {
     assert_eq!(doc["checkpoint"]["chain_ok"], false, "{doc}");
     assert_eq!(doc["checkpoint"]["signature_ok"], true);
 
+    // A checkpoint signed by another key than the one kept is refused with --expect-key.
+    let other_key = "00".repeat(32);
+    let out = Command::new(tubedock_bin())
+        .args(["audit", "verify", "--db"])
+        .arg(&db)
+        .arg("--checkpoint")
+        .arg(&cp)
+        .args(["--expect-key", &other_key])
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("not the expected"));
+
     // Rows at the end deleted: the checkpoint's row is gone.
     let cut = copy_db(&db, "cut.db");
     sql(
