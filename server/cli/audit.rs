@@ -285,9 +285,14 @@ fn print_human(doc: &Value, report: &ChainReport) {
             report.last_hash.as_deref().unwrap_or("-")
         );
     } else {
+        let intact = match report.intact_through {
+            0 => "no row is intact".to_string(),
+            1 => "row 1 is intact".to_string(),
+            n => format!("rows 1 to {n} are intact"),
+        };
         println!(
-            "audit log of {db}: {} rows, chain BROKEN ({} problems; rows 1 to {} are intact)",
-            report.rows, report.problem_count, report.intact_through
+            "audit log of {db}: {} rows, chain BROKEN ({} problem(s); {intact})",
+            report.rows, report.problem_count
         );
         for p in report.problems.iter().take(10) {
             println!("  {}", p.message);

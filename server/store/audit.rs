@@ -532,12 +532,6 @@ pub fn check_chain_at_start(
     let Some(first) = report.first_problem().cloned() else {
         return Ok(report);
     };
-    tracing::error!(
-        row = first.row,
-        problems = report.problem_count,
-        "AUDIT LOG TAMPERED WITH: {}",
-        first.message
-    );
     record(
         conn,
         &AuditEntry {
@@ -555,7 +549,13 @@ pub fn check_chain_at_start(
         },
     )?;
     if allow_broken {
-        tracing::warn!("serving with a broken audit chain (--allow-broken-audit)");
+        // Refused, the error line is the loud part; served anyway, this is.
+        tracing::error!(
+            row = first.row,
+            problems = report.problem_count,
+            "AUDIT LOG TAMPERED WITH: {}; serving anyway (--allow-broken-audit)",
+            first.message
+        );
         return Ok(report);
     }
     Err(StoreError::ChainBroken {

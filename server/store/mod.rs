@@ -92,7 +92,7 @@ pub enum StoreError {
     )]
     Damaged { path: PathBuf, detail: String },
     #[error(
-        "the audit log's hash chain is broken: {message} ({problems} problems; `tubedock audit verify` lists them); restore the database from a backup, or serve it anyway with `serve --allow-broken-audit`"
+        "the audit log's hash chain is broken: {message} ({problems} problem(s) in all; `tubedock audit verify` lists them); restore the database from a backup, or serve it anyway with `serve --allow-broken-audit`"
     )]
     ChainBroken { message: String, problems: u64 },
     #[error("database query failed: {0}")]
