@@ -153,6 +153,35 @@ async fn audit_verify_names_a_deleted_a_changed_and_an_inserted_row() {
     assert_eq!(doc["first_problem"]["row"], 4);
 }
 
+// Finding 9: a recording could be replaced without a trace (its SHA-256 lived only in the
+// `recordings` row, which is as easy to edit). Closing a file now enters its path, size and
+// SHA-256 in the chain (`recording.closed`), so the file on disk can be checked against it.
+#[tokio::test]
+async fn a_closed_recording_is_entered_in_the_chain() {
+    use sha2::Digest;
+    let dir = tempfile::tempdir().unwrap();
+    let db = database_of_a_run(dir.path()).await;
+    let c = rusqlite::Connection::open(&db).unwrap();
+    let details: String = c
+        .query_row(
+            "SELECT details FROM audit_log WHERE action = 'recording.closed' AND target = 'recording/1'",
+            [],
+            |r| r.get(0),
+        )
+        .expect("the closed recording has its audit row");
+    let details: Value = serde_json::from_str(&details).unwrap();
+    let file = tubedock::record::recordings_dir(&db).join(details["path"].as_str().unwrap());
+    let bytes = std::fs::read(&file).unwrap();
+    let sha: String = sha2::Sha256::digest(&bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect();
+    assert_eq!(details["sha256"], sha.as_str());
+    assert_eq!(details["size_bytes"], bytes.len() as u64);
+    let (ok, doc) = verify(&db, None);
+    assert!(ok, "{doc}");
+}
+
 // Finding 9: the audit log rewritten and every hash recomputed passes the chain check by
 // itself (nothing secret goes into it); a signed checkpoint taken before names the rewrite, and
 // a checkpoint whose statement was edited fails its signature.
