@@ -100,8 +100,13 @@ pub struct AuditRow {
 /// transaction is open; inside a caller's transaction, a savepoint in it), so two writers can
 /// never chain from the same row.
 pub fn record(conn: &Connection, entry: &AuditEntry<'_>) -> Result<i64, StoreError> {
+    record_at(conn, entry, now_ms())
+}
+
+/// [`record`] for an entry that happened at `t_ms` (ms since the epoch; e.g. an entry kept in
+/// memory while the database refused writes); the time is part of the row's leaf hash.
+pub fn record_at(conn: &Connection, entry: &AuditEntry<'_>, t_ms: i64) -> Result<i64, StoreError> {
     let details = entry.details.to_string();
-    let t_ms = now_ms();
     let append = |c: &Connection| -> Result<i64, StoreError> {
         let (id, prev) = chain_tip(c)?;
         let id = id + 1;
