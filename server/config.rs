@@ -98,6 +98,14 @@ pub struct ServeArgs {
         value_name = "true|false"
     )]
     pub refuse_motion_when_degraded: Option<bool>,
+    /// Serve a database that fails `PRAGMA quick_check` (logged loudly) instead of refusing
+    /// to start [default: false].
+    #[arg(long, env = "TUBEDOCK_ALLOW_DAMAGED_DB", value_name = "true|false", num_args = 0..=1, default_missing_value = "true")]
+    pub allow_damaged_db: Option<bool>,
+    /// Serve even though the audit log's hash chain is broken (logged loudly and audited as
+    /// `audit.chain_broken`) instead of refusing to start [default: false].
+    #[arg(long, env = "TUBEDOCK_ALLOW_BROKEN_AUDIT", value_name = "true|false", num_args = 0..=1, default_missing_value = "true")]
+    pub allow_broken_audit: Option<bool>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -123,6 +131,8 @@ pub struct ConfigFile {
     pub min_free_bytes: Option<u64>,
     pub free_space_check_s: Option<f64>,
     pub refuse_motion_when_degraded: Option<bool>,
+    pub allow_damaged_db: Option<bool>,
+    pub allow_broken_audit: Option<bool>,
 }
 
 /// The resolved configuration the server runs with.
@@ -150,6 +160,10 @@ pub struct ServeConfig {
     pub audit_refusals_per_source: u32,
     /// Degraded operation: free-space threshold and check period, motion refused or not.
     pub health: crate::docking::health::HealthConfig,
+    /// Serve a database that fails `PRAGMA quick_check` instead of refusing to start.
+    pub allow_damaged_db: bool,
+    /// Serve although the audit chain is broken instead of refusing to start.
+    pub allow_broken_audit: bool,
 }
 
 impl Default for ServeConfig {
@@ -170,6 +184,8 @@ impl Default for ServeConfig {
             idempotency_ttl_s: DEFAULT_IDEMPOTENCY_TTL_S,
             audit_refusals_per_source: crate::store::audit_queue::IMMEDIATE_PER_SOURCE,
             health: crate::docking::health::HealthConfig::default(),
+            allow_damaged_db: false,
+            allow_broken_audit: false,
         }
     }
 }
@@ -394,6 +410,8 @@ impl ServeConfig {
             )
             .0,
             health,
+            allow_damaged_db: pick(args.allow_damaged_db, file.allow_damaged_db, false).0,
+            allow_broken_audit: pick(args.allow_broken_audit, file.allow_broken_audit, false).0,
         })
     }
 }
@@ -502,6 +520,23 @@ mod tests {
         };
         let err = ServeConfig::resolve(&bad).unwrap_err().to_string();
         assert!(err.contains("free_space_check_s"), "{err}");
+    }
+
+    #[test]
+    fn the_safety_overrides_are_off_unless_set() {
+        let c = ServeConfig::resolve(&ServeArgs::default()).unwrap();
+        assert!(!c.allow_damaged_db && !c.allow_broken_audit);
+        let file =
+            ConfigFile::parse("allow_damaged_db = true\nallow_broken_audit = true\n").unwrap();
+        assert_eq!(
+            (file.allow_damaged_db, file.allow_broken_audit),
+            (Some(true), Some(true))
+        );
+        let args = ServeArgs {
+            allow_broken_audit: Some(true),
+            ..Default::default()
+        };
+        assert!(ServeConfig::resolve(&args).unwrap().allow_broken_audit);
     }
 
     #[test]

@@ -289,7 +289,8 @@ async fn submit(
     let (job, created) = state
         .store
         .call(move |c| {
-            let tx = c.unchecked_transaction()?;
+            let tx =
+                rusqlite::Transaction::new_unchecked(c, rusqlite::TransactionBehavior::Immediate)?;
             let (job, created) = jobs::insert_in_state(
                 &tx,
                 &jobs::NewJob {

@@ -2,7 +2,9 @@
 //! touches the database (an e-stop must not wait on a lock another process holds, nor fail
 //! because the disk is full).
 //!
-//! The view is loaded at start and kept current by a thread of its own, on a read-only
+//! Only tokens the audit chain vouches for are honoured (`tokens::load_vouched`: a token put
+//! straight into `api_tokens` has no intact `token.create` row). The view is loaded at start
+//! and kept current by a thread of its own, on a read-only
 //! connection of its own: every [`REFRESH`] it asks SQLite whether anyone committed
 //! (`PRAGMA data_version`) and reloads the active tokens when so. A token created or revoked
 //! with `tubedock token` is honoured or refused within that time, and a revocation is announced
@@ -55,7 +57,8 @@ impl TokenCache {
     /// Loads the active tokens from `store` and starts the refresher thread and the usage
     /// writer (the latter needs a tokio runtime; without one, usage is not written).
     pub fn start(store: &Store) -> Result<Arc<TokenCache>, StoreError> {
-        let active = store.with_conn(tokens::load_active)?;
+        let (active, unvouched) = store.with_conn(tokens::load_vouched)?;
+        warn_unvouched(&unvouched, &mut Vec::new());
         let cache = Arc::new(TokenCache {
             by_hash: RwLock::new(HashMap::new()),
             changed: watch::channel(0).0,
@@ -166,6 +169,7 @@ fn refresh_loop(weak: Weak<TokenCache>) {
     let mut conn: Option<rusqlite::Connection> = None;
     let mut seen_version: Option<i64> = None;
     let mut warned = false;
+    let mut warned_unvouched: Vec<String> = Vec::new();
     loop {
         let Some(cache) = weak.upgrade() else {
             return;
@@ -192,7 +196,8 @@ fn refresh_loop(weak: Weak<TokenCache>) {
         let result = conn.as_ref().map(|c| {
             let version: i64 = c.query_row("PRAGMA data_version", [], |r| r.get(0))?;
             if forced || seen_version != Some(version) {
-                let active = tokens::load_active(c)?;
+                let (active, unvouched) = tokens::load_vouched(c)?;
+                warn_unvouched(&unvouched, &mut warned_unvouched);
                 Ok::<_, StoreError>((version, Some(active)))
             } else {
                 Ok((version, None))
@@ -221,6 +226,16 @@ fn refresh_loop(weak: Weak<TokenCache>) {
             }
         }
         cache.reloaded.send_modify(|n| *n += 1);
+    }
+}
+
+/// Logs each active token the audit chain does not vouch for, once.
+fn warn_unvouched(names: &[String], warned: &mut Vec<String>) {
+    for name in names {
+        if !warned.contains(name) {
+            tracing::warn!(token = %name, "a token without an intact token.create row in the audit chain is not honoured (put straight into api_tokens?)");
+            warned.push(name.clone());
+        }
     }
 }
 

@@ -406,7 +406,7 @@ fn write_batch(shared: &Shared) -> bool {
         return true;
     }
     let result = shared.store.with_conn(|c| {
-        let tx = c.unchecked_transaction()?;
+        let tx = rusqlite::Transaction::new_unchecked(c, rusqlite::TransactionBehavior::Immediate)?;
         for (_, e) in &batch {
             audit::record_at(
                 &tx,

@@ -2,6 +2,7 @@
 //! reproduced as a test that failed before the fix and passes now. One module per area; each
 //! test starts its own server on port 0 with a fresh database.
 
+mod audit;
 #[path = "../common/mod.rs"]
 mod common;
 mod core;
