@@ -78,6 +78,40 @@ pub struct ServeArgs {
     /// Seconds an `Idempotency-Key` is remembered for its caller [default: 86400].
     #[arg(long, env = "TUBEDOCK_IDEMPOTENCY_TTL_S", value_name = "S")]
     pub idempotency_ttl_s: Option<f64>,
+    /// Serve HTTPS with this certificate chain (PEM); needs --tls-key.
+    #[arg(long, env = "TUBEDOCK_TLS_CERT", value_name = "FILE")]
+    pub tls_cert: Option<PathBuf>,
+    /// The private key of --tls-cert (PEM: PKCS#8, RSA or EC).
+    #[arg(long, env = "TUBEDOCK_TLS_KEY", value_name = "FILE")]
+    pub tls_key: Option<PathBuf>,
+    /// Seconds a client has to send a whole request header (or finish a TLS handshake)
+    /// [default: 5].
+    #[arg(long, env = "TUBEDOCK_HEADER_READ_TIMEOUT_S", value_name = "S")]
+    pub header_read_timeout_s: Option<f64>,
+    /// Seconds without a byte either way after which a connection is closed [default: 60].
+    #[arg(long, env = "TUBEDOCK_IDLE_TIMEOUT_S", value_name = "S")]
+    pub idle_timeout_s: Option<f64>,
+    /// Descriptors kept from connections for the database, recordings and the server: at
+    /// most RLIMIT_NOFILE less this many connections are open [default: 64].
+    #[arg(long, env = "TUBEDOCK_FD_RESERVE", value_name = "N")]
+    pub fd_reserve: Option<u64>,
+    /// Seconds a stream client has to send its `auth` message [default: 2].
+    #[arg(long, env = "TUBEDOCK_STREAM_AUTH_TIMEOUT_S", value_name = "S")]
+    pub stream_auth_timeout_s: Option<f64>,
+    /// Stream sockets allowed at once before their `auth`; more are refused 503 [default: 32].
+    #[arg(long, env = "TUBEDOCK_STREAM_MAX_UNAUTHENTICATED", value_name = "N")]
+    pub stream_max_unauthenticated: Option<u64>,
+    /// Seconds between the stream's pings to its client [default: 5].
+    #[arg(long, env = "TUBEDOCK_STREAM_PING_S", value_name = "S")]
+    pub stream_ping_s: Option<f64>,
+    /// Seconds a stream client may send nothing (no pong, no frame) before it is closed
+    /// (4009) [default: 15].
+    #[arg(long, env = "TUBEDOCK_STREAM_PONG_TIMEOUT_S", value_name = "S")]
+    pub stream_pong_timeout_s: Option<f64>,
+    /// Seconds one message to a stream client may take to send (a client that stopped
+    /// reading) before the client is dropped [default: 5].
+    #[arg(long, env = "TUBEDOCK_STREAM_SEND_TIMEOUT_S", value_name = "S")]
+    pub stream_send_timeout_s: Option<f64>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -98,6 +132,16 @@ pub struct ConfigFile {
     pub rate_limit_anonymous_per_s: Option<f64>,
     pub rate_limit_token_per_s: Option<f64>,
     pub idempotency_ttl_s: Option<f64>,
+    pub tls_cert: Option<PathBuf>,
+    pub tls_key: Option<PathBuf>,
+    pub header_read_timeout_s: Option<f64>,
+    pub idle_timeout_s: Option<f64>,
+    pub fd_reserve: Option<u64>,
+    pub stream_auth_timeout_s: Option<f64>,
+    pub stream_max_unauthenticated: Option<u64>,
+    pub stream_ping_s: Option<f64>,
+    pub stream_pong_timeout_s: Option<f64>,
+    pub stream_send_timeout_s: Option<f64>,
 }
 
 /// The resolved configuration the server runs with.
@@ -121,6 +165,10 @@ pub struct ServeConfig {
     pub rate_limit_token_per_s: f64,
     /// How long an idempotency key is remembered, seconds.
     pub idempotency_ttl_s: f64,
+    /// Connections: timeouts, the descriptor reserve, TLS (see `net`).
+    pub net: crate::net::NetConfig,
+    /// The WebSocket stream's limits: first message, unauthenticated sockets, liveness.
+    pub stream: crate::api::stream::StreamConfig,
 }
 
 impl Default for ServeConfig {
@@ -139,6 +187,8 @@ impl Default for ServeConfig {
             rate_limit_anonymous_per_s: DEFAULT_RATE_LIMIT_ANONYMOUS_PER_S,
             rate_limit_token_per_s: DEFAULT_RATE_LIMIT_TOKEN_PER_S,
             idempotency_ttl_s: DEFAULT_IDEMPOTENCY_TTL_S,
+            net: crate::net::NetConfig::default(),
+            stream: crate::api::stream::StreamConfig::default(),
         }
     }
 }
@@ -170,6 +220,13 @@ pub enum ConfigError {
     },
     #[error("invalid lease_timeout_s {value} (from {origin}): expected seconds from 0.1 to 86400")]
     LeaseTimeout { value: f64, origin: &'static str },
+    #[error("invalid TLS options: {0}")]
+    Tls(&'static str),
+    #[error(
+        "invalid stream_pong_timeout_s {pong_s} (with stream_ping_s {ping_s}): it must be longer \
+         than the ping interval, or every client is closed between two pings"
+    )]
+    PongBeforePing { pong_s: f64, ping_s: f64 },
 }
 
 impl ConfigFile {
@@ -320,6 +377,91 @@ impl ServeConfig {
             1.0..=31_536_000.0,
             "seconds from 1 to 31536000 (a year)",
         )?;
+        let net = crate::net::NetConfig {
+            header_read_timeout: std::time::Duration::from_secs_f64(ranged(
+                "header_read_timeout_s",
+                args.header_read_timeout_s,
+                file.header_read_timeout_s,
+                crate::net::DEFAULT_HEADER_READ_TIMEOUT_S,
+                0.1..=3_600.0,
+                "seconds from 0.1 to 3600",
+            )?),
+            idle_timeout: std::time::Duration::from_secs_f64(ranged(
+                "idle_timeout_s",
+                args.idle_timeout_s,
+                file.idle_timeout_s,
+                crate::net::DEFAULT_IDLE_TIMEOUT_S,
+                0.1..=86_400.0,
+                "seconds from 0.1 to 86400",
+            )?),
+            fd_reserve: ranged(
+                "fd_reserve",
+                args.fd_reserve.map(|n| n as f64),
+                file.fd_reserve.map(|n| n as f64),
+                crate::net::DEFAULT_FD_RESERVE as f64,
+                16.0..=1_048_576.0,
+                "a whole number of descriptors from 16 to 1048576",
+            )? as u64,
+            tls: match (
+                args.tls_cert.clone().or(file.tls_cert.clone()),
+                args.tls_key.clone().or(file.tls_key.clone()),
+            ) {
+                (Some(cert), Some(key)) => Some(crate::net::TlsFiles { cert, key }),
+                (None, None) => None,
+                (Some(_), None) => return Err(ConfigError::Tls("tls_cert is set but not tls_key")),
+                (None, Some(_)) => return Err(ConfigError::Tls("tls_key is set but not tls_cert")),
+            },
+        };
+        let stream_defaults = crate::api::stream::StreamConfig::default();
+        let seconds = |d: std::time::Duration| d.as_secs_f64();
+        let stream = crate::api::stream::StreamConfig {
+            auth_timeout: std::time::Duration::from_secs_f64(ranged(
+                "stream_auth_timeout_s",
+                args.stream_auth_timeout_s,
+                file.stream_auth_timeout_s,
+                seconds(stream_defaults.auth_timeout),
+                0.1..=60.0,
+                "seconds from 0.1 to 60",
+            )?),
+            max_unauthenticated: ranged(
+                "stream_max_unauthenticated",
+                args.stream_max_unauthenticated.map(|n| n as f64),
+                file.stream_max_unauthenticated.map(|n| n as f64),
+                stream_defaults.max_unauthenticated as f64,
+                1.0..=100_000.0,
+                "a whole number of sockets from 1 to 100000",
+            )? as usize,
+            ping_interval: std::time::Duration::from_secs_f64(ranged(
+                "stream_ping_s",
+                args.stream_ping_s,
+                file.stream_ping_s,
+                seconds(stream_defaults.ping_interval),
+                0.1..=3_600.0,
+                "seconds from 0.1 to 3600",
+            )?),
+            pong_timeout: std::time::Duration::from_secs_f64(ranged(
+                "stream_pong_timeout_s",
+                args.stream_pong_timeout_s,
+                file.stream_pong_timeout_s,
+                seconds(stream_defaults.pong_timeout),
+                0.2..=86_400.0,
+                "seconds from 0.2 to 86400",
+            )?),
+            send_timeout: std::time::Duration::from_secs_f64(ranged(
+                "stream_send_timeout_s",
+                args.stream_send_timeout_s,
+                file.stream_send_timeout_s,
+                seconds(stream_defaults.send_timeout),
+                0.1..=3_600.0,
+                "seconds from 0.1 to 3600",
+            )?),
+        };
+        if stream.pong_timeout <= stream.ping_interval {
+            return Err(ConfigError::PongBeforePing {
+                pong_s: seconds(stream.pong_timeout),
+                ping_s: seconds(stream.ping_interval),
+            });
+        }
         Ok(ServeConfig {
             addr,
             db,
@@ -332,6 +474,8 @@ impl ServeConfig {
             rate_limit_anonymous_per_s,
             rate_limit_token_per_s,
             idempotency_ttl_s,
+            net,
+            stream,
         })
     }
 }

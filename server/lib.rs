@@ -11,6 +11,7 @@ pub mod docking;
 pub mod drivers;
 pub mod engine;
 pub mod hub;
+pub mod net;
 pub mod record;
 pub mod serve;
 pub mod setup;

@@ -117,11 +117,16 @@ fn serve(args: ServeArgs) -> anyhow::Result<()> {
         .build()?;
     runtime.block_on(async {
         let server = tubedock::serve::start(&config, true).await?;
+        let scheme = if config.net.tls.is_some() {
+            "https"
+        } else {
+            "http"
+        };
         let url = match server.addr {
             std::net::SocketAddr::V4(a) if a.ip().is_unspecified() => {
-                format!("http://127.0.0.1:{}/", a.port())
+                format!("{scheme}://127.0.0.1:{}/", a.port())
             }
-            a => format!("http://{a}/"),
+            a => format!("{scheme}://{a}/"),
         };
         if let Some(token) = &server.initial_admin_token {
             println!("first start: created the admin token (shown once, keep it safe): {token}");

@@ -63,6 +63,11 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         anyhow::anyhow!("cannot listen on {}: {e}{hint}", config.addr)
     })?;
     let addr = listener.local_addr()?;
+    // The connection layer's settings are checked before anything is opened: a bad
+    // certificate or key, or a descriptor limit too low, is refused with one line.
+    let net = config.net.clone();
+    let tls = net.tls.as_ref().map(crate::net::load_tls).transpose()?;
+    crate::net::max_connections(net.fd_reserve)?;
     // Bound first, so a port in use fails before the database is touched; then the cell, so
     // a bad scenario is refused before anything is written.
     let runtime = start_cell(config)?;
@@ -174,6 +179,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             crate::record::sessions::MAX_SESSIONS,
             crate::record::sessions::IDLE_TIMEOUT,
         ),
+        stream: api::stream::StreamLimits::new(config.stream),
     };
     let lease_watcher = api::lease::spawn_watcher(state.clone());
     let shutdown_runtime = state.runtime.clone();
@@ -197,9 +203,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
                 "shutting down: no new connections, finishing requests in flight"
             );
         };
-        let served = axum::serve(listener, app)
-            .with_graceful_shutdown(shutdown)
-            .await;
+        let served = crate::net::serve(listener, app, &net, tls, shutdown).await;
         publisher.abort();
         runner.abort();
         lease_watcher.abort();

@@ -8,6 +8,7 @@ pub mod audit;
 pub mod auth;
 pub mod calibrations;
 pub mod error;
+pub mod headers;
 pub mod health;
 pub mod jobs;
 pub mod lease;
@@ -46,6 +47,8 @@ pub struct AppState {
     pub scheduler_needs_acceptance: bool,
     /// Recordings opened for replay in the browser (see `record::sessions`).
     pub replays: std::sync::Arc<crate::record::sessions::ReplaySessions>,
+    /// The WebSocket stream's limits and its count of unauthenticated sockets.
+    pub stream: std::sync::Arc<stream::StreamLimits>,
 }
 
 /// Every `/api/v1` route, each with its OpenAPI description (see [`openapi`]).
@@ -71,6 +74,7 @@ pub fn app(state: AppState) -> Router {
     api.fallback(fallback)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(axum::extract::DefaultBodyLimit::max(MAX_BODY_BYTES))
+        .layer(axum::middleware::from_fn(headers::security_headers))
         .layer(
             TraceLayer::new_for_http()
                 .make_span_with(DefaultMakeSpan::new().level(Level::INFO))

@@ -472,15 +472,9 @@ async fn replay_stream(
     >,
 ) -> Result<Response, ApiError> {
     let session = session_of(&state, p)?;
-    let ws = ws.map_err(|r| {
-        ApiError::new(
-            r.status(),
-            "not_a_websocket",
-            format!("{} (this route is a WebSocket)", r.body_text()),
-        )
-    })?;
+    let (ws, slot) = super::stream::limit_upgrade(&state, ws)?;
     Ok(ws.on_upgrade(move |mut socket| async move {
-        if super::stream::authenticate(&mut socket, &state)
+        if super::stream::authenticate(&mut socket, &state, slot)
             .await
             .is_none()
         {
@@ -488,6 +482,7 @@ async fn replay_stream(
         }
         let _client = session.client();
         let runtime = session.playback.runtime.clone();
-        super::stream::stream_runtime(socket, runtime, session.ended()).await;
+        let config = state.stream.config;
+        super::stream::stream_runtime(socket, runtime, config, session.ended()).await;
     }))
 }

@@ -485,6 +485,7 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         scheduler_needs_acceptance: true,
         // A replay server opens no replay sessions of its own (its POSTs are refused).
         replays: super::sessions::ReplaySessions::new(0, Duration::from_secs(1)),
+        stream: crate::api::stream::StreamLimits::new(Default::default()),
     };
     let replay_routes = Router::new()
         .route("/api/v1/replay", get(get_status).post(post_control))
@@ -494,15 +495,21 @@ pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result
         });
     let app = api::app(app_state)
         .merge(replay_routes)
-        .layer(axum::middleware::from_fn(refuse_commands));
+        .layer(axum::middleware::from_fn(refuse_commands))
+        .layer(axum::middleware::from_fn(api::headers::security_headers));
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let hub = runtime.hub.clone();
     let task = tokio::spawn(async move {
-        let served = axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
+        let served = crate::net::serve(
+            listener,
+            app,
+            &crate::net::NetConfig::default(),
+            None,
+            async move {
                 let _ = stop_rx.await;
-            })
-            .await;
+            },
+        )
+        .await;
         let _ = store.close();
         let _ = std::fs::remove_dir_all(&folder);
         served.context("replay server failed")
