@@ -577,4 +577,71 @@ mod tests {
             "{err}"
         );
     }
+
+    #[test]
+    fn connection_and_stream_settings_resolve_and_bad_ones_are_named() {
+        let c = ServeConfig::resolve(&ServeArgs::default()).unwrap();
+        assert_eq!(c.net, crate::net::NetConfig::default());
+        assert_eq!(c.stream, crate::api::stream::StreamConfig::default());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        std::fs::write(
+            &path,
+            "header_read_timeout_s = 1.5\nidle_timeout_s = 30\nfd_reserve = 100\n\
+             stream_ping_s = 2\nstream_pong_timeout_s = 7\nstream_max_unauthenticated = 8\n\
+             tls_cert = \"c.pem\"\ntls_key = \"k.pem\"\n",
+        )
+        .unwrap();
+        let args = ServeArgs {
+            config: Some(path),
+            idle_timeout_s: Some(45.0),
+            ..Default::default()
+        };
+        let c = ServeConfig::resolve(&args).unwrap();
+        assert_eq!(c.net.header_read_timeout.as_secs_f64(), 1.5);
+        assert_eq!(c.net.idle_timeout.as_secs_f64(), 45.0, "the flag beats the file");
+        assert_eq!(c.net.fd_reserve, 100);
+        assert_eq!(c.stream.ping_interval.as_secs_f64(), 2.0);
+        assert_eq!(c.stream.max_unauthenticated, 8);
+        assert_eq!(
+            c.net.tls,
+            Some(crate::net::TlsFiles {
+                cert: "c.pem".into(),
+                key: "k.pem".into()
+            })
+        );
+        for (args, named) in [
+            (
+                ServeArgs {
+                    header_read_timeout_s: Some(0.0),
+                    ..Default::default()
+                },
+                "header_read_timeout_s",
+            ),
+            (
+                ServeArgs {
+                    fd_reserve: Some(2),
+                    ..Default::default()
+                },
+                "fd_reserve",
+            ),
+            (
+                ServeArgs {
+                    tls_cert: Some("c.pem".into()),
+                    ..Default::default()
+                },
+                "tls_key",
+            ),
+            (
+                ServeArgs {
+                    stream_ping_s: Some(20.0),
+                    ..Default::default()
+                },
+                "stream_pong_timeout_s",
+            ),
+        ] {
+            let err = ServeConfig::resolve(&args).unwrap_err().to_string();
+            assert!(err.contains(named), "{err}");
+        }
+    }
 }
