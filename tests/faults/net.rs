@@ -78,7 +78,12 @@ fn header<'a>(response: &'a str, name: &str) -> Option<&'a str> {
 }
 
 async fn get_json(addr: SocketAddr, path: &str, token: &str) -> Value {
-    let (status, body) = common::http_auth(addr, "GET", path, None, token).await;
+    let (status, body) = tokio::time::timeout(
+        Duration::from_secs(10),
+        common::http_auth(addr, "GET", path, None, token),
+    )
+    .await
+    .unwrap_or_else(|_| panic!("GET {path} not answered within 10 s"));
     assert_eq!(status, 200, "{path}: {body}");
     serde_json::from_str(&body).unwrap()
 }
@@ -150,14 +155,17 @@ impl Spawned {
     fn start(nofile: Option<u64>, args: &[&str]) -> Spawned {
         let dir = tempfile::tempdir().unwrap();
         let db = dir.path().join("tubedock.db");
-        let bin = env!("CARGO_BIN_EXE_tubedock");
+        // TUBEDOCK_BIN (as for web/test.sh) overrides the binary cargo built for this test:
+        // useful where several worktrees share one target directory and its binary.
+        let bin = std::env::var("TUBEDOCK_BIN")
+            .unwrap_or_else(|_| env!("CARGO_BIN_EXE_tubedock").to_string());
         let mut command = match nofile {
             Some(n) => {
                 let mut c = std::process::Command::new("prlimit");
-                c.arg(format!("--nofile={n}:{n}")).arg(bin);
+                c.arg(format!("--nofile={n}:{n}")).arg(&bin);
                 c
             }
-            None => std::process::Command::new(bin),
+            None => std::process::Command::new(&bin),
         };
         command
             .args(["serve", "--addr", "127.0.0.1:0", "--db"])
@@ -197,13 +205,24 @@ impl Spawned {
         }
     }
 
-    /// Resident memory, bytes (VmRSS from /proc/PID/status).
+    /// Resident memory, bytes.
     fn rss_bytes(&self) -> u64 {
-        let status = std::fs::read_to_string(format!("/proc/{}/status", self.child.id())).unwrap();
-        let line = status.lines().find(|l| l.starts_with("VmRSS:")).unwrap();
-        let kb: u64 = line.split_whitespace().nth(1).unwrap().parse().unwrap();
-        kb * 1024
+        rss_of(self.child.id())
     }
+}
+
+/// VmRSS of process `pid` from /proc/PID/status, bytes (0 once it is gone).
+fn rss_of(pid: u32) -> u64 {
+    let Ok(status) = std::fs::read_to_string(format!("/proc/{pid}/status")) else {
+        return 0;
+    };
+    let kb = status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1))
+        .and_then(|v| v.parse::<u64>().ok())
+        .unwrap_or(0);
+    kb * 1024
 }
 
 impl Drop for Spawned {
@@ -308,14 +327,28 @@ async fn eight_64_mib_first_messages_raise_memory_by_less_than_20_mb() {
     let mask = [0x11u8, 0x22, 0x33, 0x44];
     // 64 KiB of 'a', masked (the payload is text, valid UTF-8 once unmasked).
     let chunk: Vec<u8> = (0..65_536).map(|i| b'a' ^ mask[i % 4]).collect();
+    // The largest resident size seen while the attack runs, sampled every 20 ms.
+    let pid = server.child.id();
+    let (done_tx, mut done_rx) = tokio::sync::oneshot::channel::<()>();
+    let sampler = tokio::spawn(async move {
+        let mut peak = 0;
+        loop {
+            peak = peak.max(rss_of(pid));
+            tokio::select! {
+                _ = &mut done_rx => return peak,
+                _ = tokio::time::sleep(Duration::from_millis(20)) => {}
+            }
+        }
+    });
     let mut clients = Vec::new();
     for _ in 0..8 {
         let mut s = raw_upgrade(addr).await;
         let chunk = chunk.clone();
         clients.push(tokio::spawn(async move {
             let mut sent: u64 = 0;
+            // No FIN: the message never completes, so a server that buffers it holds it all.
             'frames: for f in 0..FRAMES {
-                let fin = if f + 1 == FRAMES { 0x80 } else { 0 };
+                let fin = 0;
                 let opcode = if f == 0 { 0x1 } else { 0x0 };
                 let mut header = vec![fin | opcode, 0x80 | 127];
                 header.extend_from_slice(&FRAME.to_be_bytes());
@@ -348,10 +381,11 @@ async fn eight_64_mib_first_messages_raise_memory_by_less_than_20_mb() {
     }
     // The server has read what it accepted; measure while the sockets are still open.
     tokio::time::sleep(Duration::from_millis(500)).await;
-    let after = server.rss_bytes();
+    let _ = done_tx.send(());
+    let after = sampler.await.unwrap().max(server.rss_bytes());
     let grown = after.saturating_sub(before);
     eprintln!(
-        "RSS {} MB -> {} MB (+{:.1} MB) after 8 first messages of 64 MiB ({} MB accepted by the socket)",
+        "RSS {} MB -> peak {} MB (+{:.1} MB) during 8 first messages of 64 MiB ({} MB accepted by the sockets)",
         before / 1_000_000,
         after / 1_000_000,
         grown as f64 / 1e6,
