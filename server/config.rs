@@ -599,7 +599,11 @@ mod tests {
         };
         let c = ServeConfig::resolve(&args).unwrap();
         assert_eq!(c.net.header_read_timeout.as_secs_f64(), 1.5);
-        assert_eq!(c.net.idle_timeout.as_secs_f64(), 45.0, "the flag beats the file");
+        assert_eq!(
+            c.net.idle_timeout.as_secs_f64(),
+            45.0,
+            "the flag beats the file"
+        );
         assert_eq!(c.net.fd_reserve, 100);
         assert_eq!(c.stream.ping_interval.as_secs_f64(), 2.0);
         assert_eq!(c.stream.max_unauthenticated, 8);

@@ -178,8 +178,7 @@ pub(super) async fn authenticate(
     slot: Unauthenticated,
 ) -> Option<super::auth::Caller> {
     let _slot = slot;
-    let first = match tokio::time::timeout(state.stream.config.auth_timeout, socket.recv()).await
-    {
+    let first = match tokio::time::timeout(state.stream.config.auth_timeout, socket.recv()).await {
         Ok(Some(Ok(m))) => Some(m),
         // The client left, or broke the protocol (a frame over the size limit, say).
         Ok(None) | Ok(Some(Err(_))) => return None,
@@ -320,10 +319,8 @@ async fn run_stream(
     if let Err(e) = send_within(socket, snapshot(), config.send_timeout).await {
         return e;
     }
-    let mut ping = tokio::time::interval_at(
-        Instant::now() + config.ping_interval,
-        config.ping_interval,
-    );
+    let mut ping =
+        tokio::time::interval_at(Instant::now() + config.ping_interval, config.ping_interval);
     ping.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut last_heard = Instant::now();
     // Lazily reset: when it fires, the deadline is recomputed from the last frame heard.

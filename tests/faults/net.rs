@@ -239,12 +239,7 @@ async fn half_open_connections_at_the_descriptor_limit_keep_out_neither_e_stop_n
     // A 30 s header timeout: what keeps the e-stop in is the cap, not the timeout.
     let server = Spawned::start(
         Some(256),
-        &[
-            "--header-read-timeout-s",
-            "30",
-            "--record-max-file-s",
-            "1",
-        ],
+        &["--header-read-timeout-s", "30", "--record-max-file-s", "1"],
     );
     let addr = server.addr;
     let recordings = |v: &Value| v["recordings"].as_array().unwrap().len();
@@ -297,7 +292,11 @@ async fn raw_upgrade(addr: SocketAddr) -> TcpStream {
     let mut head = Vec::new();
     let mut byte = [0u8; 1];
     while !head.ends_with(b"\r\n\r\n") {
-        assert_eq!(s.read(&mut byte).await.unwrap(), 1, "the upgrade answer ended early");
+        assert_eq!(
+            s.read(&mut byte).await.unwrap(),
+            1,
+            "the upgrade answer ended early"
+        );
         head.push(byte[0]);
     }
     let head = String::from_utf8_lossy(&head);
@@ -417,7 +416,10 @@ async fn send_auth(
         .expect("snapshot within 10 s")
         .unwrap()
         .unwrap();
-    assert!(first.to_text().unwrap().contains("\"snapshot\""), "{first:?}");
+    assert!(
+        first.to_text().unwrap().contains("\"snapshot\""),
+        "{first:?}"
+    );
 }
 
 // Finding 4: unauthenticated stream sockets were not capped in number, and had 10 s to
@@ -468,7 +470,11 @@ async fn unauthenticated_stream_sockets_over_the_cap_are_refused_503_and_must_au
     .await
     .expect("a silent stream socket still open 5 s later");
     assert_eq!(closed, Some(4401));
-    assert!(started.elapsed() < Duration::from_millis(500 + 1500), "{:?}", started.elapsed());
+    assert!(
+        started.elapsed() < Duration::from_millis(500 + 1500),
+        "{:?}",
+        started.elapsed()
+    );
     server.shutdown().await.unwrap();
 }
 
@@ -531,8 +537,16 @@ fn assert_security_headers(response: &str, what: &str) {
     assert!(csp.contains("frame-ancestors 'none'"), "{what}: {csp}");
     assert!(!csp.contains("unsafe-eval"), "{what}: {csp}");
     assert_eq!(header(response, "x-frame-options"), Some("DENY"), "{what}");
-    assert_eq!(header(response, "x-content-type-options"), Some("nosniff"), "{what}");
-    assert_eq!(header(response, "referrer-policy"), Some("no-referrer"), "{what}");
+    assert_eq!(
+        header(response, "x-content-type-options"),
+        Some("nosniff"),
+        "{what}"
+    );
+    assert_eq!(
+        header(response, "referrer-policy"),
+        Some("no-referrer"),
+        "{what}"
+    );
 }
 
 // Finding 8: no security headers on the console or the API.
@@ -553,21 +567,47 @@ async fn every_response_carries_the_security_headers() {
         let response = exchange(TcpStream::connect(addr).await.unwrap(), &host, line, None).await;
         assert_security_headers(&response, line);
         if api {
-            assert_eq!(header(&response, "cache-control"), Some("no-store"), "{line}");
+            assert_eq!(
+                header(&response, "cache-control"),
+                Some("no-store"),
+                "{line}"
+            );
         }
-        assert_eq!(header(&response, "strict-transport-security"), None, "{line}: HSTS on plain HTTP");
+        assert_eq!(
+            header(&response, "strict-transport-security"),
+            None,
+            "{line}: HSTS on plain HTTP"
+        );
     }
     // The console's policy lets it reach its own stream; scripts only from the server.
-    let console = exchange(TcpStream::connect(addr).await.unwrap(), &host, "GET /", None).await;
+    let console = exchange(
+        TcpStream::connect(addr).await.unwrap(),
+        &host,
+        "GET /",
+        None,
+    )
+    .await;
     let csp = header(&console, "content-security-policy").unwrap();
     assert!(csp.contains(&format!("ws://{host}")), "{csp}");
     assert!(csp.contains("script-src 'self';"), "{csp}");
     // The docs page's inline script is allowed by its hash, not by 'unsafe-inline'.
-    let docs = exchange(TcpStream::connect(addr).await.unwrap(), &host, "GET /api/v1/docs", None).await;
+    let docs = exchange(
+        TcpStream::connect(addr).await.unwrap(),
+        &host,
+        "GET /api/v1/docs",
+        None,
+    )
+    .await;
     assert!(docs.starts_with("HTTP/1.1 200"), "{docs}");
     let csp = header(&docs, "content-security-policy").unwrap();
-    let scripts = csp.split(';').find(|d| d.trim().starts_with("script-src")).unwrap();
-    assert!(scripts.contains("'sha256-") && !scripts.contains("unsafe-inline"), "{csp}");
+    let scripts = csp
+        .split(';')
+        .find(|d| d.trim().starts_with("script-src"))
+        .unwrap();
+    assert!(
+        scripts.contains("'sha256-") && !scripts.contains("unsafe-inline"),
+        "{csp}"
+    );
     server.shutdown().await.unwrap();
 }
 
@@ -591,7 +631,9 @@ async fn tls_serves_https_with_hsts_and_the_security_headers() {
     let server = tubedock::serve::start(&cfg, false).await.unwrap();
     let addr = server.addr;
     let mut roots = rustls::RootCertStore::empty();
-    roots.add(rustls::pki_types::CertificateDer::from(der)).unwrap();
+    roots
+        .add(rustls::pki_types::CertificateDer::from(der))
+        .unwrap();
     #[allow(deprecated)]
     let provider = std::sync::Arc::new(rustls::crypto::ring::default_provider());
     let client = rustls::ClientConfig::builder_with_provider(provider)
@@ -642,11 +684,27 @@ async fn bad_tls_files_are_refused_at_start_naming_the_file() {
     std::fs::write(&garbage, "this is not PEM\n").unwrap();
     let missing = dir.path().join("missing.pem");
     let cases = [
-        (missing.clone(), key.clone(), vec!["missing.pem", "cannot read"]),
-        (garbage.clone(), key.clone(), vec!["garbage.pem", "no certificate"]),
-        (cert.clone(), garbage.clone(), vec!["garbage.pem", "no private key"]),
+        (
+            missing.clone(),
+            key.clone(),
+            vec!["missing.pem", "cannot read"],
+        ),
+        (
+            garbage.clone(),
+            key.clone(),
+            vec!["garbage.pem", "no certificate"],
+        ),
+        (
+            cert.clone(),
+            garbage.clone(),
+            vec!["garbage.pem", "no private key"],
+        ),
         (key.clone(), key.clone(), vec!["key.pem", "no certificate"]),
-        (cert.clone(), other_key.clone(), vec!["cert.pem", "cannot be used together"]),
+        (
+            cert.clone(),
+            other_key.clone(),
+            vec!["cert.pem", "cannot be used together"],
+        ),
     ];
     for (cert, key, expected) in cases {
         let mut cfg = config(&dir);
