@@ -106,6 +106,7 @@ async fn half_sent_headers_are_closed_within_the_header_read_timeout() {
         }
         sockets.push(s);
     }
+    let mut latest = Duration::ZERO;
     for s in &mut sockets {
         let closed = time_to_close(s, Duration::from_secs(5)).await;
         let closed = closed.expect("a half-sent header still open 5 s after connecting");
@@ -113,7 +114,12 @@ async fn half_sent_headers_are_closed_within_the_header_read_timeout() {
             closed < Duration::from_millis(800 + 2000),
             "closed after {closed:?}"
         );
+        latest = latest.max(closed);
     }
+    eprintln!(
+        "20 half-sent headers closed at most {:.0} ms after connecting (header timeout 800 ms)",
+        latest.as_secs_f64() * 1e3
+    );
     // A whole request on a fresh connection is still answered.
     let (status, _) = common::http(server.addr, "GET", "/api/v1/health", None).await;
     assert_eq!(status, 200);
@@ -514,6 +520,10 @@ async fn a_console_that_stops_reading_loses_connected_and_the_lease_expires() {
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
     let disconnected = Instant::now();
+    eprintln!(
+        "a console that stopped reading: not connected after {:.0} ms (pong timeout 1500 ms)",
+        stopped_reading.elapsed().as_secs_f64() * 1e3
+    );
     // Then the lease expires after its timeout (1 s), as documented.
     loop {
         let lease = get_json(addr, "/api/v1/lease", &alice).await;
@@ -526,6 +536,10 @@ async fn a_console_that_stops_reading_loses_connected_and_the_lease_expires() {
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
+    eprintln!(
+        "its lease expired {:.0} ms later (lease timeout 1000 ms)",
+        disconnected.elapsed().as_secs_f64() * 1e3
+    );
     drop(console);
     server.shutdown().await.unwrap();
 }

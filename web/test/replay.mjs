@@ -44,17 +44,18 @@ after(async () => {
 
 const state = (page) => page.evaluate(() => window.tubedock.state());
 
-/** Waits until the page's replay status satisfies `pred` (a function of the status, in the page). */
+/** Waits until the page's replay status satisfies `pred(status, arg)`, polled from here every
+ * 25 ms (not compiled in the page: the page's Content-Security-Policy forbids eval there). */
 async function waitStatus(page, pred, arg, timeout = 10000) {
-  await page.waitForFunction(
-    ([src, a]) => {
-      const s = window.tubedock.state().replayStatus;
-      return !!s && new Function('s', 'a', `return (${src})(s, a)`)(s, a);
-    },
-    [pred.toString(), arg],
-    { timeout },
-  );
-  return (await state(page)).replayStatus;
+  const deadline = Date.now() + timeout;
+  for (;;) {
+    const s = (await state(page)).replayStatus;
+    if (s && pred(s, arg)) return s;
+    if (Date.now() > deadline) {
+      throw new Error(`the replay status did not satisfy ${pred} within ${timeout} ms: ${JSON.stringify(s)?.slice(0, 300)}`);
+    }
+    await new Promise((r) => setTimeout(r, 25));
+  }
 }
 
 /** Moves the seek slider to `t_ms` as a user's drag would end (input, then change). */
