@@ -626,3 +626,56 @@ impl Connection {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn registry(max: usize) -> Registry {
+        Registry {
+            epoch: Instant::now(),
+            max,
+            conns: Mutex::new((0, HashMap::new())),
+        }
+    }
+
+    #[tokio::test]
+    async fn at_the_cap_the_connection_waiting_longest_for_a_header_is_closed_first() {
+        let r = registry(3);
+        let (_, a) = r.admit().unwrap();
+        let (_, b) = r.admit().unwrap();
+        let (_, c) = r.admit().unwrap();
+        // `a` is serving a request, `b` has waited longer than `c`.
+        a.waiting_since_ms.store(BUSY, Ordering::Relaxed);
+        b.waiting_since_ms.store(5, Ordering::Relaxed);
+        c.waiting_since_ms.store(9, Ordering::Relaxed);
+        let (_, d) = r.admit().expect("room made by closing b");
+        assert!(b.killed.load(Ordering::Relaxed));
+        assert!(!a.killed.load(Ordering::Relaxed) && !c.killed.load(Ordering::Relaxed));
+        // The kill reaches b's task even though nobody waited on it yet (a stored permit).
+        tokio::time::timeout(Duration::from_secs(1), b.kill.notified())
+            .await
+            .unwrap();
+        // Next: c (d is newer). Then, with every open connection busy, a newcomer is refused.
+        d.waiting_since_ms.store(20, Ordering::Relaxed);
+        let (_, e) = r.admit().unwrap();
+        assert!(c.killed.load(Ordering::Relaxed) && !d.killed.load(Ordering::Relaxed));
+        for busy in [&d, &e] {
+            busy.waiting_since_ms.store(BUSY, Ordering::Relaxed);
+        }
+        assert!(r.admit().is_none(), "every connection is busy");
+    }
+
+    #[test]
+    fn the_descriptor_limit_is_read_and_too_small_a_room_is_refused() {
+        let limit = descriptor_limit().expect("/proc/self/limits on Linux");
+        assert!(limit >= 64, "{limit}");
+        let err = max_connections(limit.saturating_sub(2))
+            .unwrap_err()
+            .to_string();
+        assert!(
+            err.contains("fd_reserve") && err.contains("RLIMIT_NOFILE"),
+            "{err}"
+        );
+    }
+}

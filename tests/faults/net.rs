@@ -411,10 +411,10 @@ async fn ws_connect(
         .map(|(ws, _)| ws)
 }
 
-async fn send_auth(
-    ws: &mut tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<TcpStream>>,
-    token: &str,
-) {
+async fn send_auth<S>(ws: &mut tokio_tungstenite::WebSocketStream<S>, token: &str)
+where
+    S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
+{
     let auth = serde_json::json!({"type": "auth", "token": token}).to_string();
     ws.send(Message::Text(auth.into())).await.unwrap();
     let first = tokio::time::timeout(Duration::from_secs(10), ws.next())
@@ -740,4 +740,52 @@ async fn bad_tls_files_are_refused_at_start_naming_the_file() {
         // Refused before anything was written.
         assert!(!cfg.db.exists(), "{err}: the database was created");
     }
+}
+
+// Finding 7 (slow consumers): a client that cannot keep up was resynchronised with a snapshot
+// for ever; now one whose resync lags, or that lags repeatedly, is closed with 4008.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_client_that_cannot_keep_up_with_the_hub_is_closed_4008() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut cfg = config(&dir);
+    // Long send and pong timeouts: what closes the client here is its lag.
+    cfg.stream.send_timeout = Duration::from_secs(30);
+    cfg.stream.pong_timeout = Duration::from_secs(60);
+    let server = tubedock::serve::start(&cfg, false).await.unwrap();
+    let viewer = token(&server, "slow", Role::Viewer);
+    let mut ws = ws_connect(server.addr).await.unwrap();
+    send_auth(&mut ws, &viewer).await;
+    // The hub gets about 1,000 messages of 20 KB a second; the client reads 200 (large
+    // messages, so what the kernel buffers drains in about a second and the close frame is
+    // not held up behind it).
+    let hub = server.hub.clone();
+    let producing = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
+    let running = producing.clone();
+    let producer = tokio::spawn(async move {
+        let message = serde_json::json!({"type": "probe", "pad": "x".repeat(20_000)});
+        while running.load(std::sync::atomic::Ordering::Relaxed) {
+            hub.publish(message.clone());
+            tokio::time::sleep(Duration::from_millis(1)).await;
+        }
+    });
+    let started = Instant::now();
+    let code = tokio::time::timeout(Duration::from_secs(30), async {
+        while let Some(Ok(m)) = ws.next().await {
+            if let Message::Close(frame) = m {
+                return frame.map(|f| u16::from(f.code));
+            }
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        None
+    })
+    .await
+    .expect("a client 5 times slower than the hub still open after 30 s");
+    producing.store(false, std::sync::atomic::Ordering::Relaxed);
+    producer.await.unwrap();
+    assert_eq!(code, Some(4008), "closed otherwise");
+    eprintln!(
+        "a client 5 times slower than the hub closed with 4008 after {:.1} s",
+        started.elapsed().as_secs_f64()
+    );
+    server.shutdown().await.unwrap();
 }
