@@ -90,11 +90,11 @@ pub struct TlsFiles {
 /// Why the connection layer cannot start; each names the file or the limit.
 #[derive(Debug, thiserror::Error)]
 pub enum NetError {
-    #[error("cannot read TLS {what} file {path}: {source}")]
+    #[error("cannot read TLS {what} file {path}: {cause}")]
     TlsRead {
         what: &'static str,
         path: PathBuf,
-        source: io::Error,
+        cause: io::Error,
     },
     #[error("TLS {what} file {path}: {message}")]
     TlsPem {
@@ -120,10 +120,10 @@ pub fn load_tls(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, NetError>
     use rustls::pki_types::pem::PemObject;
     use rustls::pki_types::{CertificateDer, PrivateKeyDer};
     let read = |what: &'static str, path: &Path| {
-        std::fs::read(path).map_err(|source| NetError::TlsRead {
+        std::fs::read(path).map_err(|cause| NetError::TlsRead {
             what,
             path: path.to_path_buf(),
-            source,
+            cause,
         })
     };
     let pem = |what: &'static str, path: &Path, message: String| NetError::TlsPem {
@@ -167,7 +167,12 @@ pub fn load_tls(files: &TlsFiles) -> Result<Arc<rustls::ServerConfig>, NetError>
         .map_err(|e| pair(e.to_string()))?
         .with_no_client_auth()
         .with_single_cert(certs, key)
-        .map_err(|e| pair(e.to_string()))?;
+        .map_err(|e| match e {
+            rustls::Error::InconsistentKeys(_) => {
+                pair("the key is not the private key of the certificate".to_string())
+            }
+            e => pair(e.to_string()),
+        })?;
     config.alpn_protocols = vec![b"http/1.1".to_vec()];
     Ok(Arc::new(config))
 }
