@@ -461,6 +461,7 @@ async fn close_replay(
         (status = 400, description = "Not a WebSocket upgrade request, or the id is not a non-negative integer", body = ErrorBody),
         (status = 404, description = "No such session (ended, or never opened)", body = ErrorBody),
         (status = 426, description = "The connection cannot be upgraded", body = ErrorBody),
+        (status = 503, description = "Too many stream sockets are waiting for their auth message", body = ErrorBody),
     )
 )]
 async fn replay_stream(
