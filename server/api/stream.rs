@@ -206,18 +206,14 @@ pub(super) async fn authenticate(
         let refusal = serde_json::json!({"type": "error", "error": {"code": "unauthorized",
             "message": "send {\"type\":\"auth\",\"token\":\"...\"} first with a valid token"}});
         let send_timeout = state.stream.config.send_timeout;
-        let _ = tokio::time::timeout(send_timeout, async {
-            socket
-                .send(Message::Text(refusal.to_string().into()))
-                .await?;
-            socket
-                .send(Message::Close(Some(axum::extract::ws::CloseFrame {
-                    code: CLOSE_UNAUTHORIZED,
-                    reason: "unauthorized".into(),
-                })))
-                .await
-        })
-        .await;
+        let told = send_within(
+            socket,
+            Message::Text(refusal.to_string().into()),
+            send_timeout,
+        );
+        if told.await.is_ok() {
+            close_with(socket, CLOSE_UNAUTHORIZED, "unauthorized", send_timeout).await;
+        }
     }
     caller
 }
@@ -263,7 +259,13 @@ async fn send_within(
     }
 }
 
-/// Sends a close frame (bounded by `timeout`; the client may not be reading).
+/// Time the closing handshake may take after the server's close frame.
+const CLOSE_HANDSHAKE: std::time::Duration = std::time::Duration::from_secs(1);
+
+/// Sends a close frame (bounded by `timeout`; the client may not be reading), then reads and
+/// drops what the client still sends until its own close frame (at most 1 s): a socket closed
+/// with unread data is reset, and a reset can destroy the close frame before the client reads
+/// it, code and all.
 async fn close_with(
     socket: &mut WebSocket,
     code: u16,
@@ -274,7 +276,20 @@ async fn close_with(
         code,
         reason: reason.into(),
     };
-    let _ = send_within(socket, Message::Close(Some(frame)), timeout).await;
+    if send_within(socket, Message::Close(Some(frame)), timeout)
+        .await
+        .is_err()
+    {
+        return;
+    }
+    let _ = tokio::time::timeout(CLOSE_HANDSHAKE, async {
+        while let Some(Ok(m)) = socket.recv().await {
+            if matches!(m, Message::Close(_)) {
+                break;
+            }
+        }
+    })
+    .await;
 }
 
 /// The stream after authentication: `runtime`'s snapshot, then its hub's messages, until the

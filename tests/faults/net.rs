@@ -770,19 +770,20 @@ async fn a_client_that_cannot_keep_up_with_the_hub_is_closed_4008() {
     });
     let started = Instant::now();
     let code = tokio::time::timeout(Duration::from_secs(30), async {
-        while let Some(Ok(m)) = ws.next().await {
-            if let Message::Close(frame) = m {
-                return frame.map(|f| u16::from(f.code));
+        loop {
+            match ws.next().await {
+                Some(Ok(Message::Close(frame))) => return Ok(frame.map(|f| u16::from(f.code))),
+                Some(Ok(_)) => tokio::time::sleep(Duration::from_millis(5)).await,
+                Some(Err(e)) => return Err(e.to_string()),
+                None => return Err("ended without a close frame".to_string()),
             }
-            tokio::time::sleep(Duration::from_millis(5)).await;
         }
-        None
     })
     .await
     .expect("a client 5 times slower than the hub still open after 30 s");
     producing.store(false, std::sync::atomic::Ordering::Relaxed);
     producer.await.unwrap();
-    assert_eq!(code, Some(4008), "closed otherwise");
+    assert_eq!(code, Ok(Some(4008)), "closed otherwise");
     eprintln!(
         "a client 5 times slower than the hub closed with 4008 after {:.1} s",
         started.elapsed().as_secs_f64()
