@@ -8,6 +8,7 @@ pub mod audit;
 pub mod auth;
 pub mod calibrations;
 pub mod error;
+pub mod headers;
 pub mod health;
 pub mod jobs;
 pub mod lease;
@@ -56,6 +57,8 @@ pub struct AppState {
     pub limits: std::sync::Arc<Limits>,
     /// How long an idempotency key is remembered, ms.
     pub idempotency_ttl_ms: i64,
+    /// The WebSocket stream's limits and its count of unauthenticated sockets.
+    pub stream: std::sync::Arc<stream::StreamLimits>,
 }
 
 /// The server's rate limits.
@@ -106,6 +109,7 @@ pub fn app(state: AppState) -> Router {
             state.clone(),
             refuse_long_uris,
         ))
+        .layer(axum::middleware::from_fn(headers::security_headers))
         .layer(
             TraceLayer::new_for_http()
                 .make_span_with(DefaultMakeSpan::new().level(Level::INFO))

@@ -487,6 +487,7 @@ async fn close_replay(
         (status = 400, description = "Not a WebSocket upgrade request, or the id is not a non-negative integer", body = ErrorBody),
         (status = 404, description = "No such session (ended, or never opened)", body = ErrorBody),
         (status = 426, description = "The connection cannot be upgraded", body = ErrorBody),
+        (status = 503, description = "Too many stream sockets are waiting for their auth message", body = ErrorBody),
     )
 )]
 async fn replay_stream(
@@ -498,15 +499,9 @@ async fn replay_stream(
     >,
 ) -> Result<Response, ApiError> {
     let session = session_of(&state, p)?;
-    let ws = ws.map_err(|r| {
-        ApiError::new(
-            r.status(),
-            "not_a_websocket",
-            format!("{} (this route is a WebSocket)", r.body_text()),
-        )
-    })?;
+    let (ws, slot) = super::stream::limit_upgrade(&state, ws)?;
     Ok(ws.on_upgrade(move |mut socket| async move {
-        let Some(caller) = super::stream::authenticate(&mut socket, &state).await else {
+        let Some(caller) = super::stream::authenticate(&mut socket, &state, slot).await else {
             return;
         };
         if let Err(e) = check_owner(&caller, &session, "stream") {
@@ -527,6 +522,7 @@ async fn replay_stream(
         }
         let _client = session.client();
         let runtime = session.playback.runtime.clone();
-        super::stream::stream_runtime(socket, runtime, session.ended()).await;
+        let config = state.stream.config;
+        super::stream::stream_runtime(socket, runtime, config, session.ended()).await;
     }))
 }

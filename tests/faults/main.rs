@@ -7,3 +7,4 @@ mod audit;
 mod common;
 mod core;
 mod durable;
+mod net;
