@@ -466,7 +466,18 @@ async fn run_matrix(lease_held: bool) {
                 failures.push(format!("{cell}: expected {expected}, got {status}: {body}"));
                 continue;
             }
-            let added = audit_since(&f, audit_before);
+            let mut added = audit_since(&f, audit_before);
+            // The e-stop answers before its audit row is written (its stop path waits on
+            // nothing); the row follows within moments.
+            if route.method == "POST" && path == "/api/v1/estop" && status < 400 {
+                for _ in 0..100 {
+                    if !added.is_empty() {
+                        break;
+                    }
+                    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+                    added = audit_since(&f, audit_before);
+                }
+            }
             if status >= 400 {
                 settle(&f).await;
                 let after = snapshot(&f).await;

@@ -179,7 +179,10 @@ async fn submit(
     let checked = if params.is_object() {
         crate::docking::jobs::validate(&state.runtime, &req.kind, &params).map(|_| ())
     } else {
-        Err(format!("params: must be an object (got {params})"))
+        Err(format!(
+            "params: must be an object (got {})",
+            crate::store::audit_queue::truncate(&params.to_string(), 200)
+        ))
     };
     if let Err(message) = checked {
         return Err(refuse(

@@ -548,3 +548,31 @@ async fn a_revoked_tokens_stream_closes_within_a_second_and_its_lease_ends() {
     assert!(!held, "the revoked token still holds the lease");
     server.shutdown().await.unwrap();
 }
+
+// Finding 2: a scheduler's refused 900 KB body was stored whole in the audit log.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_refused_900_kb_body_is_not_stored() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir), false).await.unwrap();
+    let scheduler = token(&server, "plant", Role::Scheduler);
+    // A body under the 1 MiB limit whose params are refused (not an object).
+    let body = format!(
+        r#"{{"kind":"move","params":["{}"]}}"#,
+        "x".repeat(900 * 1024)
+    );
+    let (status, v) = call(server.addr, "POST", "/api/v1/jobs", Some(&body), &scheduler).await;
+    assert_eq!(status, 422, "{v}");
+    server.shutdown().await.unwrap();
+    let c = rusqlite::Connection::open(dir.path().join("tubedock.db")).unwrap();
+    let (n, longest): (i64, i64) = c
+        .query_row(
+            "SELECT count(*), coalesce(max(length(details) + length(action)), 0) FROM audit_log
+             WHERE actor = 'plant' AND outcome LIKE '422%'",
+            [],
+            |r| Ok((r.get(0)?, r.get(1)?)),
+        )
+        .unwrap();
+    assert_eq!(n, 1, "the refusal is audited once");
+    println!("the refused 900 KB body left an audit row of {longest} bytes");
+    assert!(longest < 2_000, "the audit row holds {longest} bytes");
+}
