@@ -9,7 +9,9 @@
 //!   and is refused 409 naming the holder otherwise. E-stop needs no lease; resetting it is
 //!   refused while someone else holds the lease.
 //! - *Connection.* The holder is connected while at least one WebSocket stream authenticated
-//!   with its token (same token name) is open. Without one, the lease lives on for the
+//!   with its token (same token name) is open and answering (the stream pings its client and
+//!   closes one that stops answering or reading, `api::stream`); revoking the token ends the
+//!   lease at once. Without one, the lease lives on for the
 //!   configured timeout (`lease_timeout_s`, default 10 s) after the later of the holder's last
 //!   stream closing and its last renewing call (`POST /lease` or a motion command). A REST-only
 //!   holder keeps the lease by calling `POST /lease` more often than the timeout. The lease

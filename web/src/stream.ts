@@ -34,6 +34,9 @@ export class Link {
   private attempt = 0;
   private timer: number | undefined;
   private lastStreamTry = 0;
+  /** Whether a stream was ever live on this page: after an outage the stream is retried at the
+   * backoff's pace, not once a minute (the scene alone came back first). */
+  private streamedBefore = false;
   /** The stream route: the live one, or a replay session's. */
   private path = '/api/v1/stream';
 
@@ -100,6 +103,7 @@ export class Link {
         const urdf = await fetchText(m.scene.arm.urdf_url || '/api/v1/arm.urdf');
         if (urdf === null || this.ws !== ws) return;
         synced = true;
+        this.streamedBefore = true;
         this.attempt = 0;
         this.syncs++;
         this.h.snapshot({ scene: m.scene, urdf, joints_rad: m.joints_rad, job: m.job });
@@ -143,7 +147,7 @@ export class Link {
       if (!ok) {
         this.set('reconnecting', 'server unreachable');
         this.later(() => this.connect(), this.backoff());
-      } else if (Date.now() - this.lastStreamTry > STREAM_RETRY_MS) {
+      } else if (Date.now() - this.lastStreamTry > (this.streamedBefore ? BACKOFF_MAX_MS : STREAM_RETRY_MS)) {
         this.connect();
       } else {
         this.watchHealth();

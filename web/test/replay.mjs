@@ -98,6 +98,10 @@ test('the replay bar: phases, pause, seek and play move the position and the arm
   const motion = phases.find((p) => p.phase === 'motion');
   await page.locator('#replay-phases .phase[data-phase="motion"]').click({ force: true });
   s = await waitStatus(page, (s, t) => s.position_ms === t, motion.t);
+  // The seek's snapshot reaches the page on the stream, after the status has changed.
+  await page
+    .waitForFunction(() => Math.abs(window.tubedock.state().joints[0]) < 0.05, null, { timeout: 10000 })
+    .catch(() => {});
   const atMotion = (await state(page)).joints;
   assert.ok(Math.abs(atMotion[0]) < 0.05, `joint 1 near home at the motion's start: ${atMotion[0]}`);
 
