@@ -8,10 +8,11 @@ mod common;
 use std::net::SocketAddr;
 use std::time::Duration;
 
+use common::{call, token};
 use serde_json::Value;
 use tubedock::config::ServeConfig;
 use tubedock::serve::RunningServer;
-use tubedock::store::tokens::{self, Role};
+use tubedock::store::tokens::Role;
 
 fn config(
     dir: &tempfile::TempDir,
@@ -30,25 +31,6 @@ fn config(
         record: Default::default(),
         ..ServeConfig::default()
     }
-}
-
-fn token(server: &RunningServer, name: &str, role: Role) -> String {
-    server
-        .store
-        .with_conn(|c| Ok(tokens::create(c, name, role).unwrap()))
-        .unwrap()
-}
-
-async fn call(
-    addr: SocketAddr,
-    method: &str,
-    path: &str,
-    body: Option<&str>,
-    token: &str,
-) -> (u16, Value) {
-    let (status, text) = common::http_auth(addr, method, path, body, token).await;
-    let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
-    (status, v)
 }
 
 const MOVE_SMALL: &str = r#"{"kind":"move","params":{"joints_deg":[10,-30,60,0,60,0]}}"#;

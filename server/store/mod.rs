@@ -125,11 +125,10 @@ pub struct Store {
 pub const READERS: usize = 4;
 
 struct ReadPool {
-    /// One permit per connection: a read waits here, parked, not on a blocking thread.
+    /// One permit per connection: a read waits here, parked, not on a blocking thread, so
+    /// at most [`READERS`] connections are ever checked out.
     permits: tokio::sync::Semaphore,
     idle: Mutex<Vec<Connection>>,
-    open: std::sync::atomic::AtomicUsize,
-    freed: std::sync::Condvar,
     closed: std::sync::atomic::AtomicBool,
 }
 
@@ -276,8 +275,6 @@ impl Store {
             readers: Arc::new(ReadPool {
                 permits: tokio::sync::Semaphore::new(READERS),
                 idle: Mutex::new(Vec::new()),
-                open: Default::default(),
-                freed: Default::default(),
                 closed: Default::default(),
             }),
         })
@@ -343,43 +340,21 @@ impl Store {
         if pool.closed.load(Ordering::SeqCst) {
             return Err(StoreError::Worker("database is closed".into()));
         }
-        let conn = {
-            let mut idle = pool.idle.lock().unwrap_or_else(|p| p.into_inner());
-            loop {
-                if let Some(c) = idle.pop() {
-                    break Some(c);
-                }
-                if pool.open.load(Ordering::SeqCst) < READERS {
-                    pool.open.fetch_add(1, Ordering::SeqCst);
-                    break None;
-                }
-                idle = pool.freed.wait(idle).unwrap_or_else(|p| p.into_inner());
-            }
-        };
-        let conn = match conn {
+        // The caller holds a permit, so an idle connection or room for a new one is there.
+        let idle = pool.idle.lock().unwrap_or_else(|p| p.into_inner()).pop();
+        let conn = match idle {
             Some(c) => c,
-            None => {
-                let opened = Connection::open_with_flags(
-                    &self.path,
-                    OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
-                )
-                .and_then(|c| c.busy_timeout(Duration::from_secs(5)).map(|_| c));
-                match opened {
-                    Ok(c) => c,
-                    Err(e) => {
-                        pool.open.fetch_sub(1, Ordering::SeqCst);
-                        pool.freed.notify_one();
-                        return Err(StoreError::Sql(e));
-                    }
-                }
-            }
+            None => Connection::open_with_flags(
+                &self.path,
+                OpenFlags::SQLITE_OPEN_READ_ONLY | OpenFlags::SQLITE_OPEN_NO_MUTEX,
+            )
+            .and_then(|c| c.busy_timeout(Duration::from_secs(5)).map(|_| c))?,
         };
         let result = f(&conn);
         pool.idle
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .push(conn);
-        pool.freed.notify_one();
         result
     }
 

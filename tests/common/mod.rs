@@ -85,3 +85,28 @@ fn dechunk(mut s: &str) -> String {
     }
     out
 }
+
+/// A token of `role` named `name`, created in the server's own database (shown once).
+pub fn token(
+    server: &tubedock::serve::RunningServer,
+    name: &str,
+    role: tubedock::store::tokens::Role,
+) -> String {
+    server
+        .store
+        .with_conn(|c| Ok(tubedock::store::tokens::create(c, name, role).unwrap()))
+        .unwrap()
+}
+
+/// A request with a token; the body as JSON (or as a JSON string when it is not JSON).
+pub async fn call(
+    addr: SocketAddr,
+    method: &str,
+    path: &str,
+    body: Option<&str>,
+    token: &str,
+) -> (u16, serde_json::Value) {
+    let (status, text) = http_auth(addr, method, path, body, token).await;
+    let v = serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text));
+    (status, v)
+}

@@ -9,7 +9,7 @@ use tubedock::config::ServeConfig;
 use tubedock::serve::RunningServer;
 use tubedock::store::tokens::{self, Role};
 
-use crate::common;
+use crate::common::{self, call, token};
 
 /// About 1.4 s of motion in real time.
 const MOVE_LONG: &str = r#"{"kind":"move","params":{"joints_deg":[60,-30,60,0,60,0]}}"#;
@@ -24,25 +24,6 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
         lease_timeout_s: 600.0,
         ..ServeConfig::default()
     }
-}
-
-fn token(server: &RunningServer, name: &str, role: Role) -> String {
-    server
-        .store
-        .with_conn(|c| Ok(tokens::create(c, name, role).unwrap()))
-        .unwrap()
-}
-
-async fn call(
-    addr: SocketAddr,
-    method: &str,
-    path: &str,
-    body: Option<&str>,
-    token: &str,
-) -> (u16, Value) {
-    let (status, text) = common::http_auth(addr, method, path, body, token).await;
-    let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
-    (status, v)
 }
 
 /// Waits for a joint state with the arm moving (`true`) or stopped (`false`) on the hub.

@@ -13,9 +13,9 @@ use tubedock::record::RecordConfig;
 use tubedock::record::catalog::{self, ListQuery};
 use tubedock::record::read::{ReadLimits, scan_file};
 use tubedock::serve::RunningServer;
-use tubedock::store::tokens::{self, Role};
+use tubedock::store::tokens::Role;
 
-use crate::common;
+use crate::common::{self, call, token};
 
 /// About 1.4 s of motion in real time.
 const MOVE_LONG: &str = r#"{"kind":"move","params":{"joints_deg":[60,-30,60,0,60,0]}}"#;
@@ -33,25 +33,6 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
         },
         ..ServeConfig::default()
     }
-}
-
-fn token(server: &RunningServer, name: &str, role: Role) -> String {
-    server
-        .store
-        .with_conn(|c| Ok(tokens::create(c, name, role).unwrap()))
-        .unwrap()
-}
-
-async fn call(
-    addr: SocketAddr,
-    method: &str,
-    path: &str,
-    body: Option<&str>,
-    token: &str,
-) -> (u16, Value) {
-    let (status, text) = common::http_auth(addr, method, path, body, token).await;
-    let v = serde_json::from_str(&text).unwrap_or(Value::String(text));
-    (status, v)
 }
 
 async fn health(addr: SocketAddr) -> Value {
