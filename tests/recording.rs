@@ -605,7 +605,9 @@ async fn files_rotate_at_the_size_limit_each_with_its_own_row() {
         server
             .hub
             .publish(json!({"type": "probe", "i": i, "noise": noise}));
-        if i % 200 == 0 {
+        // Paced so the recorder (1,024 messages of hub buffer) keeps up on a loaded machine:
+        // at 200 between pauses it fell behind and skipped probes while a file rotated.
+        if i % 50 == 0 {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
     }

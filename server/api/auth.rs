@@ -116,6 +116,27 @@ pub(super) async fn record_audit(
     }
 }
 
+/// Audits an accepted call of `caller` on `target` ([`record_audit`]: written before the
+/// answer when the database takes it, kept in memory and written later when not).
+pub(super) async fn audit_ok(
+    state: &AppState,
+    caller: &Caller,
+    action: &str,
+    target: String,
+    details: serde_json::Value,
+) {
+    record_audit(
+        state,
+        caller.actor(),
+        action,
+        Some(target),
+        "ok",
+        details,
+        "an accepted call",
+    )
+    .await;
+}
+
 /// Queues an audit entry without waiting: for stop paths, which act first and audit after.
 pub fn audit_later(
     state: &AppState,

@@ -19,7 +19,7 @@ use utoipa::{IntoParams, ToSchema};
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::auth::{Caller, refuse};
+use super::auth::{Caller, audit_ok, refuse};
 use super::lease;
 use super::openapi::ErrorBody;
 use super::{ApiError, ApiJson, AppState};
@@ -110,26 +110,6 @@ pub struct EstopCleared {
     /// `clear`.
     pub estop: String,
     pub was_latched: bool,
-}
-
-pub(crate) async fn audit_ok(
-    state: &AppState,
-    caller: &Caller,
-    action: &str,
-    target: String,
-    details: Value,
-) -> Result<(), ApiError> {
-    super::auth::record_audit(
-        state,
-        caller.actor(),
-        action,
-        Some(target),
-        "ok",
-        details,
-        "an accepted call",
-    )
-    .await;
-    Ok(())
 }
 
 /// Publishes a job's change on the hub as the runner does (`job_event`).
@@ -535,7 +515,7 @@ async fn cancel(
         format!("job/{id}"),
         json!({"was": job.state}),
     )
-    .await?;
+    .await;
     Ok(Json(CancelAnswer {
         id,
         cancel: if cancelled.is_some() {
@@ -609,7 +589,7 @@ async fn accept(
         format!("job/{id}"),
         json!({"kind": accepted.kind, "submitted_by": accepted.submitted_by}),
     )
-    .await?;
+    .await;
     if lease::moves_arm(&accepted.kind) {
         state.lease.lock().add_job(id);
     }
@@ -712,7 +692,7 @@ async fn reset_estop(
         "arm".into(),
         json!({"was_latched": was}),
     )
-    .await?;
+    .await;
     Ok(Json(EstopCleared {
         estop: "clear".into(),
         was_latched: was,
@@ -804,7 +784,7 @@ async fn answer(
         format!("job/{id}"),
         json!({"accept": a.accept}),
     )
-    .await?;
+    .await;
     Ok(Json(AnswerResult {
         id,
         accepted: a.accept,

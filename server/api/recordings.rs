@@ -25,7 +25,7 @@ use utoipa::IntoParams;
 use utoipa_axum::router::OpenApiRouter;
 use utoipa_axum::routes;
 
-use super::auth::{Caller, refuse};
+use super::auth::{Caller, audit_ok, refuse};
 use super::openapi::{ErrorBody, JsonObject};
 use super::{ApiError, ApiJson, AppState};
 use crate::record::catalog::{self, ListQuery, RecordingRow};
@@ -241,19 +241,6 @@ fn session_json(s: &ReplaySession) -> Value {
         "stream_url": format!("/api/v1/replays/{}/stream", s.id),
         "status": s.playback.status_json(),
     })
-}
-
-async fn audit_ok(state: &AppState, caller: &Caller, action: &str, target: String, details: Value) {
-    crate::api::auth::record_audit(
-        state,
-        caller.actor(),
-        action,
-        Some(target),
-        "ok",
-        details,
-        "a replay session change",
-    )
-    .await;
 }
 
 fn conflict(message: String) -> ApiError {
