@@ -12,6 +12,7 @@ pub mod drivers;
 pub mod engine;
 pub mod hub;
 pub mod net;
+pub mod protocol;
 pub mod record;
 pub mod serve;
 pub mod setup;

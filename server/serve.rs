@@ -355,7 +355,7 @@ fn start_cell(config: &ServeConfig) -> anyhow::Result<std::sync::Arc<Runtime>> {
         },
     )
     .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
-    let truth = Some(sim.world.clone());
+    let truth = Some(sim.world.overlay());
     Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
 }
 

@@ -307,7 +307,7 @@ async fn a_job_left_running_is_marked_interrupted_on_the_next_start() {
         .with_conn(|c| tubedock::store::jobs::get(c, id))
         .unwrap()
         .unwrap();
-    assert_eq!(job.state, "interrupted");
+    assert_eq!(job.state, tubedock::protocol::JobState::Interrupted);
     assert!(job.reason.unwrap().contains("not resumed"));
     again.shutdown().await.unwrap();
 }

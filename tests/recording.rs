@@ -106,13 +106,13 @@ async fn a_run_is_read_back_message_for_message() {
         loop {
             tokio::select! {
                 m = hub_rx.recv() => match m {
-                    Ok(m) => got.push((*m).clone()),
+                    Ok(m) => got.push(m.value()),
                     Err(RecvError::Closed) => return got,
                     Err(e) => panic!("the test fell behind the hub: {e}"),
                 },
                 _ = &mut stop_rx => loop {
                     match hub_rx.try_recv() {
-                        Ok(m) => got.push((*m).clone()),
+                        Ok(m) => got.push(m.value()),
                         Err(TryRecvError::Empty | TryRecvError::Closed) => return got,
                         Err(e) => panic!("the test fell behind the hub: {e}"),
                     }
@@ -124,7 +124,8 @@ async fn a_run_is_read_back_message_for_message() {
     // The hub does not carry camera frames yet: publish two, as the camera task will.
     let frame = json!({"type": "camera_frame", "png_base64": "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAAAAAA6fptVAAAACklEQVR4nGNgAAAAAgABSK+kcQAAAABJRU5ErkJggg==",
                        "width": 1, "height": 1, "circles": [{"x": 0.0, "y": 0.0, "r": 1.0, "status": "open"}]});
-    server.hub.publish(frame.clone());
+    let typed: tubedock::protocol::Event = serde_json::from_value(frame.clone()).unwrap();
+    server.hub.publish(typed.clone());
     // A calibration, then a whole autodock.
     let job = submit_and_wait(
         server.addr,
@@ -136,7 +137,7 @@ async fn a_run_is_read_back_message_for_message() {
     let calibrate_id = job["id"].as_i64().unwrap();
     let job = submit_and_wait(server.addr, &token, r#"{"kind":"autodock"}"#).await;
     assert_eq!(job["state"], "succeeded", "{job}");
-    server.hub.publish(frame.clone());
+    server.hub.publish(typed);
     let store = server.store.clone();
     server.shutdown().await.unwrap();
     let _ = stop_tx.send(());
@@ -602,9 +603,10 @@ async fn files_rotate_at_the_size_limit_each_with_its_own_row() {
             })
             .collect::<Vec<_>>()
             .join("");
-        server
-            .hub
-            .publish(json!({"type": "probe", "i": i, "noise": noise}));
+        server.hub.publish(tubedock::protocol::Event::error(
+            "probe",
+            format!("{i} {noise}"),
+        ));
         // Paced so the recorder (1,024 messages of hub buffer) keeps up on a loaded machine:
         // at 200 between pauses it fell behind and skipped probes while a file rotated.
         if i % 50 == 0 {
@@ -630,8 +632,14 @@ async fn files_rotate_at_the_size_limit_each_with_its_own_row() {
         // Every file has its own metadata and frames; the probes continue across files.
         assert_eq!(report.metadata.len(), 1);
         for (topic, _, v) in messages {
-            if topic == "/tubedock/probe" {
-                assert_eq!(v["i"], next, "{}", row.path);
+            if topic == "/tubedock/error" {
+                let text = v["error"]["message"].as_str().unwrap();
+                assert_eq!(
+                    text.split(' ').next(),
+                    Some(next.to_string().as_str()),
+                    "{}",
+                    row.path
+                );
                 next += 1;
             }
         }
@@ -823,7 +831,9 @@ async fn damaged_files_are_refused_by_recording_info_naming_the_problem() {
         .await
         .unwrap();
     for i in 0..50 {
-        server.hub.publish(json!({"type": "probe", "i": i}));
+        server
+            .hub
+            .publish(tubedock::protocol::Event::error("probe", i.to_string()));
     }
     tokio::time::sleep(Duration::from_millis(100)).await;
     let store = server.store.clone();
@@ -837,7 +847,7 @@ async fn damaged_files_are_refused_by_recording_info_naming_the_problem() {
         doc["schemas"]
             .as_array()
             .unwrap()
-            .contains(&json!("tubedock.probe"))
+            .contains(&json!("tubedock.error"))
     );
 
     let bytes = std::fs::read(&good).unwrap();
@@ -1011,7 +1021,7 @@ async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() 
     let deadline = Instant::now() + Duration::from_secs(30);
     while got.len() < expected.len() && Instant::now() < deadline {
         match tokio::time::timeout(Duration::from_secs(5), rx.recv()).await {
-            Ok(Ok(m)) => got.push((*m).clone()),
+            Ok(Ok(m)) => got.push(m.value()),
             other => panic!("stream stalled after {} messages: {other:?}", got.len()),
         }
     }
@@ -1034,7 +1044,8 @@ async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() 
     let snap = tokio::time::timeout(Duration::from_secs(5), rx.recv())
         .await
         .unwrap()
-        .unwrap();
+        .unwrap()
+        .value();
     assert_eq!(snap["type"], "snapshot");
     let before = expected
         .iter()
@@ -1047,12 +1058,13 @@ async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() 
     let first = tokio::time::timeout(Duration::from_secs(5), rx.recv())
         .await
         .unwrap()
-        .unwrap();
+        .unwrap()
+        .value();
     let next = expected
         .iter()
         .find(|(t, _)| *t >= t_ms as u64 * 1_000_000)
         .unwrap();
-    assert_eq!(*first, next.1);
+    assert_eq!(first, next.1);
     replay.shutdown().await.unwrap();
 
     // A recovered file (no summary: cut after its last chunk) replays from one scan.
@@ -1195,8 +1207,9 @@ async fn a_live_server_replays_a_recording_in_a_session_that_moves_nothing() {
     assert_eq!(scene_before, scene_after);
     while let Ok(m) = live.try_recv() {
         assert!(
-            !["joint_state", "job_event", "trajectory"].contains(&m["type"].as_str().unwrap_or("")),
-            "live hub carried {m}"
+            !["joint_state", "job_event", "trajectory"].contains(&m.event.kind()),
+            "live hub carried {}",
+            m.json
         );
     }
 

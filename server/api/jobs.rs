@@ -23,6 +23,7 @@ use super::auth::{Caller, audit_ok, refuse};
 use super::lease;
 use super::openapi::ErrorBody;
 use super::{ApiError, ApiJson, AppState};
+use crate::protocol::JobState;
 use crate::store::jobs::{self, EventRow, JobQuery, JobRow};
 use crate::store::tokens::Role;
 
@@ -112,11 +113,9 @@ pub struct EstopCleared {
     pub was_latched: bool,
 }
 
-/// Publishes a job's change on the hub as the runner does (`job_event`).
+/// Publishes a job's change as the runner does (`job_event`).
 pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, message: Option<&str>) {
-    state.runtime.hub.publish(json!({"type": "job_event", "job_id": job.id, "kind": job.kind,
-        "state": job.state, "phase": phase, "message": message.unwrap_or(""), "data": {},
-        "progress": if job.state == "queued" || job.state == "waiting_for_operator" { 0.0 } else { 1.0 }}));
+    state.runtime.publish_job_row(job, phase, message);
 }
 
 /// Submits a job. An operator's motion job takes the control lease when it is free and is
@@ -297,7 +296,7 @@ async fn submit(
                         details: json!({"kind": job.kind, "params": params, "state": job.state}),
                     },
                 )?;
-                if job.state != "queued" {
+                if job.state != JobState::Queued {
                     jobs::add_event(&tx, job.id, "submitted", waiting_message, &json!({}))?;
                 }
             }
@@ -306,7 +305,7 @@ async fn submit(
         })
         .await?;
     if created {
-        if job.state == "queued" {
+        if job.state == JobState::Queued {
             if lease::moves_arm(&job.kind) {
                 state.lease.lock().add_job(job.id);
             }
@@ -572,7 +571,7 @@ async fn accept(
             ),
         )
     };
-    if job.state != "waiting_for_operator" || job.started.is_some() {
+    if job.state != JobState::WaitingForOperator || job.started.is_some() {
         return Err(refuse(&state, caller.actor(), "job.accept", not_waiting()).await);
     }
     if lease::moves_arm(&job.kind) {

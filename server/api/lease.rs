@@ -43,6 +43,7 @@ use utoipa_axum::routes;
 use super::auth::{Caller, refuse};
 use super::openapi::ErrorBody;
 use super::{ApiError, AppState};
+use crate::protocol::{Event, LeaseChange};
 use crate::store::audit::Actor;
 use crate::store::jobs;
 use crate::store::tokens::Role;
@@ -347,12 +348,16 @@ async fn audit_as(state: &AppState, actor: Actor, action: &str, details: serde_j
     .await;
 }
 
-fn publish(state: &AppState, event: &str, by: &str) {
+fn publish(state: &AppState, event: LeaseChange, by: &str) {
     let holder = state.lease.lock().holder().map(|h| h.name.clone());
     state
         .runtime
         .hub
-        .publish(json!({"type": "lease", "event": event, "by": by, "holder": holder}));
+        .publish(Event::Lease(crate::protocol::Lease {
+            event,
+            by: by.to_string(),
+            holder,
+        }));
 }
 
 /// What ending a lease did to its jobs.
@@ -408,7 +413,7 @@ async fn stop_running(state: &AppState, id: i64, reason: &str) -> bool {
         }
         let job = state.store.call(move |c| jobs::get(c, id)).await;
         match job {
-            Ok(Some(j)) if j.state == "running" => {}
+            Ok(Some(j)) if j.state == crate::protocol::JobState::Running => {}
             _ => return false,
         }
         tokio::time::sleep(Duration::from_millis(5)).await;
@@ -438,7 +443,7 @@ pub async fn expire_due(state: &AppState) -> Option<(Holder, Ended)> {
     )
     .await;
     tracing::warn!(holder = %holder.name, stopped = ?ended.stopped, "control lease expired");
-    publish(state, "expire", "system");
+    publish(state, LeaseChange::Expire, "system");
     Some((holder, ended))
 }
 
@@ -467,7 +472,7 @@ pub async fn claim_for_motion(
                 json!({"by": "motion command", "action": action}),
             )
             .await;
-            publish(state, "acquire", &caller.name);
+            publish(state, LeaseChange::Acquire, &caller.name);
             Ok(())
         }
         Ok(_) => Ok(()),
@@ -601,7 +606,7 @@ async fn take(
     match claimed {
         Ok(Claim::Acquired) => {
             audit_as(&state, caller.actor(), "lease.acquire", json!({})).await;
-            publish(&state, "acquire", &caller.name);
+            publish(&state, LeaseChange::Acquire, &caller.name);
         }
         Ok(Claim::Renewed) => {}
         Ok(Claim::TookOver(previous)) => {
@@ -619,7 +624,7 @@ async fn take(
             )
             .await;
             tracing::warn!(from = %previous.name, to = %caller.name, "control lease taken over");
-            publish(&state, "take_over", &caller.name);
+            publish(&state, LeaseChange::TakeOver, &caller.name);
         }
         Err(h) => {
             return Err(refuse(&state, caller.actor(), "lease.acquire", held_error(&h)).await);
@@ -685,7 +690,7 @@ async fn release(
     let released = state.lease.lock().release(&caller.name);
     if let Ok(Some(_)) = released {
         audit_as(&state, caller.actor(), "lease.release", json!({})).await;
-        publish(&state, "release", &caller.name);
+        publish(&state, LeaseChange::Release, &caller.name);
     }
     Ok(Json(Released {
         released: matches!(released, Ok(Some(_))),
@@ -709,7 +714,7 @@ async fn revoke_holder(state: &AppState, name: &str) {
         json!({"holder": name, "cancelled": ended.cancelled, "stopped": ended.stopped}),
     )
     .await;
-    publish(state, "revoked", "system");
+    publish(state, LeaseChange::Revoked, "system");
 }
 
 /// Expires the lease when its holder has been gone for the timeout, and forgets jobs as they
@@ -744,12 +749,10 @@ pub fn spawn_watcher(state: AppState) -> tokio::task::JoinHandle<()> {
                 }
                 message = rx.recv() => match message {
                     Ok(m) => {
-                        if m["type"] == "job_event"
-                            && ["succeeded", "failed", "cancelled", "interrupted"]
-                                .contains(&m["state"].as_str().unwrap_or(""))
-                            && let Some(id) = m["job_id"].as_i64()
+                        if let Event::JobEvent(e) = &m.event
+                            && e.state.is_final()
                         {
-                            state.lease.lock().job_finished(id);
+                            state.lease.lock().job_finished(e.job_id);
                         }
                     }
                     Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}

@@ -33,6 +33,7 @@ use utoipa_axum::routes;
 
 use super::openapi::ErrorBody;
 use super::{ApiError, AppState};
+use crate::protocol::{ClientMessage, Event};
 
 /// Largest message (and frame) a stream client may send, bytes.
 pub const MAX_CLIENT_MESSAGE_BYTES: usize = 4096;
@@ -186,10 +187,10 @@ pub(super) async fn authenticate(
         Err(_) => None,
     };
     let token = match first {
-        Some(Message::Text(t)) => serde_json::from_str::<serde_json::Value>(&t)
-            .ok()
-            .filter(|v| v["type"] == "auth")
-            .and_then(|v| v["token"].as_str().map(str::to_string)),
+        Some(Message::Text(t)) => match serde_json::from_str::<ClientMessage>(&t) {
+            Ok(ClientMessage::Auth { token }) => Some(token),
+            Err(_) => None,
+        },
         _ => None,
     };
     let caller = match token {
@@ -209,12 +210,14 @@ pub(super) async fn authenticate(
             "401 no valid token",
         )
         .await;
-        let refusal = serde_json::json!({"type": "error", "error": {"code": "unauthorized",
-            "message": "send {\"type\":\"auth\",\"token\":\"...\"} first with a valid token"}});
+        let refusal = Event::error(
+            "unauthorized",
+            "send {\"type\":\"auth\",\"token\":\"...\"} first with a valid token",
+        );
         let send_timeout = state.stream.config.send_timeout;
         let told = send_within(
             socket,
-            Message::Text(refusal.to_string().into()),
+            Message::Text(refusal.to_json().into()),
             send_timeout,
         );
         if told.await.is_ok() {
@@ -334,7 +337,7 @@ async fn run_stream(
     use tokio::time::Instant;
     let mut rx = runtime.hub.subscribe();
     let mut stop = std::pin::pin!(stop);
-    let snapshot = || Message::Text(runtime.snapshot().to_string().into());
+    let snapshot = || Message::Text(runtime.snapshot().to_json().into());
     if let Err(e) = send_within(socket, snapshot(), config.send_timeout).await {
         return e;
     }
@@ -352,7 +355,7 @@ async fn run_stream(
         tokio::select! {
             message = rx.recv() => match message {
                 Ok(m) => {
-                    if let Err(e) = send_within(socket, Message::Text(m.to_string().into()), config.send_timeout).await {
+                    if let Err(e) = send_within(socket, Message::Text(m.json.as_str().into()), config.send_timeout).await {
                         return e;
                     }
                     if let Some(n) = since_resync.as_mut() {

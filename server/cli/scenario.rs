@@ -46,14 +46,14 @@ pub fn show(args: ShowArgs) -> anyhow::Result<()> {
     let cell = load_cell(args.file.as_deref())?;
     let s = &cell.scenario;
     if args.scene {
-        let doc = tubedock::api::scene::scene_json(
+        let doc = tubedock::protocol::scene::Scene::of(
             s,
             &cell.arm,
             &s.nominal_model(),
             &s.arm.home_rad,
             None,
         );
-        println!("{doc}");
+        println!("{}", serde_json::to_string(&doc)?);
         return Ok(());
     }
     let g = &s.grid;

@@ -18,6 +18,10 @@ use crate::engine::geometry::TubesheetModel;
 use crate::engine::geometry::tubesheet::ModelChange;
 use crate::engine::kinematics::Joints;
 use crate::engine::planning::trajectory::TimedTrajectory;
+use crate::protocol::scene::TubesheetScene;
+use crate::protocol::{
+    Beam, BeamStatus, Event, JobEvent, JobState, ModelUpdate, RangeReading, Trajectory,
+};
 use crate::store::{Store, models};
 
 /// How long a prompt waits for an answer before the job fails.
@@ -73,7 +77,7 @@ impl JobIo {
         self.stopped().map_or(Ok(()), Err)
     }
 
-    fn publish_event(&self, state: &str, phase: &str, message: &str, data: Value) {
+    fn publish_event(&self, state: JobState, phase: &str, message: &str, data: Value) {
         // Through the journal: a step the database refuses is kept, in order, and the job is
         // stopped (a job whose state cannot be written does not go on).
         let written = self.runtime.journal.write(
@@ -87,12 +91,13 @@ impl JobIo {
             },
         );
         self.runtime.stop_unrecorded(self.id, &written);
-        self.runtime.hub.publish(
-            json!({"type": "job_event", "job_id": self.id, "kind": self.kind,
-            "state": state, "phase": phase, "message": message,
-            "progress": data.get("progress").cloned().unwrap_or(Value::Null),
-            "prompt": data.get("prompt").cloned().unwrap_or(Value::Null), "data": data}),
-        );
+        self.runtime.publish_job_event(JobEvent::step(
+            (self.id, &self.kind),
+            state,
+            phase,
+            message,
+            data,
+        ));
     }
 }
 
@@ -131,17 +136,29 @@ impl CellIo for JobIo {
             .handle
             .block_on(triad.read())
             .map_err(|e| Stop::Device(format!("range triad: {e}")))?;
-        let beams: Vec<Value> = raw
-            .ranges_m
-            .iter()
-            .enumerate()
-            .map(|(i, r)| json!({"sensor": i, "range_m": r,
-                "status": if r.is_some() { "reading" } else { "dropout" },
-                "why": if r.is_some() { "as read; the filter's verdict is in the job log" } else { "no echo" }}))
+        let beams = (0u8..)
+            .zip(raw.ranges_m.iter())
+            .map(|(sensor, r)| Beam {
+                sensor,
+                range_m: *r,
+                status: if r.is_some() {
+                    BeamStatus::Reading
+                } else {
+                    BeamStatus::Dropout
+                },
+                why: if r.is_some() {
+                    "as read; the filter's verdict is in the job log"
+                } else {
+                    "no echo"
+                }
+                .into(),
+            })
             .collect();
-        self.runtime.hub.publish(
-            json!({"type": "range_reading", "t_s": raw.t_s, "job_id": self.id, "beams": beams}),
-        );
+        self.runtime.hub.publish(Event::RangeReading(RangeReading {
+            t_s: raw.t_s,
+            job_id: self.id,
+            beams,
+        }));
         Ok(raw.ranges_m)
     }
 
@@ -160,14 +177,16 @@ impl CellIo for JobIo {
     }
 
     fn event(&mut self, phase: &str, message: &str, data: Value) {
-        self.publish_event("running", phase, message, data);
+        self.publish_event(JobState::Running, phase, message, data);
     }
 
     fn trajectory(&mut self, purpose: &str, trajectory: &TimedTrajectory, check: &TrajectoryCheck) {
-        self.runtime.hub.publish(
-            json!({"type": "trajectory", "job_id": self.id, "purpose": purpose,
-            "joints_rad": trajectory.waypoints, "times_s": trajectory.times_s, "check": check}),
-        );
+        self.runtime.hub.publish(Event::Trajectory(Trajectory::of(
+            self.id,
+            Some(purpose),
+            trajectory,
+            check,
+        )));
     }
 
     fn model_changed(&mut self, model: &TubesheetModel, change: &ModelChange) {
@@ -186,18 +205,17 @@ impl CellIo for JobIo {
                 .unwrap_or_else(|p| p.into_inner());
             *m = model.clone();
         }
-        let scene = self.runtime.scene();
-        self.runtime
-            .hub
-            .publish(json!({"type": "model_update", "version": model.version,
-            "scene_tubesheet": scene.get("tubesheet").cloned().unwrap_or(Value::Null)}));
+        self.runtime.hub.publish(Event::ModelUpdate(ModelUpdate {
+            version: model.version,
+            scene_tubesheet: TubesheetScene::of(&self.runtime.cell.scenario, model),
+        }));
     }
 
     fn confirm(&mut self, prompt: &str, data: Value) -> Result<bool, Stop> {
         self.check()?;
         if self.auto_accept {
             self.publish_event(
-                "running",
+                JobState::Running,
                 "prompt",
                 &format!("{prompt} (accepted automatically: auto_accept)"),
                 data,
@@ -220,7 +238,7 @@ impl CellIo for JobIo {
         let mut d = data;
         d["prompt"] = json!({"id": prompt_id, "text": prompt, "choices": ["confirm", "cancel"]});
         let prompt_json = d["prompt"].clone();
-        self.publish_event("waiting_for_operator", "prompt", prompt, d);
+        self.publish_event(JobState::WaitingForOperator, "prompt", prompt, d);
         let started = std::time::Instant::now();
         let answer = loop {
             if let Some(s) = self.stopped() {
@@ -252,7 +270,7 @@ impl CellIo for JobIo {
         self.runtime.stop_unrecorded(id, &written);
         let accepted = answer?;
         self.publish_event(
-            "running",
+            JobState::Running,
             "prompt",
             &format!(
                 "operator {} the prompt",

@@ -25,6 +25,7 @@ use crate::engine::geometry::frames::rot_z;
 use crate::engine::geometry::poses::plate_for_site;
 use crate::engine::kinematics::Joints;
 use crate::engine::planning::trajectory::TimedTrajectory;
+use crate::protocol::{self, Estop, Event, JobEvent, Trajectory};
 use crate::store::{Store, calibrations, jobs};
 
 use super::job_io::JobIo;
@@ -248,16 +249,20 @@ impl Runtime {
     pub fn estop(&self, who: &str) {
         *lock(&self.jobs.estop) = Some(who.to_string());
         self.hardware.arm.stop();
-        self.hub
-            .publish(json!({"type": "estop", "latched": true, "by": who}));
+        self.hub.publish(Event::Estop(Estop {
+            latched: true,
+            by: who.to_string(),
+        }));
     }
 
     /// Clears the e-stop latch so that motion is accepted again.
     pub fn reset_estop(&self, who: &str) -> bool {
         let was = lock(&self.jobs.estop).take().is_some();
         self.hardware.arm.reset_stop();
-        self.hub
-            .publish(json!({"type": "estop", "latched": false, "by": who}));
+        self.hub.publish(Event::Estop(Estop {
+            latched: false,
+            by: who.to_string(),
+        }));
         was
     }
 
@@ -408,8 +413,10 @@ impl Runtime {
         message: &str,
         data: Value,
     ) {
-        self.hub.publish(json!({"type": "job_event", "job_id": id, "kind": kind, "state": state,
-            "phase": phase, "message": message, "progress": data.get("progress").cloned().unwrap_or(Value::Null), "data": data}));
+        // The runner's states are its own constants; one that is not a state would be a bug,
+        // reported as a failure rather than a state the protocol does not have.
+        let state = state.parse().unwrap_or(protocol::JobState::Failed);
+        self.publish_job_event(JobEvent::step((id, kind), state, phase, message, data));
     }
 
     /// Ends a job: its final state and its `finished` event in one transaction, so that a
@@ -429,7 +436,7 @@ impl Runtime {
         let data = json!({"progress": 1.0, "result": result});
         let write = JobWrite::Finish {
             id,
-            state: state.to_string(),
+            state: state.parse().unwrap_or(protocol::JobState::Failed),
             reason,
             result,
             message: message.clone(),
@@ -467,7 +474,7 @@ impl Runtime {
                 return Err(e);
             }
         };
-        if job.state != "queued" {
+        if job.state != protocol::JobState::Queued {
             return Ok(());
         }
         let kind = job.kind.clone();
@@ -754,10 +761,12 @@ impl Runtime {
                 )));
             }
         };
-        self.hub.publish(
-            json!({"type": "trajectory", "job_id": id, "joints_rad": trajectory.waypoints,
-            "times_s": trajectory.times_s, "check": check}),
-        );
+        self.hub.publish(Event::Trajectory(Trajectory::of(
+            id,
+            None,
+            &trajectory,
+            &check,
+        )));
         if let TrajectoryCheck::Collision { collision, t, .. } = &check {
             let reason = format!(
                 "collision check failed: {} would touch {} at t = {:.2} s (depth {:.1} mm); the arm did not move",

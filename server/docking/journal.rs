@@ -21,6 +21,7 @@ use rusqlite::Connection;
 use serde_json::Value;
 
 use super::health::Health;
+use crate::protocol::JobState;
 use crate::store::jobs::{self, EventRow, JobRow};
 use crate::store::{Store, StoreError, iso_sql};
 
@@ -58,7 +59,7 @@ pub enum JobWrite {
     /// The final state with its `finished` event, in one transaction.
     Finish {
         id: i64,
-        state: String,
+        state: JobState,
         reason: Option<String>,
         result: Option<Value>,
         message: String,
@@ -108,7 +109,14 @@ impl JobWrite {
             } => {
                 let tx = c.unchecked_transaction()?;
                 jobs::add_event_at(&tx, *id, "finished", message, data, *t_ms)?;
-                jobs::finish_at(&tx, *id, state, reason.as_deref(), result.as_ref(), *t_ms)?;
+                jobs::finish_at(
+                    &tx,
+                    *id,
+                    state.as_str(),
+                    reason.as_deref(),
+                    result.as_ref(),
+                    *t_ms,
+                )?;
                 tx.commit()?;
                 Ok(())
             }
@@ -333,19 +341,18 @@ impl JobJournal {
                     t_ms,
                     ..
                 } => {
-                    job.state = "running".into();
+                    job.state = JobState::Running;
                     job.model_version = Some(model_version as i64);
                     job.started = Some(iso(t_ms));
                 }
                 JobWrite::Calibration { calibration_id, .. } => job.calibration_id = calibration_id,
                 JobWrite::Waiting { waiting, .. } => {
-                    if job.state == "running" || job.state == "waiting_for_operator" {
+                    if matches!(job.state, JobState::Running | JobState::WaitingForOperator) {
                         job.state = if waiting {
-                            "waiting_for_operator"
+                            JobState::WaitingForOperator
                         } else {
-                            "running"
-                        }
-                        .into();
+                            JobState::Running
+                        };
                     }
                 }
                 JobWrite::Event {
@@ -443,7 +450,7 @@ mod tests {
         assert!(!journal.write(&store, event(id, "b", 2_000)).is_stored());
         let finish = JobWrite::Finish {
             id,
-            state: "succeeded".into(),
+            state: JobState::Succeeded,
             reason: None,
             result: None,
             message: "done".into(),
@@ -454,14 +461,14 @@ mod tests {
         assert!(health.get(HEALTH_KEY).is_some());
         assert_eq!(journal.flush(&store), 2);
         let mut job = store.with_conn(|c| Ok(jobs::get(c, id)?.unwrap())).unwrap();
-        assert_eq!(job.state, "queued");
+        assert_eq!(job.state, JobState::Queued);
         store
             .with_conn(|c| {
                 journal.overlay(c, &mut job, None);
                 Ok(())
             })
             .unwrap();
-        assert_eq!(job.state, "succeeded");
+        assert_eq!(job.state, JobState::Succeeded);
         store
             .with_conn(|c| Ok(c.execute_batch("PRAGMA query_only = OFF")?))
             .unwrap();
@@ -486,6 +493,6 @@ mod tests {
             ]
         );
         let job = store.with_conn(|c| Ok(jobs::get(c, id)?.unwrap())).unwrap();
-        assert_eq!(job.state, "succeeded");
+        assert_eq!(job.state, JobState::Succeeded);
     }
 }

@@ -12,15 +12,14 @@ pub mod journal;
 pub mod procedure;
 pub mod ranging;
 
-use std::sync::{Arc, RwLock};
-
-use serde_json::json;
+use std::sync::{Arc, Mutex, RwLock};
 
 use crate::drivers::Hardware;
 use crate::engine::geometry::TubesheetModel;
 use crate::hub::Hub;
+use crate::protocol::scene::{Scene, TruthOverlay};
+use crate::protocol::{Event, JobEvent, JobState, JointState, Snapshot};
 use crate::setup::Cell;
-use crate::sim::world::TrueWorld;
 
 /// The cell as the server runs it.
 pub struct Runtime {
@@ -28,8 +27,9 @@ pub struct Runtime {
     pub hardware: Hardware,
     pub hub: Hub,
     pub model: RwLock<TubesheetModel>,
-    /// The simulator's truth, when the hardware is simulated (for the viewer's overlay).
-    pub truth: Option<Arc<TrueWorld>>,
+    /// The simulator's truth, when the hardware is simulated (for the viewer's overlay): a
+    /// plain value the simulator built at start-up.
+    pub truth: Option<TruthOverlay>,
     /// The job queue, the job running now, the e-stop latch, the collision scene cache.
     pub jobs: jobs::JobState,
     /// The active camera calibration.
@@ -38,6 +38,8 @@ pub struct Runtime {
     pub health: health::Health,
     /// Every job write, in order; the ones the database refused are kept until it takes them.
     pub journal: Arc<journal::JobJournal>,
+    /// The latest `job_event` of a job that has not ended (the snapshot's `job`).
+    active_job: Mutex<Option<JobEvent>>,
 }
 
 impl std::fmt::Debug for Runtime {
@@ -53,7 +55,7 @@ impl Runtime {
         cell: Cell,
         hardware: Hardware,
         hub: Hub,
-        truth: Option<Arc<TrueWorld>>,
+        truth: Option<TruthOverlay>,
     ) -> Arc<Runtime> {
         let model = cell.scenario.nominal_model();
         let camera = procedure::CameraCalibration::nominal(&cell.scenario);
@@ -68,6 +70,7 @@ impl Runtime {
             camera: RwLock::new(camera),
             journal: Arc::new(journal::JobJournal::new(health.clone())),
             health,
+            active_job: Mutex::new(None),
         })
     }
 
@@ -111,21 +114,69 @@ impl Runtime {
     }
 
     /// The viewer's scene document for the current model and joints.
-    pub fn scene(&self) -> serde_json::Value {
+    pub fn scene(&self) -> Scene {
         let joints = self.hardware.arm.state().joints;
-        crate::api::scene::scene_json(
+        Scene::of(
             &self.cell.scenario,
             &self.cell.arm,
             &self.model(),
             &joints,
-            self.truth.as_deref(),
+            self.truth.as_ref(),
         )
     }
 
     /// The stream's first message to a new client.
-    pub fn snapshot(&self) -> serde_json::Value {
+    pub fn snapshot(&self) -> Event {
         let state = self.hardware.arm.state();
-        json!({"type": "snapshot", "scene": self.scene(), "joints_rad": state.joints, "t_s": state.t_s, "job": null})
+        let job = self
+            .active_job
+            .lock()
+            .unwrap_or_else(|p| p.into_inner())
+            .clone();
+        Event::Snapshot(Snapshot {
+            scene: self.scene(),
+            joints_rad: state.joints.to_vec(),
+            t_s: state.t_s,
+            job,
+        })
+    }
+
+    /// Publishes a change of a job (every `job_event` goes through here), keeping the latest
+    /// of a job that has not ended for the snapshot.
+    pub fn publish_job_event(&self, event: JobEvent) {
+        {
+            let mut active = self.active_job.lock().unwrap_or_else(|p| p.into_inner());
+            if !event.state.is_final() {
+                *active = Some(event.clone());
+            } else if active.as_ref().is_some_and(|a| a.job_id == event.job_id) {
+                *active = None;
+            }
+        }
+        self.hub.publish(Event::JobEvent(event));
+    }
+
+    /// Publishes a job's change that the API made (submitted, accepted, cancelled before it
+    /// ran) as the runner publishes its own.
+    pub fn publish_job_row(
+        &self,
+        job: &crate::store::jobs::JobRow,
+        phase: &str,
+        message: Option<&str>,
+    ) {
+        let progress = match job.state {
+            JobState::Queued | JobState::WaitingForOperator => 0.0,
+            _ => 1.0,
+        };
+        self.publish_job_event(JobEvent {
+            job_id: job.id,
+            kind: job.kind.clone(),
+            state: job.state,
+            phase: phase.to_string(),
+            message: message.unwrap_or("").to_string(),
+            progress: Some(progress),
+            prompt: None,
+            data: serde_json::json!({}),
+        });
     }
 
     /// Publishes every joint state the arm reports, until the arm's channel closes.
@@ -135,8 +186,11 @@ impl Runtime {
             let mut rx = me.hardware.arm.subscribe();
             while rx.changed().await.is_ok() {
                 let s = *rx.borrow_and_update();
-                me.hub
-                    .publish(json!({"type": "joint_state", "t_s": s.t_s, "joints_rad": s.joints, "moving": s.moving}));
+                me.hub.publish(Event::JointState(JointState {
+                    t_s: s.t_s,
+                    joints_rad: s.joints.to_vec(),
+                    moving: s.moving,
+                }));
             }
         })
     }

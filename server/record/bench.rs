@@ -16,6 +16,7 @@ use super::{RecordConfig, catalog};
 use crate::docking::Runtime;
 use crate::drivers::sim::{SimCell, SimClock};
 use crate::hub::Hub;
+use crate::protocol::{CameraFrame, Event, JointState};
 use crate::store::Store;
 
 /// Rates and duration of one run.
@@ -70,7 +71,7 @@ pub fn base64_encode(bytes: &[u8]) -> String {
 }
 
 /// A simulator view of the first docking hole from 150 mm, as PNG bytes.
-fn camera_png(runtime: &Runtime) -> anyhow::Result<Vec<u8>> {
+fn camera_png(runtime: &Runtime, world: &crate::sim::world::TrueWorld) -> anyhow::Result<Vec<u8>> {
     use crate::engine::geometry::poses::flange_for_camera_under;
     use crate::sim::render::CameraRenderer;
     let cell = &runtime.cell;
@@ -84,10 +85,6 @@ fn camera_png(runtime: &Runtime) -> anyhow::Result<Vec<u8>> {
         .inverse_nearest(&target, &s.arm.home_rad)
         .map_err(|e| anyhow::anyhow!("{e}"))?
         .context("the arm cannot reach the camera pose")?;
-    let world = runtime
-        .truth
-        .as_ref()
-        .context("the bench runs on the simulator")?;
     let renderer = CameraRenderer::new(
         world.holes.clone(),
         world.face,
@@ -103,7 +100,7 @@ fn camera_png(runtime: &Runtime) -> anyhow::Result<Vec<u8>> {
 }
 
 /// Publishes joint states and camera frames on `hub` at the given rates for `seconds`.
-async fn publish(hub: &Hub, args: BenchRecordArgs, frame: &Value) -> u64 {
+async fn publish(hub: &Hub, args: BenchRecordArgs, frame: &Event) -> u64 {
     let start = Instant::now();
     let mut joints = tokio::time::interval(Duration::from_secs_f64(1.0 / args.joint_hz));
     let mut images = tokio::time::interval(Duration::from_secs_f64(1.0 / args.image_hz));
@@ -113,9 +110,9 @@ async fn publish(hub: &Hub, args: BenchRecordArgs, frame: &Value) -> u64 {
             _ = joints.tick() => {
                 let t = start.elapsed().as_secs_f64();
                 let q: Vec<f64> = (0..6).map(|i| 0.3 * (t + i as f64).sin()).collect();
-                hub.publish(json!({"type": "joint_state", "t_s": t, "joints_rad": q, "moving": true}));
+                hub.publish(Event::JointState(JointState { t_s: t, joints_rad: q, moving: true }));
             }
-            _ = images.tick() => hub.publish(frame.clone()),
+            _ = images.tick() => { hub.publish(frame.clone()); }
         }
         sent += 1;
     }
@@ -132,11 +129,15 @@ pub fn bench_record(args: BenchRecordArgs) -> anyhow::Result<Value> {
     let home = cell.scenario.arm.home_rad;
     let sim = SimCell::new(world, home, SimClock::RealTime { speed: 1.0 })
         .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
-    let truth = Some(sim.world.clone());
+    let truth = Some(sim.world.overlay());
     let runtime: Arc<Runtime> = Runtime::new(cell, sim.hardware(), Hub::new(), truth);
-    let png = camera_png(&runtime)?;
-    let frame = json!({"type": "camera_frame", "png_base64": base64_encode(&png),
-                       "width": 640, "height": 480, "circles": []});
+    let png = camera_png(&runtime, &sim.world)?;
+    let frame = Event::CameraFrame(CameraFrame {
+        png_base64: base64_encode(&png),
+        width: 640,
+        height: 480,
+        circles: Vec::new(),
+    });
     let dir = std::env::temp_dir().join(format!("tubedock-bench-record-{}", std::process::id()));
     std::fs::create_dir_all(&dir)?;
     let store = Store::open(&dir.join("tubedock.db"))?;

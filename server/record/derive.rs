@@ -464,8 +464,9 @@ mod tests {
         let cell = crate::setup::load_cell(None).unwrap();
         let model = cell.scenario.nominal_model();
         let home = cell.scenario.arm.home_rad;
-        let scene = crate::api::scene::scene_json(&cell.scenario, &cell.arm, &model, &home, None);
-        let ts = scene["tubesheet"].clone();
+        let scene =
+            crate::protocol::scene::Scene::of(&cell.scenario, &cell.arm, &model, &home, None);
+        let ts = serde_json::to_value(&scene.tubesheet).unwrap();
         let message = serde_json::json!({"type": "model_update", "scene_tubesheet": ts});
         let f = frames();
         let out = f.derive(&message, 1_500_000_000_000_000_007);

@@ -16,7 +16,6 @@ use std::path::PathBuf;
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-use serde_json::Value;
 use tokio::sync::broadcast::error::RecvError;
 
 use super::catalog::{self, Outcome};
@@ -27,6 +26,7 @@ use super::writer::{McapFile, RunInfo};
 use super::{RecordConfig, RecordError, now_ns};
 use crate::docking::Runtime;
 use crate::docking::procedure::CameraCalibration;
+use crate::protocol::{Event, Published};
 use crate::store::{Store, now_ms};
 
 /// The health key the recorder sets while it cannot write.
@@ -201,9 +201,8 @@ impl Session {
         }
         attach_calibration(&mut file, camera, t_ns)?;
         // The tubesheet as a 3-D scene (again on every model_update).
-        if let Some(bytes) =
-            super::derive::scene_update_json(t_ns, &self.runtime.scene()["tubesheet"])
-        {
+        let tubesheet = serde_json::to_value(&self.runtime.scene().tubesheet).unwrap_or_default();
+        if let Some(bytes) = super::derive::scene_update_json(t_ns, &tubesheet) {
             file.write(&self.scene, t_ns, &bytes)?;
         }
         Ok(file)
@@ -300,33 +299,37 @@ impl Session {
         })
     }
 
-    /// Writes one hub message stamped `t_ns`.
-    pub fn write_hub(&mut self, message: &Value, t_ns: u64) -> Result<(), RecordError> {
+    /// Writes one hub message stamped `t_ns`: its JSON as published, on its type's channel.
+    pub fn write_hub(&mut self, message: &Published, t_ns: u64) -> Result<(), RecordError> {
         if self.current.is_none() {
             self.note_lost();
             return Ok(());
         }
-        let kind = message["type"].as_str().unwrap_or("unknown");
-        let data = serde_json::to_vec(message).map_err(|e| RecordError::Mcap {
-            path: PathBuf::new(),
-            message: format!("cannot encode a hub message: {e}"),
-        })?;
-        let derived = self.frames.derive(message, t_ns);
+        let kind = message.event.kind();
+        let data = message.json.as_bytes();
+        // Only the types with Foxglove counterparts are read again (as JSON values).
+        let derived = match &message.event {
+            Event::JointState(_) | Event::ModelUpdate(_) | Event::CameraFrame(_) => {
+                match serde_json::to_value(&message.event) {
+                    Ok(v) => self.frames.derive(&v, t_ns),
+                    Err(_) => Vec::new(),
+                }
+            }
+            _ => Vec::new(),
+        };
         let (tf, image, scene) = (&self.tf, &self.image, &self.scene);
         let current = self.current.as_mut().ok_or_else(|| RecordError::Mcap {
             path: PathBuf::new(),
             message: "no recording is open".into(),
         })?;
         let topic = format!("/tubedock/{kind}");
-        if !current.file.write_known(&topic, t_ns, &data)? {
+        if !current.file.write_known(&topic, t_ns, data)? {
             current
                 .file
-                .write(&schemas::hub_channel(kind), t_ns, &data)?;
+                .write(&schemas::hub_channel(kind), t_ns, data)?;
         }
-        if kind == "job_event"
-            && let Some(id) = message["job_id"].as_i64()
-        {
-            current.jobs.insert(id);
+        if let Event::JobEvent(e) = &message.event {
+            current.jobs.insert(e.job_id);
         }
         for (which, bytes) in derived {
             let spec = match which {

@@ -31,6 +31,7 @@ use crate::api::{self, ApiError, ApiJson, AppState};
 use crate::docking::Runtime;
 use crate::drivers::sim::{SimCell, SimClock};
 use crate::hub::Hub;
+use crate::protocol::{Event, JointState, Snapshot};
 use crate::store::Store;
 use crate::store::tokens::{self, Role};
 
@@ -81,11 +82,46 @@ impl Control {
     }
 }
 
-fn snapshot(runtime: &Runtime, joint_state: &Value) -> Value {
+/// The snapshot of a recording at a joint state (a recorded `joint_state` message; anything
+/// else leaves the arm where the runtime has it).
+fn snapshot(runtime: &Runtime, joint_state: &Value) -> Event {
     let mut scene = runtime.scene();
-    scene["arm"]["joints_rad"] = joint_state["joints_rad"].clone();
-    json!({"type": "snapshot", "scene": scene, "joints_rad": joint_state["joints_rad"],
-           "t_s": joint_state["t_s"], "job": null})
+    #[derive(Deserialize)]
+    struct Recorded {
+        joints_rad: Vec<f64>,
+        #[serde(default)]
+        t_s: f64,
+    }
+    let recorded: Option<Recorded> = serde_json::from_value(joint_state.clone()).ok();
+    let (joints, t_s) = match recorded {
+        Some(js) if js.joints_rad.len() == 6 => {
+            let mut q = [0.0; 6];
+            q.copy_from_slice(&js.joints_rad);
+            (q, js.t_s)
+        }
+        _ => (scene.arm.joints_rad, 0.0),
+    };
+    scene.arm.joints_rad = joints;
+    Event::Snapshot(Snapshot {
+        scene,
+        joints_rad: joints.to_vec(),
+        t_s,
+        job: None,
+    })
+}
+
+/// Publishes a recorded message again. A message that is not one of the protocol's (a file
+/// from another version, a damaged record) is skipped: viewers are never sent what they
+/// cannot read.
+fn republish(hub: &crate::hub::Hub, message: &Value) {
+    match serde_json::from_value::<Event>(message.clone()) {
+        Ok(event) => {
+            hub.publish(event);
+        }
+        Err(e) => {
+            tracing::debug!(error = %e, "a recorded message is not a protocol message; skipped")
+        }
+    }
 }
 
 /// The playback task: paces the player's messages onto `hub` by their log times. A seek to a
@@ -133,7 +169,7 @@ fn spawn_playback(
                         _ = tokio::time::sleep_until(due.into()) => {
                             if let Some(m) = player.next_message() {
                                 s.position_ns = m.t_ns;
-                                runtime.hub.publish((*m.value).clone());
+                                republish(&runtime.hub, &m.value);
                             }
                             continue;
                         }
@@ -212,8 +248,11 @@ impl Playback {
         let runtime = replay_cell(&index.metadata)?;
         // The arm as the file opened (its metadata), or the replay cell's home pose for files
         // written before the recorder noted it.
-        let start_joints = json!({"type": "joint_state", "t_s": 0.0,
-            "joints_rad": runtime.hardware.arm.state().joints, "moving": false});
+        let start_joints = serde_json::to_value(Event::JointState(JointState {
+            t_s: 0.0,
+            joints_rad: runtime.hardware.arm.state().joints.to_vec(),
+            moving: false,
+        }))?;
         let player = Player::open(index.clone(), ReadLimits::default())?;
         let (control, task) = spawn_playback(player, runtime.clone(), play, speed, start_joints);
         let timeline: Timeline = Arc::new(Mutex::new(None));
@@ -585,7 +624,7 @@ fn replay_cell(
     let home = start_joints(metadata, &cell.scenario.arm.home_rad);
     let sim = SimCell::new(world, home, SimClock::RealTime { speed: 1.0 })
         .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
-    let truth = Some(sim.world.clone());
+    let truth = Some(sim.world.overlay());
     Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
 }
 

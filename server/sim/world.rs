@@ -77,6 +77,31 @@ pub fn model_status(s: render::HoleStatus) -> HoleStatus {
 }
 
 impl TrueWorld {
+    /// The truth the viewer overlays on the model (a plain value, built once at start-up):
+    /// the true sheet pose, its bow, and every hole's true centre in the model's hole order.
+    pub fn overlay(&self) -> crate::protocol::scene::TruthOverlay {
+        use crate::protocol::scene::{Bow, Pose, TrueHoles, TruthOverlay, round_um};
+        TruthOverlay {
+            base_from_tubesheet: Pose::of(&self.base_from_tubesheet),
+            bow: self.face.bow.map(|b| Bow {
+                center_xy_m: b.center_xy_m,
+                radius_m: b.radius_m,
+            }),
+            holes: TrueHoles {
+                x_m: self
+                    .holes
+                    .iter()
+                    .map(|h| round_um(h.center_xy_m[0]))
+                    .collect(),
+                y_m: self
+                    .holes
+                    .iter()
+                    .map(|h| round_um(h.center_xy_m[1]))
+                    .collect(),
+            },
+        }
+    }
+
     /// Draws a true world around the scenario's nominal one. `bow_deg` overrides the scenario's
     /// bow when given. The same seed gives the same world, bit for bit.
     pub fn draw(

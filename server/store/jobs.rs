@@ -6,6 +6,8 @@ use rusqlite::{Connection, OptionalExtension, params};
 use serde::Serialize;
 
 use super::{StoreError, iso_sql, now_ms};
+use crate::protocol::JobState;
+use crate::protocol::job::UnknownJobState;
 
 /// A job as read back.
 #[derive(Debug, Clone, PartialEq, Serialize, utoipa::ToSchema)]
@@ -13,9 +15,7 @@ pub struct JobRow {
     pub id: i64,
     /// `move`, ... (see `POST /jobs`).
     pub kind: String,
-    /// `queued`, `running`, `waiting_for_operator`, `succeeded`, `failed`, `cancelled` or
-    /// `interrupted`.
-    pub state: String,
+    pub state: JobState,
     /// The parameters as submitted.
     #[schema(value_type = Object)]
     pub params: serde_json::Value,
@@ -66,7 +66,16 @@ fn row(r: &rusqlite::Row<'_>) -> rusqlite::Result<JobRow> {
     Ok(JobRow {
         id: r.get(0)?,
         kind: r.get(1)?,
-        state: r.get(2)?,
+        state: r
+            .get::<_, String>(2)?
+            .parse()
+            .map_err(|e: UnknownJobState| {
+                rusqlite::Error::FromSqlConversionFailure(
+                    2,
+                    rusqlite::types::Type::Text,
+                    Box::new(e),
+                )
+            })?,
         params: json_or_text(r.get(3)?),
         reason: r.get(4)?,
         result: r.get::<_, Option<String>>(5)?.map(json_or_text),

@@ -28,7 +28,7 @@ fn config(dir: &tempfile::TempDir) -> ServeConfig {
 
 /// Waits for a joint state with the arm moving (`true`) or stopped (`false`) on the hub.
 async fn wait_moving(
-    rx: &mut tokio::sync::broadcast::Receiver<std::sync::Arc<Value>>,
+    rx: &mut tokio::sync::broadcast::Receiver<std::sync::Arc<tubedock::protocol::Published>>,
     moving: bool,
     within: Duration,
 ) -> Option<Instant> {
@@ -36,7 +36,8 @@ async fn wait_moving(
     loop {
         let m = tokio::time::timeout_at(deadline, rx.recv()).await.ok()?;
         match m {
-            Ok(m) if m["type"] == "joint_state" && m["moving"] == moving => {
+            Ok(m) if matches!(&m.event, tubedock::protocol::Event::JointState(j) if j.moving == moving) =>
+            {
                 return Some(Instant::now());
             }
             Ok(_) | Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => {}
@@ -72,7 +73,7 @@ async fn audit_rows(server: &RunningServer, action: &'static str, within: Durati
 async fn start_long_move(
     server: &RunningServer,
     operator: &str,
-    rx: &mut tokio::sync::broadcast::Receiver<std::sync::Arc<Value>>,
+    rx: &mut tokio::sync::broadcast::Receiver<std::sync::Arc<tubedock::protocol::Published>>,
 ) -> i64 {
     let (status, job) = call(
         server.addr,
@@ -96,7 +97,7 @@ async fn start_long_move(
 async fn press_estop(
     server: &RunningServer,
     operator: &str,
-    rx: &mut tokio::sync::broadcast::Receiver<std::sync::Arc<Value>>,
+    rx: &mut tokio::sync::broadcast::Receiver<std::sync::Arc<tubedock::protocol::Published>>,
 ) -> (u16, Duration) {
     let pressed = Instant::now();
     let (status, body) = call(server.addr, "POST", "/api/v1/estop", None, operator).await;

@@ -6,7 +6,7 @@ use std::net::SocketAddr;
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use serde_json::{Value, json};
+use serde_json::Value;
 use tubedock::config::ServeConfig;
 use tubedock::docking::health::HealthConfig;
 use tubedock::record::RecordConfig;
@@ -229,13 +229,14 @@ async fn a_job_whose_end_cannot_be_written_ends_and_is_written_when_the_database
     server.shutdown().await.unwrap();
 }
 
-/// Every hub message of type `test_marker` in `path`: its `n`.
+/// Every test marker (an `error` message with code `test_marker`) in `path`: its message.
 fn markers(path: &Path) -> Vec<String> {
     let mut out = Vec::new();
     let report = scan_file(path, ReadLimits::default(), &mut |m| {
-        if m.channel.topic == "/tubedock/test_marker" {
+        if m.channel.topic == "/tubedock/error" {
             let v: Value = serde_json::from_slice(m.data).unwrap();
-            out.push(v["n"].as_str().unwrap().to_string());
+            assert_eq!(v["error"]["code"], "test_marker");
+            out.push(v["error"]["message"].as_str().unwrap().to_string());
         }
     });
     report.unwrap_or_else(|e| panic!("{}: {e}", path.display()));
@@ -273,7 +274,7 @@ async fn the_recorder_retries_into_a_new_file_after_a_write_error() {
     }
     server
         .hub
-        .publish(json!({"type": "test_marker", "n": "before"}));
+        .publish(tubedock::protocol::Event::error("test_marker", "before"));
     std::fs::rename(&rec, &away).unwrap();
     std::fs::write(&rec, b"not a folder").unwrap();
     wait_for(
@@ -286,7 +287,7 @@ async fn the_recorder_retries_into_a_new_file_after_a_write_error() {
     assert_eq!(h["status"], "degraded", "{h}");
     server
         .hub
-        .publish(json!({"type": "test_marker", "n": "during"}));
+        .publish(tubedock::protocol::Event::error("test_marker", "during"));
     std::fs::remove_file(&rec).unwrap();
     std::fs::rename(&away, &rec).unwrap();
     wait_for(Duration::from_secs(15), "recording resumed", || async {
@@ -295,7 +296,7 @@ async fn the_recorder_retries_into_a_new_file_after_a_write_error() {
     .await;
     server
         .hub
-        .publish(json!({"type": "test_marker", "n": "after"}));
+        .publish(tubedock::protocol::Event::error("test_marker", "after"));
     // Let the recorder take the marker before stopping it.
     tokio::time::sleep(Duration::from_millis(200)).await;
     let store = server.store.clone();
@@ -483,11 +484,10 @@ async fn a_procedure_whose_step_cannot_be_written_stops_the_arm_and_is_reconcile
     .await;
     let mut published = Vec::new();
     while let Ok(m) = hub.try_recv() {
-        if m["type"] == "job_event" && m["job_id"] == id {
-            published.push((
-                m["phase"].as_str().unwrap().to_string(),
-                m["message"].as_str().unwrap().to_string(),
-            ));
+        if let tubedock::protocol::Event::JobEvent(e) = &m.event
+            && e.job_id == id
+        {
+            published.push((e.phase.clone(), e.message.clone()));
         }
     }
     let in_db: Vec<(String, String)> = server

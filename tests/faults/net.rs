@@ -762,7 +762,7 @@ async fn a_client_that_cannot_keep_up_with_the_hub_is_closed_4008() {
     let producing = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(true));
     let running = producing.clone();
     let producer = tokio::spawn(async move {
-        let message = serde_json::json!({"type": "probe", "pad": "x".repeat(20_000)});
+        let message = tubedock::protocol::Event::error("probe", "x".repeat(20_000));
         while running.load(std::sync::atomic::Ordering::Relaxed) {
             hub.publish(message.clone());
             tokio::time::sleep(Duration::from_millis(1)).await;
