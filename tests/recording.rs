@@ -659,7 +659,12 @@ async fn files_rotate_at_the_time_limit() {
     let server = tubedock::serve::start(&config(&dir, record), false)
         .await
         .unwrap();
-    tokio::time::sleep(Duration::from_millis(2600)).await;
+    // Three files at 1 s each: waited for (at most 20 s) rather than slept for, so that a
+    // loaded machine's slow start does not fail it (it did at a fixed 2.6 s).
+    let deadline = Instant::now() + Duration::from_secs(20);
+    while rows(&server.store).len() < 3 && Instant::now() < deadline {
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     let store = server.store.clone();
     server.shutdown().await.unwrap();
     let rows = rows(&tubedock::store::Store::open(store.path()).unwrap());

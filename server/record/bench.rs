@@ -245,7 +245,11 @@ pub fn bench_seek(hours: f64, seeks: usize, seed: u64) -> anyhow::Result<Value> 
         let t_ns = t0_ns + i * 20_000_000;
         let t = i as f64 * 0.02;
         let q: Vec<f64> = (0..6).map(|k| 0.3 * (t * 0.1 + k as f64).sin()).collect();
-        let m = json!({"type": "joint_state", "t_s": t, "joints_rad": q, "moving": true});
+        let m = serde_json::to_value(Event::JointState(JointState {
+            t_s: t,
+            joints_rad: q,
+            moving: true,
+        }))?;
         file.write(&js, t_ns, m.to_string().as_bytes())?;
         for (_, bytes) in frames.derive(&m, t_ns) {
             file.write(&tf, t_ns, &bytes)?;

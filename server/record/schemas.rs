@@ -1,5 +1,5 @@
-//! The JSON Schemas written into recordings: one per hub message type (`tubedock.<type>`, the
-//! shapes of `web/PROTOCOL.md`), and the Foxglove well-known schemas tubedock derives
+//! The JSON Schemas written into recordings: one per hub message type (`tubedock.<type>`,
+//! generated from `server/protocol/`'s types), and the Foxglove well-known schemas tubedock derives
 //! (`foxglove.FrameTransform`, `foxglove.Log`, `foxglove.CompressedImage`,
 //! `foxglove.SceneUpdate`, after
 //! <https://docs.foxglove.dev/docs/visualization/message-schemas>), so that Foxglove-compatible
@@ -25,82 +25,25 @@ fn time() -> Value {
            "required": ["sec", "nsec"]})
 }
 
-fn numbers(description: &str) -> Value {
-    json!({"type": "array", "items": {"type": "number"}, "description": description})
-}
-
 fn object(title: &str, description: &str, properties: Value, required: &[&str]) -> Value {
     json!({"$schema": "https://json-schema.org/draft/2020-12/schema",
            "title": title, "description": description, "type": "object",
            "properties": properties, "required": required})
 }
 
-/// The channel of a hub message type: topic `/tubedock/<type>`, schema `tubedock.<type>`.
+/// The channel of a hub message type: topic `/tubedock/<type>`, schema `tubedock.<type>`,
+/// generated from the protocol's types ([`crate::protocol::schema::message_schema`]); a type
+/// the protocol does not have gets a bare object schema with its tag.
 pub fn hub_channel(kind: &str) -> ChannelSpec {
     let title = format!("tubedock.{kind}");
-    let tag = json!({"const": kind});
-    let schema = match kind {
-        "joint_state" => object(
-            &title,
-            "the arm's joint angles (rad) at simulator or hardware time t_s (s)",
-            json!({"type": tag, "t_s": {"type": "number"},
-                   "joints_rad": numbers("one angle per joint, rad"),
-                   "moving": {"type": "boolean"}}),
-            &["type", "t_s", "joints_rad", "moving"],
-        ),
-        "job_event" => object(
-            &title,
-            "a change of a job: state, phase, message, progress 0..1, optional prompt and data",
-            json!({"type": tag, "job_id": {"type": "integer"}, "kind": {"type": "string"},
-                   "state": {"enum": ["queued", "running", "waiting_for_operator", "succeeded",
-                                      "failed", "cancelled", "interrupted"]},
-                   "phase": {"type": "string"}, "message": {"type": "string"},
-                   "progress": {"type": ["number", "null"]},
-                   "prompt": {"type": ["object", "null"]}, "data": {}}),
-            &["type", "job_id", "state"],
-        ),
-        "trajectory" => object(
-            &title,
-            "a planned path (joint waypoints, rad, at times_s) with its collision verdict",
-            json!({"type": tag,
-                   "joints_rad": {"type": "array", "items": numbers("joint angles, rad")},
-                   "times_s": numbers("waypoint times, s, rising from 0"),
-                   "check": {"type": "object"}}),
-            &["type", "joints_rad", "times_s", "check"],
-        ),
-        "estop" => object(
-            &title,
-            "the e-stop latch changed",
-            json!({"type": tag, "latched": {"type": "boolean"}, "by": {"type": "string"}}),
-            &["type", "latched"],
-        ),
-        "camera_frame" => object(
-            &title,
-            "a camera image (PNG, base64) with the detected circles (px)",
-            json!({"type": tag, "png_base64": {"type": "string", "contentEncoding": "base64"},
-                   "width": {"type": "integer"}, "height": {"type": "integer"},
-                   "circles": {"type": "array"}}),
-            &["type", "png_base64"],
-        ),
-        "range_reading" => object(
-            &title,
-            "one triad reading: per beam the range (m, null on a dropout), status and why",
-            json!({"type": tag, "beams": {"type": "array"}}),
-            &["type", "beams"],
-        ),
-        "model_update" => object(
-            &title,
-            "the tubesheet model changed (same shape as scene.tubesheet)",
-            json!({"type": tag, "scene_tubesheet": {"type": "object"}}),
-            &["type", "scene_tubesheet"],
-        ),
-        _ => object(
+    let schema = crate::protocol::schema::message_schema(kind).unwrap_or_else(|| {
+        object(
             &title,
             "a tubedock stream message; see web/PROTOCOL.md",
-            json!({"type": tag}),
+            json!({"type": {"const": kind}}),
             &["type"],
-        ),
-    };
+        )
+    });
     ChannelSpec {
         topic: format!("/tubedock/{kind}"),
         schema_name: title,
@@ -254,6 +197,10 @@ mod tests {
             assert!(spec.topic.starts_with('/'));
         }
         assert_eq!(hub_channel("estop").topic, "/tubedock/estop");
+        // The protocol's own schema, with its fields.
+        let js = hub_channel("joint_state").schema;
+        assert_eq!(js["properties"]["type"]["const"], "joint_state");
+        assert_eq!(js["properties"]["moving"]["type"], "boolean");
     }
 
     #[test]

@@ -21,7 +21,7 @@
 
 use nalgebra::{Isometry3, Matrix3, Point3, Translation3, Unit, UnitQuaternion, Vector3};
 
-use super::model::ArmModel;
+use super::model::{AnalyticParams, ArmModel};
 use super::subproblems::{Angles, rotation_onto, rotation_to_distance, rotation_to_plane, wrap};
 use super::{JOINT_COUNT, Joints};
 
@@ -33,19 +33,6 @@ const STRUCTURE_TOL: f64 = 1e-6;
 const DISTINCT_AXES_SIN: f64 = 1e-3;
 /// Below this sine between the current axes 4 and 6 the wrist is treated as singular.
 pub(super) const WRIST_SINGULAR_SIN: f64 = 1e-9;
-
-/// Parameters of the closed-form solver, derived from the URDF.
-#[derive(Debug, Clone, PartialEq)]
-pub(super) struct AnalyticParams {
-    /// Wrist centre at zero joints, base frame, metres.
-    pub wrist_center: Point3<f64>,
-    /// `M⁻¹ = tip_from_base` at zero joints.
-    pub tip_from_base_zero: Isometry3<f64>,
-    /// Point on axis 2 in the plane through the wrist centre perpendicular to axis 2.
-    pub shoulder_ref: Point3<f64>,
-    /// Absolute length tolerance, metres.
-    pub tol_m: f64,
-}
 
 /// A closed-form candidate before limits and 2π multiples are applied.
 #[derive(Debug, Clone, Copy, PartialEq)]

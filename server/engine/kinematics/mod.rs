@@ -32,6 +32,7 @@ mod subproblems;
 mod survey;
 #[cfg(test)]
 mod tests;
+mod urdf;
 
 pub use error::KinematicsError;
 pub use ik::{IkMethod, pose_error};
