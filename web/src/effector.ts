@@ -7,7 +7,7 @@ import * as THREE from 'three';
 import type { Beam, EndEffectorSpec } from './types';
 import { placeAt } from './frames';
 
-export const BEAM_COLOURS = { valid: '#2fbf71', gross: '#f59e0b', dropout: '#6b7280', none: '#60a5fa' };
+export const BEAM_COLOURS = { reading: '#38bdf8', valid: '#2fbf71', gross: '#f59e0b', dropout: '#6b7280', none: '#60a5fa' };
 /** Beam length drawn before any reading (m). */
 const DEFAULT_BEAM_M = 0.15;
 /** Frustum depth drawn (m). */

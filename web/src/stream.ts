@@ -3,7 +3,7 @@
 // snapshot. A server without the stream still gives a working viewer: the client falls back to
 // GET /api/v1/scene (the snapshot is the scene and its joints), watches /api/v1/health, and
 // tries the stream again after an outage or a minute.
-import type { JobEvent, Scene, StreamMessage } from './types';
+import type { JobEventBody, Scene, StreamMessage } from './types';
 import { getToken } from './api';
 
 export type LinkState = 'connecting' | 'live' | 'scene-only' | 'reconnecting';
@@ -12,7 +12,7 @@ export interface Snapshot {
   scene: Scene;
   urdf: string;
   joints_rad: number[];
-  job: JobEvent | null;
+  job: JobEventBody | null;
 }
 
 export interface LinkHandlers {

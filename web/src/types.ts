@@ -1,5 +1,11 @@
-// The shapes the server sends: GET /api/v1/scene and the /api/v1/stream messages (web/PROTOCOL.md
-// is the one description of both). Base frame z up; metres, radians, seconds.
+// Every shape the viewer reads from the server, in one place: GET /api/v1/scene, the
+// /api/v1/stream messages and the REST bodies the console reads (web/PROTOCOL.md describes
+// them). Written from what the server sends today (server/api/scene.rs, docking/mod.rs,
+// docking/jobs.rs, docking/job_io.rs, api/jobs.rs, api/lease.rs, api/stream.rs, api/audit.rs,
+// api/model.rs, api/recordings.rs, store/jobs.rs); the rest of the viewer imports protocol
+// types from here only, so that this file can become a re-export of the types generated from
+// the server's. Base frame z up; metres, radians, seconds.
+import type { ReplayStatus } from './replay';
 
 export type Vec3 = [number, number, number];
 
@@ -8,6 +14,8 @@ export interface Pose {
   translation: Vec3;
   rotation_xyzw: [number, number, number, number];
 }
+
+// ---------------------------------------------------------------- the scene (GET /api/v1/scene)
 
 export type HoleStatus = 'unknown' | 'open' | 'plugged' | 'sleeved';
 
@@ -91,25 +99,61 @@ export interface Scene {
   truth: SceneTruth | null;
 }
 
+// ---------------------------------------------------------------- jobs
+
+/** The runner's kinds (`docking::jobs::KINDS`). */
+export type JobKind = 'move' | 'autodock' | 'dock' | 'undock' | 'calibrate';
+
+/** A job's state (`store::jobs::JobRow::state`); the last four end the job. */
+export type JobState =
+  | 'queued'
+  | 'running'
+  | 'waiting_for_operator'
+  | 'succeeded'
+  | 'failed'
+  | 'cancelled'
+  | 'interrupted';
+
+/** The states that end a job: succeeded, failed, cancelled, or interrupted (the server stopped
+ * while it ran; marked on the next start). */
+export const FINAL_STATES: readonly JobState[] = ['succeeded', 'failed', 'cancelled', 'interrupted'];
+
+/** Whether `state` ends a job. A state the viewer does not know is taken as unfinished. */
+export function isFinal(state: string): boolean {
+  return (FINAL_STATES as readonly string[]).includes(state);
+}
+
+/** A question to the operator; the console answers it with `{"accept": choice === "confirm"}`. */
 export interface Prompt {
   id: string;
   text: string;
   choices: string[];
 }
 
-export interface JobEvent {
-  type: 'job_event';
-  job_id: string | number;
-  kind: string;
-  state: string;
+/** A `job_event` without its tag (as `snapshot.job` would carry it). */
+export interface JobEventBody {
+  job_id: number;
+  /** Empty when the runner failed a job before reading it. */
+  kind: JobKind | '';
+  state: JobState;
   phase: string;
   message: string;
-  progress: number;
-  prompt: Prompt | null;
+  /** 0..1; `null` on a step that does not say. */
+  progress: number | null;
+  /** Only the procedures' events carry it (`null` there without a question); the runner's own
+   * events (queued, finished) leave it out. */
+  prompt?: Prompt | null;
+  /** The step's details (e.g. the collision check). */
+  data: unknown;
 }
 
-export type BeamStatus = 'valid' | 'gross' | 'dropout';
+// ---------------------------------------------------------------- stream messages (server → client)
 
+export type BeamStatus = 'reading' | 'dropout' | 'valid' | 'gross';
+
+/** One range beam. The live server sends `reading` (the value as read; the filter's verdict is
+ * in the job log) or `dropout`; `valid` and `gross` are the filter's verdicts as PROTOCOL.md
+ * documents them. */
 export interface Beam {
   sensor: number;
   range_m: number | null;
@@ -117,24 +161,305 @@ export interface Beam {
   why: string;
 }
 
-export interface CollisionCheck {
-  result: 'free' | 'collision';
-  min_clearance_m?: number;
-  collision?: { link: string; obstacle: string; point_in_base: Vec3 };
-  t?: number;
+export interface Collision {
+  /** A URDF link, `plate`, `camera` or `peg 1`..`peg 4`. */
+  link: string;
+  obstacle: string;
+  depth_m: number;
+  point_in_base: Vec3;
+}
+
+/** `engine::collision::TrajectoryCheck`, tagged by `result`. */
+export type CollisionCheck =
+  | {
+      result: 'free';
+      min_clearance_m: number;
+      closest_link: string;
+      closest_obstacle: string;
+      configurations_checked: number;
+    }
+  | {
+      result: 'collision';
+      collision: Collision;
+      /** Time of the first contact on `times_s` (s), else the fractional waypoint index. */
+      t: number;
+      joints: number[];
+      configurations_checked: number;
+    };
+
+export interface DetectedCircle {
+  x: number;
+  y: number;
+  r: number;
+  status: string;
+}
+
+export type LeaseEvent = 'acquire' | 'take_over' | 'release' | 'expire' | 'revoked';
+
+export interface SnapshotMessage {
+  type: 'snapshot';
+  scene: Scene;
+  joints_rad: number[];
+  t_s: number;
+  /** The active job's latest event, as PROTOCOL.md promises; the server sends `null` today. */
+  job: JobEventBody | null;
+}
+
+export interface JointStateMessage {
+  type: 'joint_state';
+  t_s: number;
+  joints_rad: number[];
+  moving: boolean;
+}
+
+export interface ModelUpdateMessage {
+  type: 'model_update';
+  version: number;
+  scene_tubesheet: SceneTubesheet;
+}
+
+export interface RangeReadingMessage {
+  type: 'range_reading';
+  t_s: number;
+  job_id: number;
+  beams: Beam[];
+}
+
+/** The latest camera image with the detected circles (pixels). The live server does not publish
+ * it today (the recorder's benchmark writes it); the viewer draws it when it comes. */
+export interface CameraFrameMessage {
+  type: 'camera_frame';
+  png_base64: string;
+  width: number;
+  height: number;
+  circles: DetectedCircle[];
+}
+
+export interface TrajectoryMessage {
+  type: 'trajectory';
+  job_id: number;
+  /** What the path is for (the procedures name it; the runner's `move` does not). */
+  purpose?: string;
+  joints_rad: number[][];
+  times_s: number[];
+  check: CollisionCheck;
+}
+
+export interface JobEventMessage extends JobEventBody {
+  type: 'job_event';
+}
+
+/** The e-stop latch changed: pressed (`latched`), or reset by an operator. */
+export interface EstopMessage {
+  type: 'estop';
+  latched: boolean;
+  by: string;
+}
+
+/** The control lease changed hands; `holder` is the token name holding it now. */
+export interface LeaseMessage {
+  type: 'lease';
+  event: LeaseEvent;
+  by: string;
+  holder: string | null;
+}
+
+/** Sent before the server closes a stream it refuses (4401). */
+export interface StreamErrorMessage {
+  type: 'error';
+  error: ApiErrorBody['error'];
 }
 
 export type StreamMessage =
-  | { type: 'snapshot'; scene: Scene; joints_rad: number[]; job: JobEvent | null }
-  | { type: 'joint_state'; t_s: number; joints_rad: number[]; moving: boolean }
-  | { type: 'model_update'; scene_tubesheet: SceneTubesheet }
-  | { type: 'range_reading'; beams: Beam[] }
-  | {
-      type: 'camera_frame';
-      png_base64: string;
-      width: number;
-      height: number;
-      circles: { x: number; y: number; r: number; status: string }[];
-    }
-  | { type: 'trajectory'; joints_rad: number[][]; times_s: number[]; check: CollisionCheck }
-  | JobEvent;
+  | SnapshotMessage
+  | JointStateMessage
+  | ModelUpdateMessage
+  | RangeReadingMessage
+  | CameraFrameMessage
+  | TrajectoryMessage
+  | JobEventMessage
+  | EstopMessage
+  | LeaseMessage
+  | StreamErrorMessage;
+
+// ---------------------------------------------------------------- REST bodies the console reads
+
+/** Every refusal: `{"error":{"code","message"}}`. */
+export interface ApiErrorBody {
+  error: { code: string; message: string };
+}
+
+/** `POST /api/v1/jobs`'s body. */
+export interface SubmitJob {
+  kind: JobKind;
+  params: Record<string, unknown>;
+}
+
+/** A job as the store reads it back: `POST /api/v1/jobs` (202) and the entries of
+ * `GET /api/v1/jobs`. Times are ISO-8601 UTC. */
+export interface JobRow {
+  id: number;
+  kind: JobKind;
+  state: JobState;
+  params: unknown;
+  /** Why it did not succeed. */
+  reason: string | null;
+  result: unknown;
+  /** The token name that submitted it. */
+  submitted_by: string;
+  model_version: number | null;
+  calibration_id: number | null;
+  scenario_seed: number | null;
+  created: string;
+  started: string | null;
+  finished: string | null;
+}
+
+/** `GET /api/v1/jobs`: a page, newest first. */
+export interface JobList {
+  jobs: JobRow[];
+  next_cursor: number | null;
+}
+
+/** One step of a job (`GET /api/v1/jobs/{id}`'s `events`). */
+export interface JobEventRow {
+  /** 0: happened, not in the database yet. */
+  id: number;
+  time: string;
+  phase: string;
+  message: string;
+  data: unknown;
+}
+
+/** `GET /api/v1/jobs/{id}`: the job with every event so far. */
+export interface JobDetail extends JobRow {
+  events: JobEventRow[];
+}
+
+/** `GET /api/v1/estop`. */
+export interface EstopState {
+  latched: boolean;
+  by: string | null;
+}
+
+/** `POST /api/v1/estop`. */
+export interface EstopPressed {
+  estop: 'latched';
+  by: string;
+  running_job: number | null;
+}
+
+/** `DELETE /api/v1/estop`. */
+export interface EstopCleared {
+  estop: 'clear';
+  was_latched: boolean;
+}
+
+export interface LeaseHolder {
+  name: string;
+  role: 'operator' | 'admin';
+  since_ms: number;
+  /** Whether the holder has a stream open. */
+  connected: boolean;
+  /** Seconds before the lease expires; `null` while the holder is connected. */
+  expires_in_s: number | null;
+  jobs: number[];
+}
+
+/** `GET /api/v1/lease` (and `POST`'s answer). */
+export interface LeaseView {
+  held: boolean;
+  holder: LeaseHolder | null;
+  timeout_s: number;
+}
+
+/** An audit row. */
+export interface AuditRow {
+  id: number;
+  t_ms: number;
+  /** ISO-8601 UTC. */
+  time: string;
+  actor: string;
+  role: string | null;
+  action: string;
+  target: string | null;
+  /** `ok`, or the refusal's status and code, e.g. `409 lease_held`. */
+  outcome: string;
+  details: unknown;
+}
+
+/** `GET /api/v1/audit`: a page, newest first. */
+export interface AuditPage {
+  entries: AuditRow[];
+  next_cursor: number | null;
+}
+
+/** A model version that changed a hole. */
+export interface HoleChange {
+  version: number;
+  change: string;
+  source: string | null;
+  created: string;
+}
+
+/** `GET /api/v1/model/holes/{row}/{col}`. */
+export interface HoleDetail {
+  row: number;
+  col: number;
+  name: string;
+  status: HoleStatus;
+  center_in_tubesheet_m: [number, number];
+  offset_from_nominal_m: [number, number];
+  covariance_m2: [[number, number], [number, number]];
+  diameter_m: number;
+  history: HoleChange[];
+  model_version: number;
+}
+
+export type RecordingState = 'open' | 'closed' | 'recovered';
+
+export interface RecordingRow {
+  id: number;
+  path: string;
+  state: RecordingState;
+  started_ms: number;
+  ended_ms: number | null;
+  size_bytes: number | null;
+  sha256: string | null;
+  jobs: number[];
+  messages: number | null;
+  note: string | null;
+  file_url: string;
+}
+
+/** `GET /api/v1/recordings`. */
+export interface RecordingList {
+  recordings: RecordingRow[];
+  next_cursor: number | null;
+}
+
+// The replay control's status is typed beside the replay bar that reads it.
+export type { ReplayEvent, ReplayJob, ReplayStatus } from './replay';
+
+/** `POST /api/v1/recordings/{id}/replay` (201): a replay session, paused at its start. */
+export interface ReplaySessionOpened {
+  session: number;
+  recording: number;
+  opened_by: string;
+  clients: number;
+  control_url: string;
+  stream_url: string;
+  status: ReplayStatus;
+}
+
+/** `GET /api/v1/health` (no token needed). */
+export interface Health {
+  status: 'ok' | 'degraded';
+  reasons: { key: string; message: string; since_ms: number }[];
+  motion_refused: boolean;
+  version: string;
+  db: string;
+  /** `sim` or `serial`; `replay` under `tubedock replay`. */
+  hardware: 'sim' | 'serial' | 'replay';
+  uptime_s: number;
+}

@@ -167,6 +167,34 @@ test('the page reconnects and resynchronises after the server restarts', async (
   await page.close();
 });
 
+test('the e-stop latch and the lease holder follow the server live', async () => {
+  const page = await browser.context.newPage();
+  const errors = collectErrors(page);
+  await openViewer(page, server.url);
+  const headers = { authorization: `Bearer ${server.token}` };
+  const call = async (method, route) => {
+    const r = await fetch(new URL(route, server.base), { method, headers });
+    const text = await r.text();
+    assert.equal(r.status, 200, `${method} ${route}: ${text}`);
+    return JSON.parse(text);
+  };
+  const text = (id) => page.evaluate((id) => document.getElementById(id).textContent, id);
+  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free', null, { timeout: 10000 });
+  // Over REST, as another console of the same token would: the page hears it on the stream.
+  const { holder } = await call('POST', 'api/v1/lease');
+  await page.waitForFunction((n) => document.getElementById('lease').textContent === `control: ${n}`, holder.name, { timeout: 5000 });
+  await call('POST', 'api/v1/estop');
+  await page.waitForFunction(() => !document.getElementById('estop-latch').hidden, null, { timeout: 5000 });
+  assert.equal(await text('estop-latch'), `E-STOP latched by ${holder.name}`);
+  assert.ok(await page.locator('#estop-reset').isVisible(), 'reset offered while latched');
+  await call('DELETE', 'api/v1/estop');
+  await page.waitForFunction(() => document.getElementById('estop-latch').hidden, null, { timeout: 5000 });
+  await call('DELETE', 'api/v1/lease');
+  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free', null, { timeout: 5000 });
+  assert.deepEqual(unexpected(errors), [], 'console errors');
+  await page.close();
+});
+
 // ---- the server's jobs (docking procedures, REST jobs and e-stop) -----------------------------
 
 /** Runs a console command to its end, answering its prompts with "confirm"; returns the last

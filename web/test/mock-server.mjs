@@ -14,7 +14,16 @@ const here = path.dirname(fileURLToPath(import.meta.url));
 const STATIC = path.resolve(here, '../../static');
 const TYPES = { html: 'text/html; charset=utf-8', js: 'text/javascript', css: 'text/css', png: 'image/png', json: 'application/json' };
 
-export function startMock({ port = 0, stream = true, truth = false } = {}) {
+/** A job as the server's store reads it back (GET /api/v1/jobs's entries, POST's answer). */
+export function jobRow(id, kind, params = {}, fields = {}) {
+  return {
+    id, kind, state: 'queued', params, reason: null, result: null, submitted_by: 'mock', model_version: 1,
+    calibration_id: null, scenario_seed: null, created: new Date().toISOString(), started: null, finished: null, events: [], ...fields,
+  };
+}
+
+/** `jobs`: rows the mock starts with (jobRow(), with `events` for GET /api/v1/jobs/{id}). */
+export function startMock({ port = 0, stream = true, truth = false, jobs = [] } = {}) {
   const scene = JSON.parse(fs.readFileSync(path.join(here, 'fixtures/scene.json'), 'utf8'));
   const urdf = fs.readFileSync(path.join(here, 'fixtures/arm.urdf'), 'utf8');
   if (truth) {
@@ -27,7 +36,10 @@ export function startMock({ port = 0, stream = true, truth = false } = {}) {
       holes: { x_m: ts.holes.x_m.map((x) => x + 0.001), y_m: [...ts.holes.y_m] },
     };
   }
-  const state = { joints: [...scene.arm.joints_rad], auth: [], firstMessages: [], jobs: [], answers: [], estops: 0 };
+  const state = {
+    joints: [...scene.arm.joints_rad], auth: [], firstMessages: [], jobs: [...jobs], answers: [], estops: 0,
+    estop: { latched: false, by: null }, lease: null,
+  };
   const json = (res, code, body) => {
     res.writeHead(code, { 'content-type': 'application/json' });
     res.end(JSON.stringify(body));
@@ -45,13 +57,21 @@ export function startMock({ port = 0, stream = true, truth = false } = {}) {
       let body = '';
       req.on('data', (c) => (body += c));
       req.on('end', () => {
-        const job = { id: state.jobs.length + 1, ...JSON.parse(body || '{}'), state: 'queued', auth: req.headers.authorization ?? null };
+        const { kind, params } = JSON.parse(body || '{}');
+        const job = { ...jobRow(state.jobs.length + 1, kind, params), auth: req.headers.authorization ?? null };
         state.jobs.push(job);
-        json(res, 201, { id: job.id, kind: job.kind, state: job.state });
+        json(res, 202, row(job));
       });
       return;
     }
-    if (p === '/api/v1/jobs') return json(res, 200, { jobs: state.jobs.map(({ auth, ...j }) => j) });
+    if (p === '/api/v1/jobs') return json(res, 200, { jobs: state.jobs.map(row).reverse(), next_cursor: null });
+    const one = /^\/api\/v1\/jobs\/(\d+)$/.exec(p);
+    if (one) {
+      const job = state.jobs.find((j) => j.id === Number(one[1]));
+      if (!job) return json(res, 404, { error: { code: 'not_found', message: `no job ${one[1]}` } });
+      const { auth, ...detail } = job;
+      return json(res, 200, detail);
+    }
     const answer = /^\/api\/v1\/jobs\/([^/]+)\/answer$/.exec(p);
     if (answer && req.method === 'POST') {
       let body = '';
@@ -62,8 +82,12 @@ export function startMock({ port = 0, stream = true, truth = false } = {}) {
       });
       return;
     }
+    if (p === '/api/v1/lease' && req.method === 'GET') {
+      return json(res, 200, { held: state.lease !== null, holder: state.lease, timeout_s: 10 });
+    }
+    if (p === '/api/v1/estop' && req.method === 'GET') return json(res, 200, state.estop);
     if (p === '/api/v1/estop') {
-      state.estops++;
+      if (req.method === 'POST') state.estops++;
       return json(res, 403, { error: { code: 'forbidden', message: 'mock: this token is read-only' } });
     }
     if (p.startsWith('/api/')) return json(res, 404, { error: { code: 'not_found', message: `no API route ${p}` } });
@@ -90,15 +114,23 @@ export function startMock({ port = 0, stream = true, truth = false } = {}) {
           if (m.type === 'auth') state.auth.push(m.token);
         });
         ws.on('close', () => clients.delete(ws));
-        const snapshot = { type: 'snapshot', scene: { ...scene, arm: { ...scene.arm, joints_rad: state.joints } }, joints_rad: state.joints, job: null };
+        const snapshot = { type: 'snapshot', scene: { ...scene, arm: { ...scene.arm, joints_rad: state.joints } }, joints_rad: state.joints, t_s: 0, job: null };
         ws.send(JSON.stringify(snapshot));
       });
     });
   }
+  // What the REST routes answer follows what the stream said.
   const send = (m) => {
     if (m.type === 'joint_state') state.joints = m.joints_rad;
+    if (m.type === 'estop') state.estop = { latched: m.latched, by: m.latched ? m.by : null };
+    if (m.type === 'lease') {
+      state.lease = m.holder && { name: m.holder, role: 'operator', since_ms: Date.now(), connected: true, expires_in_s: null, jobs: [] };
+    }
     for (const ws of clients) ws.send(JSON.stringify(m));
   };
+  function row({ auth, events, ...job }) {
+    return job;
+  }
   return new Promise((resolve) => {
     server.listen(port, '127.0.0.1', () => {
       const url = `http://127.0.0.1:${server.address().port}/`;

@@ -7,7 +7,7 @@ import { test, before, after } from 'node:test';
 import assert from 'node:assert/strict';
 import zlib from 'node:zlib';
 import { collectErrors, launchBrowser, openViewer, sleep } from './lib.mjs';
-import { startMock } from './mock-server.mjs';
+import { jobRow, startMock } from './mock-server.mjs';
 
 let mock;
 let browser;
@@ -131,6 +131,52 @@ test('commands go to POST /api/v1/jobs with the bearer token', async () => {
   assert.equal(job.auth, 'Bearer secret-token-1234');
 });
 
+test('the job history lists the fields the server sends for each job', async () => {
+  await page.locator('#history-panel > summary').click();
+  await page.waitForSelector('#jobs table');
+  const heads = await page.locator('#jobs th').allTextContents();
+  assert.deepEqual(heads, ['id', 'kind', 'state', 'submitted by', 'created (UTC)', 'finished (UTC)', 'reason']);
+  const cells = await page.locator('#jobs tbody tr').first().locator('td').allTextContents();
+  const job = mock.state.jobs.at(-1);
+  assert.deepEqual(cells.slice(0, 4), [String(job.id), 'calibrate', 'queued', 'mock']);
+  assert.match(cells[4], /^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d$/);
+  assert.equal(cells[5], '—', 'not finished');
+  await page.locator('#history-panel > summary').click();
+});
+
+test('e-stop and lease messages show the latch and the lease holder live', async () => {
+  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free');
+  mock.send({ type: 'estop', latched: true, by: 'admin' });
+  await page.waitForFunction(() => !document.getElementById('estop-latch').hidden);
+  assert.equal(await page.locator('#estop-latch').textContent(), 'E-STOP latched by admin');
+  assert.ok(await page.locator('#estop-reset').isEnabled(), 'an operator can reset it');
+  assert.equal((await state()).estopLatched, true);
+  mock.send({ type: 'estop', latched: false, by: 'admin' });
+  await page.waitForFunction(() => document.getElementById('estop-latch').hidden && document.getElementById('estop-reset').hidden);
+  mock.send({ type: 'lease', event: 'acquire', by: 'bob', holder: 'bob' });
+  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: bob');
+  // The details come from GET /api/v1/lease, read again after the change.
+  await page.waitForFunction(() => /held by bob \(operator\)/.test(document.getElementById('lease').title));
+  assert.equal((await state()).leaseHolder, 'bob');
+  mock.send({ type: 'lease', event: 'release', by: 'bob', holder: null });
+  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free');
+});
+
+test('an interrupted job is finished, and values show as text, never as markup', async () => {
+  const markup = '<img src=x id=injected onerror="window.injected=1">';
+  mock.send({ type: 'job_event', job_id: 9, kind: 'move', state: 'running', phase: 'motion', message: markup, progress: 0.5, prompt: null, data: {} });
+  await page.waitForFunction(() => document.getElementById('job-progress')?.textContent === '50%');
+  assert.ok(await page.locator('#job-cancel').isVisible(), 'a running job can be cancelled');
+  assert.ok(await page.locator('#cmd-calibrate').isDisabled(), 'no new command while a job runs');
+  assert.match(await page.locator('#job').textContent(), /<img src=x id=injected/);
+  assert.equal(await page.locator('#injected').count(), 0, 'the message was not parsed as HTML');
+  mock.send({ type: 'job_event', job_id: 9, kind: 'move', state: 'interrupted', phase: 'finished', message: 'the server stopped while it ran', progress: null, data: {} });
+  await page.waitForFunction(() => document.getElementById('job-cancel') === null);
+  assert.ok(await page.locator('#cmd-calibrate').isEnabled(), 'an interrupted job is over: commands are back');
+  await page.waitForFunction(() => [...document.querySelectorAll('.toast')].some((t) => /move interrupted: the server stopped while it ran/.test(t.textContent)));
+  assert.equal(await page.evaluate(() => window.injected ?? null), null);
+});
+
 test('invalid docking picks are explained and dock stays disabled', async () => {
   await page.locator('#pick-clear').click();
   assert.match(await page.locator('#picks').textContent(), /pick 4 holes, one per peg \(0 picked\)/);
@@ -160,6 +206,25 @@ test('the page resynchronises from a new snapshot after the stream drops', async
   mock = await startMock({ port: Number(port), truth: true });
   await page.waitForFunction((n) => window.tubedock.state().syncs > n && window.tubedock.state().connection === 'live', before.syncs, { timeout: 20000 });
   assert.deepEqual(mock.state.firstMessages[0], { type: 'auth', token: 'secret-token-1234' });
+});
+
+test('after a resync, a job left unfinished is read back over REST', async () => {
+  mock.send({ type: 'job_event', job_id: 41, kind: 'autodock', state: 'running', phase: 'approach', message: 'moving', progress: 0.3, prompt: null, data: {} });
+  await page.waitForFunction(() => window.tubedock.state().job?.job_id === 41);
+  const before = await state();
+  const port = new URL(mock.url).port;
+  await mock.close();
+  await page.waitForFunction(() => window.tubedock.state().connection === 'reconnecting', null, { timeout: 10000 });
+  // The job ended while the page was away; the new snapshot does not carry it.
+  const ended = jobRow(41, 'autodock', {}, {
+    state: 'failed', reason: 'stopped: e-stop latched by admin', finished: new Date().toISOString(),
+    events: [{ id: 9, time: new Date().toISOString(), phase: 'finished', message: 'stopped: e-stop latched by admin', data: { progress: 1 } }],
+  });
+  mock = await startMock({ port: Number(port), truth: true, jobs: [ended] });
+  await page.waitForFunction((n) => window.tubedock.state().syncs > n && window.tubedock.state().connection === 'live', before.syncs, { timeout: 20000 });
+  await page.waitForFunction(() => window.tubedock.state().job?.state === 'failed', null, { timeout: 5000 });
+  assert.equal(await page.locator('#job-phase').textContent(), 'finished');
+  assert.match(await page.locator('#job').textContent(), /stopped: e-stop latched by admin/);
 });
 
 test('no uncaught errors on the page', () => {
