@@ -179,18 +179,25 @@ test('the e-stop latch and the lease holder follow the server live', async () =>
     return JSON.parse(text);
   };
   const text = (id) => page.evaluate((id) => document.getElementById(id).textContent, id);
-  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free', null, { timeout: 10000 });
-  // Over REST, as another console of the same token would: the page hears it on the stream.
-  const { holder } = await call('POST', 'api/v1/lease');
-  await page.waitForFunction((n) => document.getElementById('lease').textContent === `control: ${n}`, holder.name, { timeout: 5000 });
-  await call('POST', 'api/v1/estop');
-  await page.waitForFunction(() => !document.getElementById('estop-latch').hidden, null, { timeout: 5000 });
-  assert.equal(await text('estop-latch'), `E-STOP latched by ${holder.name}`);
-  assert.ok(await page.locator('#estop-reset').isVisible(), 'reset offered while latched');
-  await call('DELETE', 'api/v1/estop');
-  await page.waitForFunction(() => document.getElementById('estop-latch').hidden, null, { timeout: 5000 });
-  await call('DELETE', 'api/v1/lease');
-  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free', null, { timeout: 5000 });
+  await page.waitForFunction(() => document.getElementById('lease')?.textContent === 'control: free', null, { timeout: 10000 });
+  try {
+    // Over REST, as another console of the same token would: the page hears it on the stream.
+    const { holder } = await call('POST', 'api/v1/lease');
+    await page.waitForFunction((n) => document.getElementById('lease')?.textContent === `control: ${n}`, holder.name, { timeout: 5000 });
+    await call('POST', 'api/v1/estop');
+    await page.waitForFunction(() => document.getElementById('estop-latch')?.hidden === false, null, { timeout: 5000 });
+    assert.equal(await text('estop-latch'), `E-STOP latched by ${holder.name}`);
+    assert.ok(await page.locator('#estop-reset').isVisible(), 'reset offered while latched');
+    await call('DELETE', 'api/v1/estop');
+    await page.waitForFunction(() => document.getElementById('estop-latch')?.hidden, null, { timeout: 5000 });
+    await call('DELETE', 'api/v1/lease');
+    await page.waitForFunction(() => document.getElementById('lease')?.textContent === 'control: free', null, { timeout: 5000 });
+  } finally {
+    // Whatever failed, the tests after this one start with the latch clear and the lease free.
+    for (const route of ['api/v1/estop', 'api/v1/lease']) {
+      await fetch(new URL(route, server.base), { method: 'DELETE', headers }).then((r) => r.arrayBuffer());
+    }
+  }
   assert.deepEqual(unexpected(errors), [], 'console errors');
   await page.close();
 });

@@ -145,21 +145,21 @@ test('the job history lists the fields the server sends for each job', async () 
 });
 
 test('e-stop and lease messages show the latch and the lease holder live', async () => {
-  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free');
+  await page.waitForFunction(() => document.getElementById('lease')?.textContent === 'control: free');
   mock.send({ type: 'estop', latched: true, by: 'admin' });
-  await page.waitForFunction(() => !document.getElementById('estop-latch').hidden);
+  await page.waitForFunction(() => document.getElementById('estop-latch')?.hidden === false);
   assert.equal(await page.locator('#estop-latch').textContent(), 'E-STOP latched by admin');
   assert.ok(await page.locator('#estop-reset').isEnabled(), 'an operator can reset it');
   assert.equal((await state()).estopLatched, true);
   mock.send({ type: 'estop', latched: false, by: 'admin' });
-  await page.waitForFunction(() => document.getElementById('estop-latch').hidden && document.getElementById('estop-reset').hidden);
+  await page.waitForFunction(() => document.getElementById('estop-latch')?.hidden && document.getElementById('estop-reset')?.hidden);
   mock.send({ type: 'lease', event: 'acquire', by: 'bob', holder: 'bob' });
-  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: bob');
+  await page.waitForFunction(() => document.getElementById('lease')?.textContent === 'control: bob');
   // The details come from GET /api/v1/lease, read again after the change.
-  await page.waitForFunction(() => /held by bob \(operator\)/.test(document.getElementById('lease').title));
+  await page.waitForFunction(() => /held by bob \(operator\)/.test(document.getElementById('lease')?.title));
   assert.equal((await state()).leaseHolder, 'bob');
   mock.send({ type: 'lease', event: 'release', by: 'bob', holder: null });
-  await page.waitForFunction(() => document.getElementById('lease').textContent === 'control: free');
+  await page.waitForFunction(() => document.getElementById('lease')?.textContent === 'control: free');
 });
 
 test('an interrupted job is finished, and values show as text, never as markup', async () => {

@@ -1,7 +1,8 @@
 // E-stop: the E-STOP button (always clickable when live, whatever the token: the server
-// decides), the latch ("E-STOP latched by …") and *reset e-stop* (DELETE /api/v1/estop). The
-// latch follows the stream's `estop` messages live, and is read from GET /api/v1/estop after
-// each resync (the snapshot does not carry it). A recording has no arm to stop: off in replay.
+// decides; ringed while latched), the latch in the console ("E-STOP latched by …") and *reset
+// e-stop* (DELETE /api/v1/estop). The latch follows the stream's `estop` messages live, and is
+// read from GET /api/v1/estop after each resync (the snapshot does not carry it). A recording
+// has no arm to stop: off in replay.
 import { api } from '../api';
 import { byId } from '../dom';
 import { toast } from '../notify';
@@ -41,6 +42,7 @@ export class EstopPanel {
     this.button.disabled = replay;
     this.button.title = replay ? 'replay: a recording has no arm to stop' : 'emergency stop: stops the arm now';
     const latched = !replay && this.latched;
+    this.button.classList.toggle('is-latched', latched);
     this.pill.hidden = !latched;
     this.pill.textContent = `E-STOP latched${this.latch?.by ? ` by ${this.latch.by}` : ''}`;
     this.reset.hidden = !latched;

@@ -1,8 +1,8 @@
-// The control lease: who holds it ("control: bob", or "control: free"), with its role, since
-// when and whether the holder is connected in the title. It follows the stream's `lease`
-// messages live, and is read from GET /api/v1/lease after each resync and each change (for the
-// details the message does not carry). Hidden in replay (the live cell's lease is not the
-// recording's).
+// The control lease, in the console: who holds it ("control: bob", or "control: free"), with
+// its role, since when and whether the holder is connected in the title. It follows the
+// stream's `lease` messages live, and is read from GET /api/v1/lease after each resync and each
+// change (for the details the message does not carry). Hidden in replay (the live cell's lease
+// is not the recording's).
 import { api } from '../api';
 import { byId } from '../dom';
 import { utcMs } from '../format';
