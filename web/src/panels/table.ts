@@ -1,4 +1,5 @@
-// The console's tables (job history, audit log, recordings): typed columns over typed rows.
+// The console's tables (job history, audit log, recordings): typed columns over typed rows, and
+// the list panels that read them when opened.
 import { api, type ApiResult } from '../api';
 import { byId, fill, h, type Child } from '../dom';
 import { failure } from '../format';
