@@ -108,7 +108,6 @@ pub struct JobEvent {
     /// Set while the job waits for an answer (state `waiting_for_operator`).
     pub prompt: Option<Prompt>,
     /// The step's details (as stored in the job's events).
-    #[schema(value_type = Object)]
     pub data: Value,
 }
 

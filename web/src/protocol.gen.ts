@@ -174,7 +174,7 @@ export interface JobEvent {
   /**
    * The step's details (as stored in the job's events).
    */
-  data: Record<string, unknown>;
+  data: unknown;
   job_id: number;
   /**
    * `move`, `autodock`, `dock`, `undock`, `calibrate`.

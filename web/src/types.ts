@@ -6,6 +6,7 @@
 // types from here only, so that this file can become a re-export of the types generated from
 // the server's. Base frame z up; metres, radians, seconds.
 import type { ReplayStatus } from './replay';
+import type * as wire from './protocol.gen';
 
 export type Vec3 = [number, number, number];
 
@@ -17,7 +18,7 @@ export interface Pose {
 
 // ---------------------------------------------------------------- the scene (GET /api/v1/scene)
 
-export type HoleStatus = 'unknown' | 'open' | 'plugged' | 'sleeved';
+export type HoleStatus = wire.HoleStatus;
 
 /** Columnar so thousands of holes stay small; centres in the tubesheet frame. */
 export interface Holes {
@@ -104,15 +105,8 @@ export interface Scene {
 /** The runner's kinds (`docking::jobs::KINDS`). */
 export type JobKind = 'move' | 'autodock' | 'dock' | 'undock' | 'calibrate';
 
-/** A job's state (`store::jobs::JobRow::state`); the last four end the job. */
-export type JobState =
-  | 'queued'
-  | 'running'
-  | 'waiting_for_operator'
-  | 'succeeded'
-  | 'failed'
-  | 'cancelled'
-  | 'interrupted';
+/** A job's state (`protocol::JobState`); the last four end the job. */
+export type JobState = wire.JobState;
 
 /** The states that end a job: succeeded, failed, cancelled, or interrupted (the server stopped
  * while it ran; marked on the next start). */
@@ -124,11 +118,7 @@ export function isFinal(state: string): boolean {
 }
 
 /** A question to the operator; the console answers it with `{"accept": choice === "confirm"}`. */
-export interface Prompt {
-  id: string;
-  text: string;
-  choices: string[];
-}
+export type Prompt = wire.Prompt;
 
 /** A `job_event` without its tag (as `snapshot.job` would carry it). */
 export interface JobEventBody {
@@ -140,16 +130,15 @@ export interface JobEventBody {
   message: string;
   /** 0..1; `null` on a step that does not say. */
   progress: number | null;
-  /** Only the procedures' events carry it (`null` there without a question); the runner's own
-   * events (queued, finished) leave it out. */
-  prompt?: Prompt | null;
+  /** Set while the job waits for an answer (`waiting_for_operator`), else `null`. */
+  prompt: Prompt | null;
   /** The step's details (e.g. the collision check). */
   data: unknown;
 }
 
 // ---------------------------------------------------------------- stream messages (server → client)
 
-export type BeamStatus = 'reading' | 'dropout' | 'valid' | 'gross';
+export type BeamStatus = wire.BeamStatus;
 
 /** One range beam. The live server sends `reading` (the value as read; the filter's verdict is
  * in the job log) or `dropout`; `valid` and `gross` are the filter's verdicts as PROTOCOL.md
@@ -194,14 +183,14 @@ export interface DetectedCircle {
   status: string;
 }
 
-export type LeaseEvent = 'acquire' | 'take_over' | 'release' | 'expire' | 'revoked';
+export type LeaseEvent = wire.LeaseChange;
 
 export interface SnapshotMessage {
   type: 'snapshot';
   scene: Scene;
   joints_rad: number[];
   t_s: number;
-  /** The active job's latest event, as PROTOCOL.md promises; the server sends `null` today. */
+  /** The latest event of a job that has not ended, else `null`. */
   job: JobEventBody | null;
 }
 
@@ -238,8 +227,8 @@ export interface CameraFrameMessage {
 export interface TrajectoryMessage {
   type: 'trajectory';
   job_id: number;
-  /** What the path is for (the procedures name it; the runner's `move` does not). */
-  purpose?: string;
+  /** What the path is for (the procedures name it; `null` for the runner's `move`). */
+  purpose: string | null;
   joints_rad: number[][];
   times_s: number[];
   check: CollisionCheck;
@@ -463,3 +452,45 @@ export interface Health {
   hardware: 'sim' | 'serial' | 'replay';
   uptime_s: number;
 }
+
+// ---------------------------------------------------------------- checked against the server's types
+
+// Compile-time checks against the types generated from the server's (`protocol.gen.ts`, from
+// `server/protocol/`): every shape above that the stream carries has exactly the wire type's
+// fields, each of the same or a narrower type (tuples where the server sends fixed-size
+// arrays). `npm run build` (tsc) fails when the server's types change and these do not.
+type Exact<Hand, Wire> = [Hand] extends [Wire]
+  ? [keyof Hand] extends [keyof Wire]
+    ? [keyof Wire] extends [keyof Hand]
+      ? true
+      : never
+    : never
+  : never;
+type Body<M> = Omit<M, 'type'>;
+const wireChecks: [
+  Exact<Pose, wire.Pose>,
+  Exact<Holes, wire.Holes>,
+  Exact<SceneTubesheet, wire.TubesheetScene>,
+  Exact<SceneEnvironment, wire.Environment>,
+  Exact<EndEffectorSpec, wire.EndEffectorScene>,
+  Exact<SceneArm, wire.ArmScene>,
+  Exact<SceneTruth, wire.TruthOverlay>,
+  Exact<Scene, wire.Scene>,
+  Exact<JobEventBody, wire.JobEvent>,
+  Exact<Beam, wire.Beam>,
+  Exact<DetectedCircle, wire.Circle>,
+  Exact<Body<SnapshotMessage>, wire.Snapshot>,
+  Exact<Body<JointStateMessage>, wire.JointState>,
+  Exact<Body<ModelUpdateMessage>, wire.ModelUpdate>,
+  Exact<Body<RangeReadingMessage>, wire.RangeReading>,
+  Exact<Body<CameraFrameMessage>, wire.CameraFrame>,
+  Exact<Body<TrajectoryMessage>, wire.Trajectory>,
+  Exact<Body<JobEventMessage>, wire.JobEvent>,
+  Exact<Body<EstopMessage>, wire.Estop>,
+  Exact<Body<LeaseMessage>, wire.Lease>,
+  Exact<Body<StreamErrorMessage>, wire.StreamError>,
+  Exact<StreamMessage['type'], wire.Event['type']>,
+  Exact<wire.Event['type'], StreamMessage['type']>,
+] = [true, true, true, true, true, true, true, true, true, true, true, true, true, true, true,
+  true, true, true, true, true, true, true, true];
+void wireChecks;
