@@ -4,7 +4,8 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 
-use tubedock::tools;
+use tubedock::tools::formats::images::DetectionFailure;
+use tubedock::tools::{Report, eval, formats};
 
 #[derive(Debug, clap::Args)]
 pub struct PlanArgs {
@@ -92,17 +93,15 @@ pub fn trial(args: TrialArgs) -> anyhow::Result<()> {
             );
         }
     };
-    let doc = tools::trial::bench_trial(
+    let report = eval::trial::bench_trial(
         &cell,
         args.runs,
         args.seed,
         args.bow_deg,
         threads,
         &progress,
-    )
-    .map_err(|e| anyhow::anyhow!("{e}"))?;
-    print(&doc, args.json);
-    Ok(())
+    )?;
+    print(&report, args.json)
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -204,73 +203,34 @@ pub enum BenchCommand {
     },
 }
 
-fn print(doc: &serde_json::Value, json: bool) {
-    if json {
-        println!("{doc}");
-    } else {
-        println!(
-            "{}",
-            serde_json::to_string_pretty(doc).unwrap_or_else(|_| doc.to_string())
-        );
-    }
+/// Prints a report: its `--json` document or its text.
+fn print(report: &impl Report, json: bool) -> anyhow::Result<()> {
+    let out = if json { report.json()? } else { report.text()? };
+    println!("{out}");
+    Ok(())
 }
 
 pub fn plan(args: PlanArgs) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(&args.problem)
         .with_context(|| format!("cannot read {}", args.problem.display()))?;
-    let ctx = |e: String| anyhow::anyhow!("{}: {e}", args.problem.display());
-    let doc = match &args.svg {
+    let ctx = |e| anyhow::anyhow!("{}: {e}", args.problem.display());
+    let output = match &args.svg {
         Some(out) => {
-            let (doc, svg) = tools::plan::plan_and_render(&text).map_err(ctx)?;
+            let (output, svg) = formats::plan::plan_and_render(&text).map_err(ctx)?;
             std::fs::write(out, svg).with_context(|| format!("cannot write {}", out.display()))?;
-            doc
+            output
         }
-        None => tools::plan::run_plan(&text).map_err(ctx)?,
+        None => formats::plan::run_plan(&text).map_err(ctx)?,
     };
-    if args.json {
-        println!("{doc}");
-    } else if doc["found"] == true {
-        println!(
-            "goal {} (cost {:.3} mm, {} steps), {} nodes expanded, {} allocated, {:.2} ms",
-            doc["goal"],
-            doc["cost_mm"].as_f64().unwrap_or(f64::NAN),
-            doc["path"].as_array().map_or(0, |p| p.len()),
-            doc["nodes_expanded"],
-            doc["nodes_allocated"],
-            doc["ms"].as_f64().unwrap_or(f64::NAN)
-        );
-    } else {
-        println!(
-            "no valid configuration within the search bounds ({}); {} nodes expanded",
-            doc["reason"].as_str().unwrap_or("none found"),
-            doc["nodes_expanded"]
-        );
-    }
-    Ok(())
+    print(&output, args.json)
 }
 
 pub fn calibrate(args: CalibrateArgs) -> anyhow::Result<()> {
     let text = std::fs::read_to_string(&args.points)
         .with_context(|| format!("cannot read {}", args.points.display()))?;
-    let doc = tools::calibration::run_calibrate(&text, args.fixed_center)
+    let output = formats::calibration::run_calibrate(&text, args.fixed_center)
         .map_err(|e| anyhow::anyhow!("{}: {e}", args.points.display()))?;
-    if args.json {
-        println!("{doc}");
-    } else {
-        println!(
-            "tsai: f = {:.4} mm, kappa1 = {:.4e}, kappa2 = {:.4e}, sx = {:.5}, centre {}, rms {:.4} px, object error mean {:.4} mm max {:.4} mm ({} iterations)",
-            doc["f_mm"].as_f64().unwrap_or(f64::NAN),
-            doc["kappa1"].as_f64().unwrap_or(f64::NAN),
-            doc["kappa2"].as_f64().unwrap_or(f64::NAN),
-            doc["sx"].as_f64().unwrap_or(f64::NAN),
-            doc["center_px"],
-            doc["rms_px"].as_f64().unwrap_or(f64::NAN),
-            doc["object_err_mm"]["mean"].as_f64().unwrap_or(f64::NAN),
-            doc["object_err_mm"]["max"].as_f64().unwrap_or(f64::NAN),
-            doc["iterations"]
-        );
-    }
-    Ok(())
+    print(&output, args.json)
 }
 
 pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
@@ -287,12 +247,8 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
                 .enable_all()
                 .build()?;
             let report =
-                runtime.block_on(tools::load::bench_load(clients, rate_per_client, seconds))?;
-            if json {
-                println!("{}", serde_json::to_string_pretty(&report)?);
-            } else {
-                println!("{}", report.text());
-            }
+                runtime.block_on(eval::load::bench_load(clients, rate_per_client, seconds))?;
+            print(&report, json)?
         }
         BenchCommand::Vision {
             images,
@@ -303,14 +259,18 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             if images == 0 {
                 anyhow::bail!("--images must be at least 1");
             }
-            let doc = if synthetic {
-                tools::vision::bench_vision_synthetic(images, seed)
+            if synthetic {
+                print(
+                    &eval::vision_synth::bench_vision_synthetic(images, seed),
+                    json,
+                )?
             } else {
                 let cell = tubedock::setup::load_cell(None)?;
-                tools::vision_sim::bench_vision_sim(&cell, images, seed)
-                    .map_err(|e| anyhow::anyhow!(e))?
-            };
-            print(&doc, json)
+                print(
+                    &eval::vision_sim::bench_vision_sim(&cell, images, seed)?,
+                    json,
+                )?
+            }
         }
         BenchCommand::VisionSingle {
             iterations,
@@ -320,13 +280,16 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             if iterations == 0 {
                 anyhow::bail!("--iterations must be at least 1");
             }
-            print(&tools::vision::bench_vision_single(iterations, seed), json)
+            print(
+                &eval::vision_synth::bench_vision_single(iterations, seed)?,
+                json,
+            )?
         }
         BenchCommand::Plan {
             seed,
             problems,
             json,
-        } => print(&tools::plan::bench_plan(seed, problems), json),
+        } => print(&eval::plan::bench_plan(seed, problems)?, json)?,
         BenchCommand::Calibration {
             trials,
             noise_px,
@@ -337,15 +300,15 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
                 anyhow::bail!("--trials must be at least 1 and --noise-px a non-negative number");
             }
             print(
-                &tools::calibration::bench_calibration(trials, noise_px, seed),
+                &eval::calibration::bench_calibration(trials, noise_px, seed),
                 json,
-            )
+            )?
         }
         BenchCommand::Render { frames, json } => {
             if frames == 0 {
                 anyhow::bail!("--frames must be at least 1");
             }
-            print(&tools::render::bench_render(frames), json)
+            print(&eval::render::bench_render(frames)?, json)?
         }
         BenchCommand::Range {
             trials,
@@ -356,18 +319,22 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             no_arm_calibration,
             json,
         } => {
-            let doc = if toy {
-                tools::range::try_monte_carlo(trials, seed, bow_deg, gross)
+            if toy {
+                print(
+                    &eval::range_toy::bench_range_toy(trials, seed, bow_deg, gross)?,
+                    json,
+                )?
             } else {
                 let cell = tubedock::setup::load_cell(None)?;
                 let mut config = tubedock::docking::ranging::RangeConfig::default();
                 if no_arm_calibration {
                     config.arm_calibration = None;
                 }
-                tools::range_sim::bench_range_sim(&cell, trials, seed, bow_deg, &config)
+                print(
+                    &eval::range_sim::bench_range_sim(&cell, trials, seed, bow_deg, &config)?,
+                    json,
+                )?
             }
-            .map_err(|e| anyhow::anyhow!("{e}"))?;
-            print(&doc, json)
         }
     }
     Ok(())
@@ -379,39 +346,21 @@ pub fn detect_holes(args: DetectArgs) -> anyhow::Result<()> {
     let mut failed = 0;
     for path in &args.images {
         let p = path.display().to_string();
-        match tools::vision::detect_holes_file(
+        match formats::images::detect_holes_file(
             &p,
             args.min_radius,
             args.max_radius,
             args.polarity == Polarity::Bright,
         ) {
-            Ok(doc) if args.json => println!("{doc}"),
-            Ok(doc) => {
-                let holes = doc["holes"].as_array().cloned().unwrap_or_default();
-                println!(
-                    "{p}: {} holes ({:.2} ms)",
-                    holes.len(),
-                    doc["ms"].as_f64().unwrap_or(f64::NAN)
-                );
-                for h in holes {
-                    println!(
-                        "  x {:8.2}  y {:8.2}  r {:6.2}  score {:.2}{}",
-                        h["x"].as_f64().unwrap_or(f64::NAN),
-                        h["y"].as_f64().unwrap_or(f64::NAN),
-                        h["r"].as_f64().unwrap_or(f64::NAN),
-                        h["score"].as_f64().unwrap_or(f64::NAN),
-                        if h["partial"] == true {
-                            "  (partial)"
-                        } else {
-                            ""
-                        }
-                    );
-                }
-            }
+            Ok(detections) => print(&detections, args.json)?,
             Err(e) => {
                 failed += 1;
                 if args.json {
-                    println!("{}", serde_json::json!({"image": p, "error": e}));
+                    let line = DetectionFailure {
+                        image: p,
+                        error: e.to_string(),
+                    };
+                    println!("{}", line.json()?);
                 }
                 eprintln!("error: {e}");
             }

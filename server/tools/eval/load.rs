@@ -5,7 +5,8 @@
 //! the machine) — a job page, the model, the lease, an audit page, in turn — while one
 //! scheduler submits a job (`dock`, which waits for an operator's acceptance: nothing moves)
 //! every 50 ms on a connection of its own. Reported: the submissions' latency (p50, p99, max),
-//! the reads' latency and throughput, and every status that was not a success.
+//! the reads' latency and throughput, and every status that was not a success. A timing
+//! benchmark: every latency and count differs from run to run.
 
 use std::collections::BTreeMap;
 use std::net::SocketAddr;
@@ -16,7 +17,32 @@ use tokio::io::{AsyncBufReadExt, AsyncReadExt, AsyncWriteExt, BufReader};
 use tokio::net::TcpStream;
 
 use crate::config::ServeConfig;
+use crate::store::StoreError;
 use crate::store::tokens::{self, Role};
+use crate::tools::Report;
+
+/// Why the benchmark could not run.
+#[derive(Debug, thiserror::Error)]
+pub enum LoadError {
+    #[error("--clients must be 1 to 2000 (got {0})")]
+    Clients(usize),
+    #[error("--rate-per-client must be 0 (full speed) to 1000 (got {0})")]
+    RatePerClient(f64),
+    #[error("--seconds must be 1 to 600 (got {0})")]
+    Seconds(f64),
+    /// The temporary folder, or the scheduler's connection.
+    #[error(transparent)]
+    Io(#[from] std::io::Error),
+    /// The server under test did not start or stop cleanly.
+    #[error("{0:#}")]
+    Server(anyhow::Error),
+    /// The clients' tokens could not be made.
+    #[error(transparent)]
+    Store(#[from] StoreError),
+    /// A reader task failed.
+    #[error("a reader task failed: {0}")]
+    Reader(#[from] tokio::task::JoinError),
+}
 
 /// What the benchmark measured.
 #[derive(Debug, Clone, Serialize)]
@@ -39,10 +65,15 @@ pub struct LoadReport {
     pub connection_errors: usize,
 }
 
-impl LoadReport {
+impl Report for LoadReport {
+    /// The report pretty-printed, fields in their declared order (as since it was added).
+    fn json(&self) -> Result<String, serde_json::Error> {
+        serde_json::to_string_pretty(self)
+    }
+
     /// The report as text, one figure a line.
-    pub fn text(&self) -> String {
-        format!(
+    fn text(&self) -> Result<String, serde_json::Error> {
+        Ok(format!(
             "{} REST clients at {} for {:.0} s\n\
              job submissions: {} (one every 50 ms): p50 {:.2} ms, p99 {:.2} ms, max {:.2} ms\n\
              reads: {} ({:.0}/s): p50 {:.2} ms, p99 {:.2} ms\n\
@@ -64,7 +95,7 @@ impl LoadReport {
             self.read_p99_ms,
             self.other_statuses,
             self.connection_errors
-        )
+        ))
     }
 }
 
@@ -137,19 +168,16 @@ pub async fn bench_load(
     clients: usize,
     rate_per_client: f64,
     seconds: f64,
-) -> anyhow::Result<LoadReport> {
-    anyhow::ensure!(
-        (1..=2000).contains(&clients),
-        "--clients must be 1 to 2000 (got {clients})"
-    );
-    anyhow::ensure!(
-        (0.0..=1000.0).contains(&rate_per_client),
-        "--rate-per-client must be 0 (full speed) to 1000 (got {rate_per_client})"
-    );
-    anyhow::ensure!(
-        (1.0..=600.0).contains(&seconds),
-        "--seconds must be 1 to 600 (got {seconds})"
-    );
+) -> Result<LoadReport, LoadError> {
+    if !(1..=2000).contains(&clients) {
+        return Err(LoadError::Clients(clients));
+    }
+    if !(0.0..=1000.0).contains(&rate_per_client) {
+        return Err(LoadError::RatePerClient(rate_per_client));
+    }
+    if !(1.0..=600.0).contains(&seconds) {
+        return Err(LoadError::Seconds(seconds));
+    }
     let dir = std::env::temp_dir().join(format!(
         "tubedock-bench-load-{}-{}",
         std::process::id(),
@@ -168,13 +196,15 @@ async fn run(
     clients: usize,
     rate_per_client: f64,
     seconds: f64,
-) -> anyhow::Result<LoadReport> {
+) -> Result<LoadReport, LoadError> {
     let config = ServeConfig {
-        addr: "127.0.0.1:0".parse()?,
+        addr: SocketAddr::from(([127, 0, 0, 1], 0)),
         db: dir.join("load.db"),
         ..ServeConfig::default()
     };
-    let server = crate::serve::start(&config, false).await?;
+    let server = crate::serve::start(&config, false)
+        .await
+        .map_err(LoadError::Server)?;
     let addr = server.addr;
     let (scheduler, viewers) = server.store.with_conn(|c| {
         let s = tokens::create(c, "load-scheduler", Role::Scheduler)
@@ -278,7 +308,7 @@ async fn run(
         }
         errors += e;
     }
-    server.shutdown().await?;
+    server.shutdown().await.map_err(LoadError::Server)?;
     submits.sort_by(f64::total_cmp);
     reads.sort_by(f64::total_cmp);
     Ok(LoadReport {

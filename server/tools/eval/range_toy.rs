@@ -1,11 +1,11 @@
 //! Seeded Monte Carlo benchmark of the range filter on a toy truth (`tubedock bench range
-//! --toy`); the default benchmark runs the docking phase on the simulator
-//! ([`super::range_sim`]).
+//! --toy`), judged against that truth; the default benchmark runs the docking phase on the
+//! simulator ([`super::range_sim`]). No timings: same seed, same figures.
 //!
 //! Not engine code: it owns a deliberately simple, self-contained truth ([`SimpleTruth`],
 //! behind the [`RangeTruth`] trait so the real simulator can replace it) and scores the
 //! engine's [`RangeFilter`] against it. Frames and units as in [`crate::engine::range`]: base frame
-//! z up, metres and radians inside; the JSON reports mm and degrees as its field names say.
+//! z up, metres and radians inside; the report gives mm and degrees as its field names say.
 //!
 //! Truth model (one random world per trial):
 //! - plane: height `1.2 m ± 25 mm`, roll and pitch `± 3°` (uniform), optionally bowed into
@@ -24,13 +24,39 @@
 
 use crate::engine::range::{
     BeamOutcome, FilterConfig, GrossReason, HoleMap, PlaneState, RANGE_MAX_M, RANGE_MIN_M,
-    RANGE_SIGMA_DEFAULT_M, RangeFilter, RangePrior, SensorBeam, StopReason, StopRule, TriadPose,
-    TriadReading, decide_stop, footprint_overlap, repeatability_along_normal_m,
+    RANGE_SIGMA_DEFAULT_M, RangeError, RangeFilter, RangePrior, SensorBeam, StopReason, StopRule,
+    TriadPose, TriadReading, decide_stop, footprint_overlap, repeatability_along_normal_m,
 };
 use nalgebra::{Matrix3x6, Point2, Point3, Rotation3, Unit, Vector3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde_json::json;
+use serde::Serialize;
+
+use super::{ArgumentError, check_count_and_bow};
+use crate::tools::Report;
+
+/// Why one toy trial could not be scored.
+#[derive(Debug, thiserror::Error)]
+pub enum ToyTrialError {
+    /// The filter refused its prior or the stop rule its inputs.
+    #[error(transparent)]
+    Range(#[from] RangeError),
+    #[error("final covariance not positive definite")]
+    CovarianceNotPositiveDefinite,
+}
+
+/// Why the toy benchmark stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum RangeToyError {
+    #[error(transparent)]
+    Argument(#[from] ArgumentError),
+    #[error("trial {trial}: {source}")]
+    Trial {
+        trial: usize,
+        #[source]
+        source: ToyTrialError,
+    },
+}
 
 const NOMINAL_HEIGHT_M: f64 = 1.2;
 const HOLE_DIAMETER_M: f64 = 0.01905;
@@ -404,22 +430,23 @@ struct Tally {
 }
 
 /// One trial on `truth`: prior, readings until the stop rule says stop, score.
-pub fn run_trial(truth: &mut dyn RangeTruth, rng: &mut ChaCha8Rng) -> Result<TrialResult, String> {
+pub fn run_trial(
+    truth: &mut dyn RangeTruth,
+    rng: &mut ChaCha8Rng,
+) -> Result<TrialResult, ToyTrialError> {
     let site = truth.docking_site_xy();
     let holes = truth.hole_map();
     let dock = truth.docking_holes_xy();
     // Below a third of the arm's repeatability the plane's share of the docking error (in
     // quadrature) is under 5 %: that is the floor.
     let rule = harness_stop_rule(truth.docking_repeatability_m() / 3.0);
-    let mut filter =
-        RangeFilter::new(&nominal_prior(), FilterConfig::new(site)).map_err(|e| e.to_string())?;
+    let mut filter = RangeFilter::new(&nominal_prior(), FilterConfig::new(site))?;
     let mut res = TrialResult::default();
     let mut attempts = 0;
     while res.triads < MAX_TRIADS && attempts < MAX_POSE_ATTEMPTS {
         attempts += 1;
         let pose = truth.next_pose(rng);
-        let decision = decide_stop(&filter, Some(&pose), holes.as_ref(), &dock, &rule)
-            .map_err(|e| e.to_string())?;
+        let decision = decide_stop(&filter, Some(&pose), holes.as_ref(), &dock, &rule)?;
         // A procedure would ask the planner for a clear configuration; the harness draws
         // another pose.
         if matches!(
@@ -474,7 +501,7 @@ pub fn run_trial(truth: &mut dyn RangeTruth, rng: &mut ChaCha8Rng) -> Result<Tri
     let nees = p3
         .cholesky()
         .map(|c| e.dot(&c.solve(&e)))
-        .ok_or("final covariance not positive definite")?;
+        .ok_or(ToyTrialError::CovarianceNotPositiveDefinite)?;
     let (z_est, grad) = est.height_at_xy(site.x, site.y);
     let (z_true, _) = truth_plane.height_at_xy(site.x, site.y);
     res.errors = [e[0], e[1], e[2], z_est - z_true];
@@ -509,34 +536,68 @@ pub struct TrialResult {
     pub nees: f64,
 }
 
-/// The benchmark: `trials` seeded worlds (`SimpleTruth`), one JSON object with the issue's
-/// fields plus diagnostics. Bad arguments give `{"error": "..."}`.
-pub fn monte_carlo(trials: usize, seed: u64, bow_deg: f64, gross: bool) -> serde_json::Value {
-    match try_monte_carlo(trials, seed, bow_deg, gross) {
-        Ok(v) => v,
-        Err(e) => json!({ "error": e }),
-    }
+/// Stop reasons over the trials.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ToyStopReasons {
+    pub target_reached: usize,
+    pub arm_repeatability_limit: usize,
+    pub diminishing_returns: usize,
+    /// Stopped by the triad cap or the pose attempts, not the rule.
+    pub triad_cap: usize,
 }
 
-/// [`monte_carlo`] with its errors as `Err`.
-pub fn try_monte_carlo(
+/// `tubedock bench range --toy`'s document: errors of the final plane against the toy truth
+/// (h mm, roll and pitch degrees, the height at the site mm), the filter's predicted σ, the
+/// mean NEES (χ²(3): 3 when consistent) and how the beams fared.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ToyRangeBench {
+    pub trials: usize,
+    pub seed: u64,
+    pub bow_deg: f64,
+    pub gross: bool,
+    pub readings_mean: f64,
+    pub beams_fused_mean: f64,
+    pub height_rmse_mm: f64,
+    pub roll_rmse_deg: f64,
+    pub pitch_rmse_deg: f64,
+    pub site_height_rmse_mm: f64,
+    pub predicted_height_sigma_mm: f64,
+    pub predicted_roll_sigma_deg: f64,
+    pub predicted_pitch_sigma_deg: f64,
+    pub predicted_site_height_sigma_mm: f64,
+    pub nees_mean: f64,
+    /// The 95 % interval of the mean NEES of `trials` consistent trials.
+    pub nees_95_interval: [f64; 2],
+    pub gross_injected: usize,
+    pub gross_rejected: usize,
+    pub gross_accepted: usize,
+    pub dropouts: usize,
+    pub rejected_by_footprint: usize,
+    pub rejected_by_gate: usize,
+    pub good_beams_rejected: usize,
+    pub unusable_candidates: usize,
+    pub update_errors: usize,
+    pub stop_reasons: ToyStopReasons,
+}
+
+impl Report for ToyRangeBench {}
+
+/// The benchmark: `trials` seeded worlds (`SimpleTruth`) with the face bowed `bow_deg`
+/// (0–10°) and, with `gross`, holes and their gross errors.
+pub fn bench_range_toy(
     trials: usize,
     seed: u64,
     bow_deg: f64,
     gross: bool,
-) -> Result<serde_json::Value, String> {
-    if trials == 0 {
-        return Err("trials must be at least 1, got 0".into());
-    }
-    if !(bow_deg.is_finite() && (0.0..=10.0).contains(&bow_deg)) {
-        return Err(format!("bow_deg must be within 0–10°, got {bow_deg}"));
-    }
+) -> Result<ToyRangeBench, RangeToyError> {
+    check_count_and_bow("trials", trials, Some(bow_deg))?;
     let mut t = Tally::default();
     for k in 0..trials {
         let mut rng =
             ChaCha8Rng::seed_from_u64(seed ^ (k as u64).wrapping_mul(0x9E37_79B9_7F4A_7C15));
         let mut truth = SimpleTruth::random(&mut rng, bow_deg, gross);
-        let r = run_trial(&mut truth, &mut rng).map_err(|e| format!("trial {k}: {e}"))?;
+        let r = run_trial(&mut truth, &mut rng)
+            .map_err(|source| RangeToyError::Trial { trial: k, source })?;
         t.trials += 1;
         t.triads += r.triads;
         t.beams_fused += r.beams_fused;
@@ -567,90 +628,87 @@ pub fn try_monte_carlo(
     let pred = |i: usize| (t.var_sum[i] / n).sqrt();
     let deg = 180.0 / std::f64::consts::PI;
     let half = 1.96 * (6.0 / n).sqrt();
-    Ok(json!({
-        "trials": t.trials,
-        "seed": seed,
-        "bow_deg": bow_deg,
-        "gross": gross,
-        "readings_mean": t.triads as f64 / n,
-        "beams_fused_mean": t.beams_fused as f64 / n,
-        "height_rmse_mm": rms(0) * 1e3,
-        "roll_rmse_deg": rms(1) * deg,
-        "pitch_rmse_deg": rms(2) * deg,
-        "site_height_rmse_mm": rms(3) * 1e3,
-        "predicted_height_sigma_mm": pred(0) * 1e3,
-        "predicted_roll_sigma_deg": pred(1) * deg,
-        "predicted_pitch_sigma_deg": pred(2) * deg,
-        "predicted_site_height_sigma_mm": pred(3) * 1e3,
-        "nees_mean": t.nees_sum / t.nees_count as f64,
-        "nees_95_interval": [3.0 - half, 3.0 + half],
-        "gross_injected": t.gross_injected,
-        "gross_rejected": t.gross_rejected,
-        "gross_accepted": t.gross_accepted,
-        "dropouts": t.dropouts,
-        "rejected_by_footprint": t.rejected_footprint,
-        "rejected_by_gate": t.rejected_gate,
-        "good_beams_rejected": t.good_rejected,
-        "unusable_candidates": t.unusable_candidates,
-        "update_errors": t.update_errors,
-        "stop_reasons": {
-            "target_reached": t.stop_target,
-            "arm_repeatability_limit": t.stop_arm,
-            "diminishing_returns": t.stop_gain,
-            "triad_cap": t.stop_cap,
+    Ok(ToyRangeBench {
+        trials: t.trials,
+        seed,
+        bow_deg,
+        gross,
+        readings_mean: t.triads as f64 / n,
+        beams_fused_mean: t.beams_fused as f64 / n,
+        height_rmse_mm: rms(0) * 1e3,
+        roll_rmse_deg: rms(1) * deg,
+        pitch_rmse_deg: rms(2) * deg,
+        site_height_rmse_mm: rms(3) * 1e3,
+        predicted_height_sigma_mm: pred(0) * 1e3,
+        predicted_roll_sigma_deg: pred(1) * deg,
+        predicted_pitch_sigma_deg: pred(2) * deg,
+        predicted_site_height_sigma_mm: pred(3) * 1e3,
+        nees_mean: t.nees_sum / t.nees_count as f64,
+        nees_95_interval: [3.0 - half, 3.0 + half],
+        gross_injected: t.gross_injected,
+        gross_rejected: t.gross_rejected,
+        gross_accepted: t.gross_accepted,
+        dropouts: t.dropouts,
+        rejected_by_footprint: t.rejected_footprint,
+        rejected_by_gate: t.rejected_gate,
+        good_beams_rejected: t.good_rejected,
+        unusable_candidates: t.unusable_candidates,
+        update_errors: t.update_errors,
+        stop_reasons: ToyStopReasons {
+            target_reached: t.stop_target,
+            arm_repeatability_limit: t.stop_arm,
+            diminishing_returns: t.stop_gain,
+            triad_cap: t.stop_cap,
         },
-    }))
+    })
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn num(v: &serde_json::Value, k: &str) -> f64 {
-        v[k].as_f64()
-            .unwrap_or_else(|| panic!("{k} missing in {v}"))
-    }
-
     #[test]
     fn flat_truth_is_consistent_seeded() {
         // 200 trials: 95 % interval of the mean of χ²(3) is 3 ± 0.34; allow 3 ± 0.5.
-        let v = monte_carlo(200, 11, 0.0, false);
-        let nees = num(&v, "nees_mean");
-        assert!((2.5..=3.5).contains(&nees), "{v}");
-        for (rmse, sigma) in [
-            ("height_rmse_mm", "predicted_height_sigma_mm"),
-            ("roll_rmse_deg", "predicted_roll_sigma_deg"),
-            ("pitch_rmse_deg", "predicted_pitch_sigma_deg"),
+        let v = bench_range_toy(200, 11, 0.0, false).unwrap();
+        assert!((2.5..=3.5).contains(&v.nees_mean), "{v:?}");
+        for (what, rmse, sigma) in [
+            ("height", v.height_rmse_mm, v.predicted_height_sigma_mm),
+            ("roll", v.roll_rmse_deg, v.predicted_roll_sigma_deg),
+            ("pitch", v.pitch_rmse_deg, v.predicted_pitch_sigma_deg),
         ] {
-            let ratio = num(&v, rmse) / num(&v, sigma);
+            let ratio = rmse / sigma;
             assert!(
                 (0.8..=1.2).contains(&ratio),
-                "{rmse}/{sigma} = {ratio}: {v}"
+                "{what}: rmse/sigma = {ratio}: {v:?}"
             );
         }
-        assert_eq!(num(&v, "update_errors"), 0.0);
+        assert_eq!(v.update_errors, 0);
     }
 
     #[test]
     fn gross_errors_are_never_accepted_seeded() {
-        let v = monte_carlo(40, 5, 2.0, true);
-        assert!(num(&v, "gross_injected") > 0.0, "{v}");
-        assert_eq!(num(&v, "gross_accepted"), 0.0, "{v}");
-        assert_eq!(num(&v, "gross_injected"), num(&v, "gross_rejected"));
+        let v = bench_range_toy(40, 5, 2.0, true).unwrap();
+        assert!(v.gross_injected > 0, "{v:?}");
+        assert_eq!(v.gross_accepted, 0, "{v:?}");
+        assert_eq!(v.gross_injected, v.gross_rejected);
     }
 
     #[test]
     fn same_seed_same_result() {
-        assert_eq!(monte_carlo(5, 3, 2.0, true), monte_carlo(5, 3, 2.0, true));
+        assert_eq!(
+            bench_range_toy(5, 3, 2.0, true).unwrap(),
+            bench_range_toy(5, 3, 2.0, true).unwrap()
+        );
     }
 
     #[test]
     fn bad_arguments_are_errors() {
-        assert!(monte_carlo(0, 1, 0.0, false)["error"].is_string());
+        assert!(bench_range_toy(0, 1, 0.0, false).is_err());
         assert!(
-            monte_carlo(1, 1, f64::NAN, false)["error"]
-                .as_str()
-                .unwrap()
+            bench_range_toy(1, 1, f64::NAN, false)
+                .unwrap_err()
+                .to_string()
                 .contains("NaN")
         );
     }

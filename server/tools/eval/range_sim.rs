@@ -12,7 +12,8 @@
 //! Judged against the truth's local plane at the docking site
 //! ([`TrueWorld::local_plane_at_site`], model convention). Gross beams are the simulator's own
 //! (footprints on open holes: no echo or an echo from inside the tube): `gross_injected` counts
-//! them, `gross_accepted` those the filter fused. JSON in mm and degrees, as named.
+//! them, `gross_accepted` those the filter fused. The report is in mm and degrees, as named;
+//! no timings (same seed, same figures).
 //!
 //! The error split (`diagnostics.error_split`): each trial runs a second time on the same
 //! world with the same noise but the arm as the model says it is; the difference of the two
@@ -28,17 +29,53 @@
 use nalgebra::{DVector, Isometry3, Matrix3, Point3, Vector3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde_json::{Value, json};
+use serde::Serialize;
 
+use super::{ArgumentError, check_count_and_bow};
 use crate::docking::ranging::{
-    ArmCalibration, RangeConfig, RangeEvent, RangePhase, RangeResult, Request,
+    ArmCalibration, RangeConfig, RangeEvent, RangePhase, RangePhaseError, RangeResult, Request,
 };
 use crate::engine::geometry::frames::{normal_from_rpy, rpy_from_normal};
 use crate::engine::kinematics::{ArmModel, JOINT_COUNT, Joints};
 use crate::engine::range::{BeamOutcome, GrossReason, StopReason};
 use crate::setup::Cell;
 use crate::sim::triad::{BeamTruth, read_triad};
-use crate::sim::world::TrueWorld;
+use crate::sim::world::{TrueWorld, WorldError};
+use crate::tools::Report;
+
+/// Why one simulated trial could not be run or scored.
+#[derive(Debug, thiserror::Error)]
+pub enum SimTrialError {
+    #[error(transparent)]
+    World(#[from] WorldError),
+    #[error("the true face has no local plane at the docking site")]
+    NoLocalPlane,
+    /// The phase refused its set-up or a reading.
+    #[error(transparent)]
+    Phase(#[from] RangePhaseError),
+    /// The phase gave up, with its reason.
+    #[error("{0}")]
+    PhaseFailed(String),
+    /// The phase's log holds more readings than the driver took (a bug).
+    #[error("more readings logged than taken")]
+    ReadingsMismatch,
+}
+
+/// Why the benchmark stopped.
+#[derive(Debug, thiserror::Error)]
+pub enum RangeSimError {
+    #[error(transparent)]
+    Argument(#[from] ArgumentError),
+    #[error("trial {trial} (world seed {world_seed}): {source}")]
+    Trial {
+        trial: usize,
+        world_seed: u64,
+        #[source]
+        source: SimTrialError,
+    },
+    #[error("trial {trial}: final covariance not positive definite")]
+    CovarianceNotPositiveDefinite { trial: usize },
+}
 
 /// A standard normal draw (Box–Muller).
 pub(crate) fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
@@ -132,14 +169,15 @@ fn plane_through_error(
 /// The earlier model of the calibration covariance, kept here to compare against: every
 /// reading taken to see the same rigid error `E` as the one at joints `q`, so the plane is
 /// off by [`plane_through_error`]; `Σ_k σ_k² j_k j_kᵀ`, `j_k` by central differences over each
-/// zero offset and each segment length.
+/// zero offset and each segment length. `None` when a perturbed arm cannot be built or the
+/// plane turns too steep under the errors.
 fn single_configuration_covariance(
     arm: &ArmModel,
     q: &Joints,
     plane_model: &Vector3<f64>,
     reference_xy_m: [f64; 2],
     calibration: &ArmCalibration,
-) -> Result<Matrix3<f64>, String> {
+) -> Option<Matrix3<f64>> {
     let nominal = arm.forward(q);
     let sigmas = calibration.sigmas(arm);
     let segments = sigmas.len() - JOINT_COUNT;
@@ -155,17 +193,14 @@ fn single_configuration_covariance(
             } else {
                 lengths[k - JOINT_COUNT] = sign * step;
             }
-            let perturbed = arm
-                .with_errors(&zeros, &lengths)
-                .map_err(|e| e.to_string())?;
+            let perturbed = arm.with_errors(&zeros, &lengths).ok()?;
             let e = perturbed.forward(q) * nominal.inverse();
-            side[s] = plane_through_error(plane_model, &e, reference_xy_m)
-                .ok_or("plane too steep under calibration errors")?;
+            side[s] = plane_through_error(plane_model, &e, reference_xy_m)?;
         }
         let j = (side[0] - side[1]) / (2.0 * step);
         cov += j * j.transpose() * (sigma * sigma);
     }
-    Ok(cov)
+    Some(cov)
 }
 
 /// One phase on `world`: its result, log and the simulator's beam truths per reading.
@@ -174,11 +209,10 @@ fn run_phase(
     world: &TrueWorld,
     seed: u64,
     config: RangeConfig,
-) -> Result<(RangeResult, RangePhase, Vec<[BeamTruth; 3]>), String> {
+) -> Result<(RangeResult, RangePhase, Vec<[BeamTruth; 3]>), SimTrialError> {
     let s = &cell.scenario;
     let model = s.nominal_model();
-    let mut phase =
-        RangePhase::new(s, &cell.arm, &model, s.docking.site, config).map_err(|e| e.to_string())?;
+    let mut phase = RangePhase::new(s, &cell.arm, &model, s.docking.site, config)?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7261_6e67_6573_696d);
     let sigma = s.arm.joint_repeatability_rad;
     let mut truths = Vec::new();
@@ -192,12 +226,10 @@ fn run_phase(
                 let flange = world.base_from_flange(&physical);
                 let reading = read_triad(world, &flange, rng.random());
                 truths.push(reading.truth);
-                phase
-                    .feed(&joints, reading.ranges_m)
-                    .map_err(|e| e.to_string())?;
+                phase.feed(&joints, reading.ranges_m)?;
             }
             Request::Done(r) => break *r,
-            Request::Failed(reason) => return Err(reason),
+            Request::Failed(reason) => return Err(SimTrialError::PhaseFailed(reason)),
         }
     };
     Ok((result, phase, truths))
@@ -217,13 +249,13 @@ pub fn run_sim_trial(
     bow_deg: Option<f64>,
     config: RangeConfig,
     split: bool,
-) -> Result<SimTrial, String> {
+) -> Result<SimTrial, SimTrialError> {
     let s = &cell.scenario;
-    let world = TrueWorld::draw(s.clone(), &cell.arm, seed, bow_deg).map_err(|e| e.to_string())?;
+    let world = TrueWorld::draw(s.clone(), &cell.arm, seed, bow_deg)?;
     let site = s.docking.site;
     let (th, tr, tp) = world
         .local_plane_at_site(&site)
-        .ok_or("the true face has no local plane at the docking site")?;
+        .ok_or(SimTrialError::NoLocalPlane)?;
     let truth = Vector3::new(th, tr, tp);
     let calibration = config.arm_calibration;
     let (result, phase, truths) = run_phase(cell, &world, seed, config.clone())?;
@@ -248,7 +280,6 @@ pub fn run_sim_trial(
                         s.placement.reference_base_xy_m,
                         &cal,
                     )
-                    .ok()
                 });
             ErrorSplit {
                 calibration: estimate - plane_vector(&r0),
@@ -288,7 +319,7 @@ pub fn run_sim_trial(
             }
             _ => continue,
         };
-        let truth = truths.get(k).ok_or("more readings logged than taken")?;
+        let truth = truths.get(k).ok_or(SimTrialError::ReadingsMismatch)?;
         k += 1;
         let Some(beams) = outcomes else {
             t.refused += 1;
@@ -353,31 +384,146 @@ impl PartStats {
     }
 
     /// RMSE and predicted σ (mm, °, °) and the mean NEES.
-    fn json(&self) -> Value {
+    fn report(&self) -> PartReport {
         let n = self.trials.max(1) as f64;
         let deg = 180.0 / std::f64::consts::PI;
         let scale = [1e3, deg, deg];
         let rms = |i: usize| (self.sq[i] / n).sqrt() * scale[i];
         let pred = |i: usize| (self.var[i] / n).sqrt() * scale[i];
-        json!({
-            "trials": self.trials,
-            "height_rmse_mm": rms(0),
-            "roll_rmse_deg": rms(1),
-            "pitch_rmse_deg": rms(2),
-            "predicted_height_sigma_mm": pred(0),
-            "predicted_roll_sigma_deg": pred(1),
-            "predicted_pitch_sigma_deg": pred(2),
-            "nees_mean": if self.nees_trials > 0 {
+        PartReport {
+            trials: self.trials,
+            height_rmse_mm: rms(0),
+            roll_rmse_deg: rms(1),
+            pitch_rmse_deg: rms(2),
+            predicted_height_sigma_mm: pred(0),
+            predicted_roll_sigma_deg: pred(1),
+            predicted_pitch_sigma_deg: pred(2),
+            nees_mean: if self.nees_trials > 0 {
                 self.nees_sum / self.nees_trials as f64
             } else {
                 f64::NAN
             },
-        })
+        }
     }
 }
 
+/// One error part against one predicted covariance (mm, °; `nees_mean` null when no trial
+/// had the covariance).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PartReport {
+    pub trials: usize,
+    pub height_rmse_mm: f64,
+    pub roll_rmse_deg: f64,
+    pub pitch_rmse_deg: f64,
+    pub predicted_height_sigma_mm: f64,
+    pub predicted_roll_sigma_deg: f64,
+    pub predicted_pitch_sigma_deg: f64,
+    pub nees_mean: f64,
+}
+
+/// A trial with one of the largest NEES.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct WorstTrial {
+    pub trial: usize,
+    pub world_seed: u64,
+    pub nees: f64,
+}
+
+/// The predicted σ of the random covariance alone, and the NEES against it.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RandomOnly {
+    pub height_sigma_mm: f64,
+    pub roll_sigma_deg: f64,
+    pub pitch_sigma_deg: f64,
+    pub nees_mean: f64,
+}
+
+/// RMS of the calibration part less its first-order prediction.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ResidualRms {
+    pub height_mm: f64,
+    pub roll_deg: f64,
+    pub pitch_deg: f64,
+}
+
+/// `diagnostics.error_split` (module docs): each trial again on an arm without calibration
+/// errors (same world and noise).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct ErrorSplitReport {
+    pub trials_without_split: usize,
+    pub trials_with_different_reading_counts: usize,
+    /// That second estimate − truth, against the random covariance.
+    pub random: PartReport,
+    /// This run's error less its first-order calibration part (sensitivity × the true arm's
+    /// errors), against the random covariance.
+    pub random_first_order: PartReport,
+    /// The difference of the two estimates, against the calibration covariance.
+    pub calibration: PartReport,
+    /// Sensitivity × the true arm's errors, against the calibration covariance.
+    pub calibration_first_order: PartReport,
+    /// The same calibration error against the earlier model: the plane's sensitivity to the
+    /// rigid error at the first reading's joints alone.
+    pub calibration_single_configuration_model: PartReport,
+    /// calibration − (result's calibration sensitivity × the true arm's errors).
+    pub calibration_first_order_residual_rms: ResidualRms,
+}
+
+/// How the trials' phases stopped.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct SimStopReasons {
+    pub target_reached: usize,
+    pub arm_repeatability_limit: usize,
+    pub diminishing_returns: usize,
+    pub other: usize,
+}
+
+/// `diagnostics`: the NEES's spread, the error split and how the beams fared.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RangeSimDiagnostics {
+    /// Always `"simulator"`.
+    pub truth: &'static str,
+    pub seed: u64,
+    pub bow_deg: f64,
+    /// The 95 % interval of the mean NEES of `trials` consistent trials.
+    pub nees_95_interval: [f64; 2],
+    /// χ²(3): median 2.37, 99th percentile 11.34.
+    pub nees_median: f64,
+    pub nees_sd: f64,
+    pub nees_p99: f64,
+    /// The five largest NEES, largest first.
+    pub worst_trials: Vec<WorstTrial>,
+    pub arm_calibration_modelled: bool,
+    pub predicted_random_only: RandomOnly,
+    pub error_split: ErrorSplitReport,
+    pub planner_calls: usize,
+    pub moves_to_planned_configurations: usize,
+    pub dropouts: usize,
+    pub rejected_by_footprint: usize,
+    pub rejected_by_gate: usize,
+    pub good_beams_rejected: usize,
+    pub readings_refused: usize,
+    pub stop_reasons: SimStopReasons,
+}
+
+/// `tubedock bench range`'s document: the fields (the final plane's error against
+/// the true local plane at the site and the predicted σ, at the top level; the gross beams)
+/// plus [`RangeSimDiagnostics`].
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RangeSimBench {
+    /// Estimate − truth against the final covariance, over all trials.
+    #[serde(flatten)]
+    pub error: PartReport,
+    pub readings_mean: f64,
+    pub gross_injected: usize,
+    pub gross_rejected: usize,
+    pub gross_accepted: usize,
+    pub diagnostics: RangeSimDiagnostics,
+}
+
+impl Report for RangeSimBench {}
+
 /// The benchmark: `trials` seeded simulator worlds with the face bowed `bow_deg` (degrees),
-/// one JSON object with the fields plus diagnostics. Each trial runs twice (the
+/// its report with the fields plus diagnostics. Each trial runs twice (the
 /// second time on an arm without calibration errors) for the error split in
 /// `diagnostics.error_split`.
 pub fn bench_range_sim(
@@ -386,13 +532,8 @@ pub fn bench_range_sim(
     seed: u64,
     bow_deg: f64,
     config: &RangeConfig,
-) -> Result<Value, String> {
-    if trials == 0 {
-        return Err("trials must be at least 1, got 0".into());
-    }
-    if !(bow_deg.is_finite() && (0.0..=10.0).contains(&bow_deg)) {
-        return Err(format!("bow_deg must be within 0–10°, got {bow_deg}"));
-    }
+) -> Result<RangeSimBench, RangeSimError> {
+    check_count_and_bow("trials", trials, Some(bow_deg))?;
     let mut sq = Vector3::<f64>::zeros();
     let mut var = Vector3::<f64>::zeros();
     let mut var_random = Vector3::<f64>::zeros();
@@ -413,10 +554,15 @@ pub fn bench_range_sim(
             .wrapping_mul(1_000_003)
             .wrapping_add(k as u64)
             .wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let t = run_sim_trial(cell, trial_seed, Some(bow_deg), config.clone(), true)
-            .map_err(|e| format!("trial {k} (world seed {trial_seed}): {e}"))?;
+        let t = run_sim_trial(cell, trial_seed, Some(bow_deg), config.clone(), true).map_err(
+            |source| RangeSimError::Trial {
+                trial: k,
+                world_seed: trial_seed,
+                source,
+            },
+        )?;
         let n = nees(&t.error, &t.covariance)
-            .ok_or_else(|| format!("trial {k}: final covariance not positive definite"))?;
+            .ok_or(RangeSimError::CovarianceNotPositiveDefinite { trial: k })?;
         nees_sum += n;
         per_trial_nees.push((n, k, trial_seed));
         nees_random_sum += nees(&t.error, &t.covariance_random).unwrap_or(f64::NAN);
@@ -468,7 +614,7 @@ pub fn bench_range_sim(
     let pred = |i: usize| (var[i] / n).sqrt();
     let pred_random = |i: usize| (var_random[i] / n).sqrt();
     let half = 1.96 * (6.0 / n).sqrt();
-    let linear = linear_residual.json();
+    let linear = linear_residual.report();
     per_trial_nees.sort_by(|a, b| a.0.total_cmp(&b.0));
     let quantile = |f: f64| per_trial_nees[((trials - 1) as f64 * f).round() as usize].0;
     let nees_mean = nees_sum / n;
@@ -478,80 +624,76 @@ pub fn bench_range_sim(
         .sum::<f64>()
         / (n - 1.0).max(1.0))
     .sqrt();
-    let worst: Vec<Value> = per_trial_nees
+    let worst_trials = per_trial_nees
         .iter()
         .rev()
         .take(5)
-        .map(|(n, k, s)| json!({"trial": k, "world_seed": s, "nees": n}))
+        .map(|&(nees, trial, world_seed)| WorstTrial {
+            trial,
+            world_seed,
+            nees,
+        })
         .collect();
-    Ok(json!({
-        "trials": trials,
-        "readings_mean": sum.readings as f64 / n,
-        "height_rmse_mm": rms(0) * 1e3,
-        "roll_rmse_deg": rms(1) * deg,
-        "pitch_rmse_deg": rms(2) * deg,
-        "predicted_height_sigma_mm": pred(0) * 1e3,
-        "predicted_roll_sigma_deg": pred(1) * deg,
-        "predicted_pitch_sigma_deg": pred(2) * deg,
-        "nees_mean": nees_mean,
-        "gross_injected": sum.gross_injected,
-        "gross_rejected": sum.gross_rejected,
-        "gross_accepted": sum.gross_accepted,
-        "diagnostics": {
-            "truth": "simulator",
-            "seed": seed,
-            "bow_deg": bow_deg,
-            "nees_95_interval": [3.0 - half, 3.0 + half],
-            // χ²(3): median 2.37, 99th percentile 11.34.
-            "nees_median": quantile(0.5),
-            "nees_sd": nees_sd,
-            "nees_p99": quantile(0.99),
-            "worst_trials": worst,
-            "arm_calibration_modelled": config.arm_calibration.is_some(),
-            "predicted_random_only": {
-                "height_sigma_mm": pred_random(0) * 1e3,
-                "roll_sigma_deg": pred_random(1) * deg,
-                "pitch_sigma_deg": pred_random(2) * deg,
-                "nees_mean": nees_random_sum / n,
+    Ok(RangeSimBench {
+        error: PartReport {
+            trials,
+            height_rmse_mm: rms(0) * 1e3,
+            roll_rmse_deg: rms(1) * deg,
+            pitch_rmse_deg: rms(2) * deg,
+            predicted_height_sigma_mm: pred(0) * 1e3,
+            predicted_roll_sigma_deg: pred(1) * deg,
+            predicted_pitch_sigma_deg: pred(2) * deg,
+            nees_mean,
+        },
+        readings_mean: sum.readings as f64 / n,
+        gross_injected: sum.gross_injected,
+        gross_rejected: sum.gross_rejected,
+        gross_accepted: sum.gross_accepted,
+        diagnostics: RangeSimDiagnostics {
+            truth: "simulator",
+            seed,
+            bow_deg,
+            nees_95_interval: [3.0 - half, 3.0 + half],
+            nees_median: quantile(0.5),
+            nees_sd,
+            nees_p99: quantile(0.99),
+            worst_trials,
+            arm_calibration_modelled: config.arm_calibration.is_some(),
+            predicted_random_only: RandomOnly {
+                height_sigma_mm: pred_random(0) * 1e3,
+                roll_sigma_deg: pred_random(1) * deg,
+                pitch_sigma_deg: pred_random(2) * deg,
+                nees_mean: nees_random_sum / n,
             },
-            // Each trial again on an arm without calibration errors (same world and noise):
-            // `random` = that estimate − truth against the random covariance, `calibration`
-            // = the difference of the two estimates against the calibration covariance.
-            "error_split": {
-                "trials_without_split": split_missing,
-                "trials_with_different_reading_counts": readings_differ,
-                "random": random_part.json(),
-                // This run's error less its first-order calibration part (sensitivity × the
-                // true arm's errors), against the random covariance.
-                "random_first_order": random_first_order.json(),
-                "calibration": calibration_part.json(),
-                // Sensitivity × the true arm's errors, against the calibration covariance.
-                "calibration_first_order": calibration_first_order.json(),
-                // The same calibration error against the earlier model: the plane's
-                // sensitivity to the rigid error at the first reading's joints alone.
-                "calibration_single_configuration_model": calibration_single.json(),
-                // calibration − (result's calibration sensitivity × the true arm's errors).
-                "calibration_first_order_residual_rms": {
-                    "height_mm": linear["height_rmse_mm"],
-                    "roll_deg": linear["roll_rmse_deg"],
-                    "pitch_deg": linear["pitch_rmse_deg"],
+            error_split: ErrorSplitReport {
+                trials_without_split: split_missing,
+                trials_with_different_reading_counts: readings_differ,
+                random: random_part.report(),
+                random_first_order: random_first_order.report(),
+                calibration: calibration_part.report(),
+                calibration_first_order: calibration_first_order.report(),
+                calibration_single_configuration_model: calibration_single.report(),
+                calibration_first_order_residual_rms: ResidualRms {
+                    height_mm: linear.height_rmse_mm,
+                    roll_deg: linear.roll_rmse_deg,
+                    pitch_deg: linear.pitch_rmse_deg,
                 },
             },
-            "planner_calls": sum.planner_calls,
-            "moves_to_planned_configurations": sum.moves_planned,
-            "dropouts": sum.dropouts,
-            "rejected_by_footprint": sum.rejected_footprint,
-            "rejected_by_gate": sum.rejected_gate,
-            "good_beams_rejected": sum.good_rejected,
-            "readings_refused": sum.refused,
-            "stop_reasons": {
-                "target_reached": stops[0],
-                "arm_repeatability_limit": stops[1],
-                "diminishing_returns": stops[2],
-                "other": stops[3],
+            planner_calls: sum.planner_calls,
+            moves_to_planned_configurations: sum.moves_planned,
+            dropouts: sum.dropouts,
+            rejected_by_footprint: sum.rejected_footprint,
+            rejected_by_gate: sum.rejected_gate,
+            good_beams_rejected: sum.good_rejected,
+            readings_refused: sum.refused,
+            stop_reasons: SimStopReasons {
+                target_reached: stops[0],
+                arm_repeatability_limit: stops[1],
+                diminishing_returns: stops[2],
+                other: stops[3],
             },
         },
-    }))
+    })
 }
 
 #[cfg(test)]
@@ -559,27 +701,21 @@ mod tests {
     use super::*;
     use crate::setup::load_cell;
 
-    fn num(v: &Value, k: &str) -> f64 {
-        v[k].as_f64()
-            .unwrap_or_else(|| panic!("{k} missing in {v}"))
-    }
-
     #[test]
     fn flat_worlds_nees_is_sane_and_gross_beams_are_never_fused_seeded() {
         // 40 trials: the 95 % interval of the mean of χ²(3) is 3 ± 0.76.
         let cell = load_cell(None).unwrap();
         let v = bench_range_sim(&cell, 40, 2, 0.0, &RangeConfig::default()).unwrap();
-        let nees = num(&v, "nees_mean");
-        assert!((2.2..=3.8).contains(&nees), "{v}");
+        assert!((2.2..=3.8).contains(&v.error.nees_mean), "{v:?}");
         // The error less its first-order calibration part is the random part: without the
         // calibration sensitivity it would be ~20 against the random covariance.
-        let split = &v["diagnostics"]["error_split"];
-        let random = num(&split["random_first_order"], "nees_mean");
-        assert!((2.2..=3.8).contains(&random), "{split}");
-        assert!(num(&v, "readings_mean") >= 3.0);
-        assert!(num(&v, "gross_injected") > 0.0, "{v}");
-        assert_eq!(num(&v, "gross_accepted"), 0.0, "{v}");
-        assert_eq!(num(&v, "gross_injected"), num(&v, "gross_rejected"));
+        let split = &v.diagnostics.error_split;
+        let random = split.random_first_order.nees_mean;
+        assert!((2.2..=3.8).contains(&random), "{split:?}");
+        assert!(v.readings_mean >= 3.0);
+        assert!(v.gross_injected > 0, "{v:?}");
+        assert_eq!(v.gross_accepted, 0, "{v:?}");
+        assert_eq!(v.gross_injected, v.gross_rejected);
     }
 
     #[test]
@@ -603,8 +739,14 @@ mod tests {
         let cell = load_cell(None).unwrap();
         let c = RangeConfig::default();
         assert_eq!(
-            bench_range_sim(&cell, 2, 9, 2.0, &c).unwrap(),
-            bench_range_sim(&cell, 2, 9, 2.0, &c).unwrap()
+            bench_range_sim(&cell, 2, 9, 2.0, &c)
+                .unwrap()
+                .document()
+                .unwrap(),
+            bench_range_sim(&cell, 2, 9, 2.0, &c)
+                .unwrap()
+                .document()
+                .unwrap()
         );
         assert!(bench_range_sim(&cell, 0, 9, 2.0, &c).is_err());
         assert!(bench_range_sim(&cell, 1, 9, f64::NAN, &c).is_err());

@@ -1,93 +1,88 @@
-//! CLI-side functions of the vision area (not engine: file decoding, timing): the
-//! `detect-holes` subcommand's per-image JSON line and the `bench vision` figures on the
-//! seeded synthetic generator ([`crate::engine::vision::synth`]). Nothing here prints.
+//! `tubedock bench vision --synthetic` and `tubedock bench vision-single`: the hole detector
+//! judged on the seeded synthetic generator's views, whose true holes are known
+//! ([`crate::engine::vision::synth`]), and timed on one 640×480 view. Counts and errors are
+//! the same for the same seed; the `ms_*` fields are wall-clock timings.
 
 use std::time::Instant;
 
 use nalgebra::Point2;
-use serde_json::{Value, json};
+use serde::Serialize;
 
 use crate::engine::vision::synth::{SynthKind, SynthOptions, SynthView, Visibility, render_view};
 use crate::engine::vision::{
-    GrayImage, HoleStatus, ImageDetectParams, PlaneDetectParams, Polarity, Workspace,
-    detect_holes_image, detect_holes_image_with, detect_holes_plane_with,
+    GrayImage, HoleStatus, ImageDetectParams, PlaneDetectParams, VisionError, Workspace,
+    detect_holes_image_with, detect_holes_plane_with,
 };
+use crate::tools::Report;
+use crate::tools::formats::images::round_to;
 
-fn round_to(v: f64, digits: i32) -> f64 {
-    let s = 10f64.powi(digits);
-    (v * s).round() / s
+/// `tubedock bench vision --synthetic`'s document. Errors and biases are rounded (px to 1e-4,
+/// mm to 1e-5, NEES to 1e-3) and `null` when there was nothing to measure.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct VisionSynthBench {
+    pub images: usize,
+    pub seed: u64,
+    /// Image mode on the small-tilt pinhole views: fully visible open holes, found, false.
+    pub holes: usize,
+    pub detected: usize,
+    pub false_positives: usize,
+    /// Against the projected true centre, px.
+    pub center_err_px_mean: Option<f64>,
+    pub center_err_px_p95: Option<f64>,
+    pub center_err_px_max: Option<f64>,
+    /// Against the centre of the rim's image, px.
+    pub center_err_vs_image_circle_px_p95: Option<f64>,
+    /// Rim image centre − projected true centre, px.
+    pub projection_bias_px_p95: Option<f64>,
+    pub image_mode_views: &'static str,
+    pub image_nees_mean: Option<f64>,
+    /// Fully visible plugged or sleeved holes, and those reported not open.
+    pub not_open_truth: usize,
+    pub not_open_flagged: usize,
+    pub partial_reported: usize,
+    /// Timings (wall-clock, ms) of one image-mode detection.
+    pub ms_median: Option<f64>,
+    pub ms_p95: Option<f64>,
+    pub ms_min: Option<f64>,
+    /// Plane mode on the scenario views (errors on the plane, mm).
+    pub plane_holes: usize,
+    pub plane_detected: usize,
+    pub plane_false_positives: usize,
+    pub plane_err_mm_mean: Option<f64>,
+    pub plane_err_mm_p95: Option<f64>,
+    pub plane_err_mm_max: Option<f64>,
+    pub plane_nees_mean: Option<f64>,
+    pub plane_not_open_truth: usize,
+    pub plane_not_open_flagged: usize,
+    /// Timing (wall-clock, ms) of one plane-mode detection.
+    pub plane_ms_median: Option<f64>,
+    /// Image mode on the scenario views (tilt ≤ 5°, nominal lens distortion).
+    pub tilt5_image_holes: usize,
+    pub tilt5_image_detected: usize,
+    pub tilt5_image_false_positives: usize,
+    pub tilt5_center_err_px_p95: Option<f64>,
+    pub tilt5_projection_bias_px_p95: Option<f64>,
+    pub tilt5_center_err_vs_image_circle_px_p95: Option<f64>,
 }
 
-/// Detects holes in one PNG/JPEG file (8-bit grey or RGB; colour is converted to luma) in
-/// image mode and returns the `detect-holes --json` line: `{"image","width","height","holes":
-/// [{"x","y","r","score","partial"}],"ms"}` with pixels (0,0) at the centre of the top-left
-/// pixel and `ms` the detection time without decoding. Only open holes are listed (plugged
-/// and sleeved holes are not hole centres). Errors name the file and the reason.
-pub fn detect_holes_file(
-    path: &str,
-    min_r: Option<f64>,
-    max_r: Option<f64>,
-    polarity_bright: bool,
-) -> Result<Value, String> {
-    let img = image::ImageReader::open(path)
-        .map_err(|e| format!("{path}: cannot open: {e}"))?
-        .with_guessed_format()
-        .map_err(|e| format!("{path}: cannot read: {e}"))?
-        .decode()
-        .map_err(|e| format!("{path}: not a decodable PNG/JPEG image: {e}"))?;
-    let grey = img.to_luma8();
-    let (w, h) = (grey.width() as usize, grey.height() as usize);
-    let mut params = ImageDetectParams::default();
-    if let Some(r) = min_r {
-        params.radius_min_px = r;
-    }
-    if let Some(r) = max_r {
-        params.radius_max_px = r;
-    }
-    if min_r.is_some() != max_r.is_some() {
-        // Keep a one-sided range sensible: the other end follows at a factor of two.
-        if let Some(r) = min_r
-            && params.radius_max_px <= r
-        {
-            params.radius_max_px = 2.0 * r;
-        }
-        if let Some(r) = max_r
-            && params.radius_min_px >= r
-        {
-            params.radius_min_px = 0.5 * r;
-        }
-    }
-    params.search.polarity = if polarity_bright {
-        Polarity::BrightHoles
-    } else {
-        Polarity::DarkHoles
-    };
-    let raw = grey.as_raw();
-    let t0 = Instant::now();
-    let gray = GrayImage::new(w, h, raw).map_err(|e| format!("{path}: {e}"))?;
-    let holes = detect_holes_image(&gray, &params).map_err(|e| format!("{path}: {e}"))?;
-    let ms = t0.elapsed().as_secs_f64() * 1e3;
-    let list: Vec<Value> = holes
-        .iter()
-        .filter(|h| h.status == HoleStatus::Open)
-        .map(|h| {
-            json!({
-                "x": round_to(h.centre_px.x, 3),
-                "y": round_to(h.centre_px.y, 3),
-                "r": round_to(h.radius_px, 2),
-                "score": round_to(h.score, 3),
-                "partial": h.partial,
-            })
-        })
-        .collect();
-    Ok(json!({
-        "image": path,
-        "width": w,
-        "height": h,
-        "holes": list,
-        "ms": round_to(ms, 3),
-    }))
+impl Report for VisionSynthBench {}
+
+/// `tubedock bench vision-single`'s document: hole counts and wall-clock timings (ms, rounded
+/// to 0.001) of one view detected `iterations` times in each mode.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct VisionSingleBench {
+    pub width: usize,
+    pub height: usize,
+    pub iterations: usize,
+    pub image_holes: usize,
+    pub image_ms_min: Option<f64>,
+    pub image_ms_median: Option<f64>,
+    pub plane_holes: usize,
+    pub plane_ms_min: Option<f64>,
+    pub plane_ms_median: Option<f64>,
 }
+
+impl Report for VisionSingleBench {}
 
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     if v.is_empty() {
@@ -98,12 +93,9 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
     v[i.min(v.len() - 1)]
 }
 
-fn num(v: f64, digits: i32) -> Value {
-    if v.is_finite() {
-        json!(round_to(v, digits))
-    } else {
-        Value::Null
-    }
+/// `v` rounded to `digits` decimals; `None` (JSON `null`) when it is not finite.
+fn num(v: f64, digits: i32) -> Option<f64> {
+    v.is_finite().then(|| round_to(v, digits))
 }
 
 /// Per-set tallies.
@@ -204,7 +196,7 @@ fn score_view(
 /// counts as detected when an open detection lies within 30 px / 4 mm; an open detection
 /// of a plugged or sleeved hole, or of nothing, is a false positive. Times are wall-clock
 /// milliseconds of one detection with a reused [`Workspace`] (rendering excluded).
-pub fn bench_vision_synthetic(images: usize, seed: u64) -> Value {
+pub fn bench_vision_synthetic(images: usize, seed: u64) -> VisionSynthBench {
     let scenario = SynthOptions::default();
     // Image-mode accuracy views: a pinhole camera (κ = 0) tilted at most 0.5°, where the
     // image of a hole is a circle to within ~0.02 px. With the nominal lens distortion the
@@ -314,52 +306,56 @@ pub fn bench_vision_synthetic(images: usize, seed: u64) -> Value {
         }
     };
     let plane_mm: Vec<f64> = plane_t.errors.iter().map(|e| e * 1e3).collect();
-    json!({
-        "images": images,
-        "seed": seed,
-        "holes": img_t.holes,
-        "detected": img_t.detected,
-        "false_positives": img_t.false_positives,
-        "center_err_px_mean": num(mean(&img_t.errors), 4),
-        "center_err_px_p95": num(percentile(&mut img_t.errors.clone(), 95.0), 4),
-        "center_err_px_max": num(percentile(&mut img_t.errors.clone(), 100.0), 4),
-        "center_err_vs_image_circle_px_p95": num(percentile(&mut img_t.errors_vs_image_circle.clone(), 95.0), 4),
-        "projection_bias_px_p95": num(percentile(&mut img_t.bias.clone(), 95.0), 4),
-        "image_mode_views": "pinhole, tilt <= 0.5 deg",
-        "image_nees_mean": num(mean(&img_t.nees), 3),
-        "not_open_truth": img_t.not_open_truth,
-        "not_open_flagged": img_t.not_open_flagged,
-        "partial_reported": img_t.partial_reported,
-        "ms_median": num(percentile(&mut img_t.ms.clone(), 50.0), 3),
-        "ms_p95": num(percentile(&mut img_t.ms.clone(), 95.0), 3),
-        "ms_min": num(percentile(&mut img_t.ms.clone(), 0.0), 3),
-        "plane_holes": plane_t.holes,
-        "plane_detected": plane_t.detected,
-        "plane_false_positives": plane_t.false_positives,
-        "plane_err_mm_mean": num(mean(&plane_mm), 5),
-        "plane_err_mm_p95": num(percentile(&mut plane_mm.clone(), 95.0), 5),
-        "plane_err_mm_max": num(percentile(&mut plane_mm.clone(), 100.0), 5),
-        "plane_nees_mean": num(mean(&plane_t.nees), 3),
-        "plane_not_open_truth": plane_t.not_open_truth,
-        "plane_not_open_flagged": plane_t.not_open_flagged,
-        "plane_ms_median": num(percentile(&mut plane_t.ms.clone(), 50.0), 3),
-        "tilt5_image_holes": img_wide_t.holes,
-        "tilt5_image_detected": img_wide_t.detected,
-        "tilt5_image_false_positives": img_wide_t.false_positives,
-        "tilt5_center_err_px_p95": num(percentile(&mut img_wide_t.errors.clone(), 95.0), 4),
-        "tilt5_projection_bias_px_p95": num(percentile(&mut img_wide_t.bias.clone(), 95.0), 4),
-        "tilt5_center_err_vs_image_circle_px_p95": num(percentile(&mut img_wide_t.errors_vs_image_circle.clone(), 95.0), 4),
-    })
+    VisionSynthBench {
+        images,
+        seed,
+        holes: img_t.holes,
+        detected: img_t.detected,
+        false_positives: img_t.false_positives,
+        center_err_px_mean: num(mean(&img_t.errors), 4),
+        center_err_px_p95: num(percentile(&mut img_t.errors.clone(), 95.0), 4),
+        center_err_px_max: num(percentile(&mut img_t.errors.clone(), 100.0), 4),
+        center_err_vs_image_circle_px_p95: num(
+            percentile(&mut img_t.errors_vs_image_circle.clone(), 95.0),
+            4,
+        ),
+        projection_bias_px_p95: num(percentile(&mut img_t.bias.clone(), 95.0), 4),
+        image_mode_views: "pinhole, tilt <= 0.5 deg",
+        image_nees_mean: num(mean(&img_t.nees), 3),
+        not_open_truth: img_t.not_open_truth,
+        not_open_flagged: img_t.not_open_flagged,
+        partial_reported: img_t.partial_reported,
+        ms_median: num(percentile(&mut img_t.ms.clone(), 50.0), 3),
+        ms_p95: num(percentile(&mut img_t.ms.clone(), 95.0), 3),
+        ms_min: num(percentile(&mut img_t.ms.clone(), 0.0), 3),
+        plane_holes: plane_t.holes,
+        plane_detected: plane_t.detected,
+        plane_false_positives: plane_t.false_positives,
+        plane_err_mm_mean: num(mean(&plane_mm), 5),
+        plane_err_mm_p95: num(percentile(&mut plane_mm.clone(), 95.0), 5),
+        plane_err_mm_max: num(percentile(&mut plane_mm.clone(), 100.0), 5),
+        plane_nees_mean: num(mean(&plane_t.nees), 3),
+        plane_not_open_truth: plane_t.not_open_truth,
+        plane_not_open_flagged: plane_t.not_open_flagged,
+        plane_ms_median: num(percentile(&mut plane_t.ms.clone(), 50.0), 3),
+        tilt5_image_holes: img_wide_t.holes,
+        tilt5_image_detected: img_wide_t.detected,
+        tilt5_image_false_positives: img_wide_t.false_positives,
+        tilt5_center_err_px_p95: num(percentile(&mut img_wide_t.errors.clone(), 95.0), 4),
+        tilt5_projection_bias_px_p95: num(percentile(&mut img_wide_t.bias.clone(), 95.0), 4),
+        tilt5_center_err_vs_image_circle_px_p95: num(
+            percentile(&mut img_wide_t.errors_vs_image_circle.clone(), 95.0),
+            4,
+        ),
+    }
 }
 
 /// Times one 640×480 detection (the criterion-style figure): renders one scenario view
 /// (seed `seed`) and runs image mode and plane mode `iterations` times each with a reused
 /// [`Workspace`]; returns min and median wall-clock milliseconds and the hole count.
-pub fn bench_vision_single(iterations: usize, seed: u64) -> Value {
+pub fn bench_vision_single(iterations: usize, seed: u64) -> Result<VisionSingleBench, VisionError> {
     let view = render_view(&SynthOptions::default(), seed);
-    let Ok(gray) = GrayImage::new(view.width, view.height, &view.pixels) else {
-        return json!({"error": "synthetic image invalid"});
-    };
+    let gray = GrayImage::new(view.width, view.height, &view.pixels)?;
     let mut ws = Workspace::default();
     let iparams = ImageDetectParams::default();
     let pparams = PlaneDetectParams::default();
@@ -381,61 +377,15 @@ pub fn bench_vision_single(iterations: usize, seed: u64) -> Value {
         .map_or(0, |h| h.len());
         tp.push(t0.elapsed().as_secs_f64() * 1e3);
     }
-    json!({
-        "width": view.width,
-        "height": view.height,
-        "iterations": n,
-        "image_holes": holes_i,
-        "image_ms_min": num(percentile(&mut ti.clone(), 0.0), 3),
-        "image_ms_median": num(percentile(&mut ti, 50.0), 3),
-        "plane_holes": holes_p,
-        "plane_ms_min": num(percentile(&mut tp.clone(), 0.0), 3),
-        "plane_ms_median": num(percentile(&mut tp, 50.0), 3),
+    Ok(VisionSingleBench {
+        width: view.width,
+        height: view.height,
+        iterations: n,
+        image_holes: holes_i,
+        image_ms_min: num(percentile(&mut ti.clone(), 0.0), 3),
+        image_ms_median: num(percentile(&mut ti, 50.0), 3),
+        plane_holes: holes_p,
+        plane_ms_min: num(percentile(&mut tp.clone(), 0.0), 3),
+        plane_ms_median: num(percentile(&mut tp, 50.0), 3),
     })
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn detect_holes_file_writes_the_issue_format_and_refuses_non_images() {
-        let view = render_view(&SynthOptions::default(), 1_000_003);
-        let dir = std::env::temp_dir().join(format!("vision_cli_test_{}", std::process::id()));
-        std::fs::create_dir_all(&dir).unwrap();
-        // RGB PNG: the CLI converts to grey.
-        let rgb: Vec<u8> = view.pixels.iter().flat_map(|&g| [g, g, g]).collect();
-        let path = dir.join("view.png");
-        image::RgbImage::from_raw(view.width as u32, view.height as u32, rgb)
-            .unwrap()
-            .save(&path)
-            .unwrap();
-        let p = path.to_str().unwrap();
-        let v = detect_holes_file(p, None, None, false).unwrap();
-        assert_eq!(v["image"], p);
-        assert_eq!(v["width"], 640);
-        assert_eq!(v["height"], 480);
-        assert!(v["ms"].as_f64().unwrap() >= 0.0);
-        let holes = v["holes"].as_array().unwrap();
-        let gray = GrayImage::new(view.width, view.height, &view.pixels).unwrap();
-        let open = detect_holes_image(&gray, &ImageDetectParams::default())
-            .unwrap()
-            .into_iter()
-            .filter(|h| h.status == HoleStatus::Open)
-            .count();
-        assert_eq!(holes.len(), open);
-        for h in holes {
-            for k in ["x", "y", "r", "score", "partial"] {
-                assert!(h.get(k).is_some(), "{h}");
-            }
-        }
-        // Not an image, missing file, bad radius range: errors naming the file.
-        let junk = dir.join("junk.png");
-        std::fs::write(&junk, b"not a png").unwrap();
-        let e = detect_holes_file(junk.to_str().unwrap(), None, None, false).unwrap_err();
-        assert!(e.contains("junk.png"), "{e}");
-        assert!(detect_holes_file("/nonexistent/x.png", None, None, false).is_err());
-        assert!(detect_holes_file(p, Some(f64::NAN), None, false).is_err());
-        let _ = std::fs::remove_dir_all(&dir);
-    }
 }

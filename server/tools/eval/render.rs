@@ -1,27 +1,57 @@
-//! Non-engine helpers for the `render` area: a timing benchmark the lead wires into the CLI.
-//! Uses `std::time::Instant`; prints nothing, returns JSON. Single-threaded.
+//! `tubedock bench render`: the simulated camera's time to render one 640 × 480 frame of the
+//! true tubesheet, of the calibration target, and of both. A timing benchmark: the `*_ms`
+//! fields are wall-clock; the sizes and hole counts are fixed. Single-threaded; prints
+//! nothing.
 
 use std::time::Instant;
 
 use nalgebra::{Isometry3, Translation3, UnitQuaternion, Vector3};
-use serde_json::json;
+use serde::Serialize;
 
 use crate::engine::camera::TsaiIntrinsics;
 use crate::sim::render::{
     CameraRenderer, Frame, Lighting, Materials, RenderError, TrueFace, TwoPlaneTarget,
     render_target, square_grid,
 };
+use crate::tools::Report;
 
-/// Median, 95th percentile, min and max of per-frame times (ms) as JSON.
-fn stats(mut times_ms: Vec<f64>) -> serde_json::Value {
+/// Per-frame wall-clock times of one view, ms.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct FrameTimes {
+    pub median_ms: f64,
+    pub p95_ms: f64,
+    pub min_ms: f64,
+    pub max_ms: f64,
+}
+
+/// `tubedock bench render`'s document: the face view's figures at the top level, the other
+/// two views' times under their names.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RenderBench {
+    pub frames: usize,
+    pub width: u32,
+    pub height: u32,
+    pub holes_total: usize,
+    /// True holes in the last face frame.
+    pub holes_in_view: usize,
+    #[serde(flatten)]
+    pub face: FrameTimes,
+    pub target: FrameTimes,
+    pub face_with_target: FrameTimes,
+}
+
+impl Report for RenderBench {}
+
+/// Median, 95th percentile, min and max of per-frame times (ms); at least one time.
+fn stats(mut times_ms: Vec<f64>) -> FrameTimes {
     times_ms.sort_by(f64::total_cmp);
     let pick = |q: f64| times_ms[(((times_ms.len() - 1) as f64) * q).round() as usize];
-    json!({
-        "median_ms": pick(0.5),
-        "p95_ms": pick(0.95),
-        "min_ms": times_ms[0],
-        "max_ms": times_ms[times_ms.len() - 1],
-    })
+    FrameTimes {
+        median_ms: pick(0.5),
+        p95_ms: pick(0.95),
+        min_ms: pick(0.0),
+        max_ms: pick(1.0),
+    }
 }
 
 /// Times `frames` calls of `render` (at least 1); returns the times and the last frame.
@@ -48,17 +78,8 @@ fn time_frames(
 /// - `target`: the two-plane calibration target alone at 150 mm, tilted 10°;
 /// - `face_with_target`: the target 100 mm in front of the camera over the face.
 ///
-/// Returns `{"frames", "width", "height", "holes_total", "holes_in_view", "median_ms",
-/// "p95_ms", "min_ms", "max_ms"` (the face view), `"target": {..}, "face_with_target": {..}}`,
-/// or `{"error": ...}` if a scene cannot be built.
-pub fn bench_render(frames: usize) -> serde_json::Value {
-    match run_bench(frames) {
-        Ok(v) => v,
-        Err(e) => json!({ "error": e.to_string() }),
-    }
-}
-
-fn run_bench(frames: usize) -> Result<serde_json::Value, RenderError> {
+/// Errors when a scene cannot be built or rendered.
+pub fn bench_render(frames: usize) -> Result<RenderBench, RenderError> {
     let frames = frames.max(1);
     let pitch_m = 0.03175;
     let holes = square_grid(60, 60, pitch_m, 0.5 * 0.01905, true, 42);
@@ -105,15 +126,16 @@ fn run_bench(frames: usize) -> Result<serde_json::Value, RenderError> {
         renderer.render_with_target(&intrinsics, &pose(i), &target, &near_target, i as u64)
     })?;
 
-    let mut out = stats(face_times);
-    out["frames"] = json!(frames);
-    out["width"] = json!(intrinsics.image_size[0]);
-    out["height"] = json!(intrinsics.image_size[1]);
-    out["holes_total"] = json!(holes_total);
-    out["holes_in_view"] = json!(last.truth.len());
-    out["target"] = stats(target_times);
-    out["face_with_target"] = stats(both_times);
-    Ok(out)
+    Ok(RenderBench {
+        frames,
+        width: intrinsics.image_size[0],
+        height: intrinsics.image_size[1],
+        holes_total,
+        holes_in_view: last.truth.len(),
+        face: stats(face_times),
+        target: stats(target_times),
+        face_with_target: stats(both_times),
+    })
 }
 
 #[cfg(test)]
@@ -124,9 +146,9 @@ mod tests {
     #[test]
     #[ignore = "renders 3 full frames: slow in debug; run with --ignored or use the example"]
     fn bench_reports_times() {
-        let v = bench_render(1);
-        assert!(v["median_ms"].as_f64().is_some_and(|t| t > 0.0), "{v}");
-        assert!(v["target"]["p95_ms"].as_f64().is_some());
-        assert!(v["holes_in_view"].as_u64().is_some_and(|n| n >= 4), "{v}");
+        let v = bench_render(1).unwrap();
+        assert!(v.face.median_ms > 0.0, "{v:?}");
+        assert!(v.target.p95_ms.is_finite());
+        assert!(v.holes_in_view >= 4, "{v:?}");
     }
 }

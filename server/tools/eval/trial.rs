@@ -31,39 +31,69 @@
 //! Times: `sim_cycle_s` is the dock's simulated time (motion + sensor reads, calibration
 //! excluded), `compute_ms` the engine's own time in the dock (everything outside the cell's
 //! calls: sensing, estimation, vision, planning, collision checks; rendering and the truth
-//! checks excluded). Units in the JSON: mm, s, ms.
+//! checks excluded); both are timings that differ from run to run (`compute_ms*` and
+//! `calibration_compute_ms_mean` are wall-clock), everything else is the same for the same
+//! seed. Units in the report: mm, s, ms.
 
+use std::collections::BTreeMap;
 use std::sync::Mutex;
 use std::sync::atomic::{AtomicUsize, Ordering};
 
 use nalgebra::{Point3, Vector2, Vector3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde_json::{Value, json};
+use serde::Serialize;
+use serde_json::Value;
 
 use crate::docking::procedure::{CameraCalibration, CellIo, Failure, Image, Procedure, Stop};
 use crate::drivers::sim::{ACCEL_PER_SPEED_PER_S, CAMERA_CAPTURE_S, TRIAD_READ_S};
 use crate::engine::collision::{CollisionScene, TrajectoryCheck};
 use crate::engine::geometry::tubesheet::{HoleEstimate, HoleUpdate, ModelChange, PlaneEstimate};
-use crate::engine::geometry::{Scenario, TubesheetModel};
+use crate::engine::geometry::{HoleId, Scenario, TubesheetModel};
 use crate::engine::kinematics::Joints;
 use crate::engine::planning::trajectory::TimedTrajectory;
 use crate::setup::Cell;
-use crate::sim::render::{CameraRenderer, Materials, TwoPlaneTarget};
+use crate::sim::render::{CameraRenderer, Materials, RenderError, TwoPlaneTarget};
 use crate::sim::triad::read_triad;
-use crate::sim::world::{TrueWorld, model_status};
-use crate::tools::range_sim::gaussian;
+use crate::sim::world::{TrueWorld, WorldError, model_status};
+use crate::tools::Report;
+use crate::tools::eval::range_sim::gaussian;
+use crate::tools::eval::{ArgumentError, check_count_and_bow};
+
+/// Why a trial could not be run or judged (a run that aborts or collides is an outcome, not
+/// an error).
+#[derive(Debug, thiserror::Error)]
+pub enum TrialError {
+    #[error(transparent)]
+    Argument(#[from] ArgumentError),
+    #[error(transparent)]
+    World(#[from] WorldError),
+    /// The simulated camera could not be set up.
+    #[error("{0}")]
+    Render(#[from] RenderError),
+    #[error("the true face has no local plane at the site")]
+    NoLocalPlane,
+    #[error("{0} is not on the true sheet")]
+    HoleNotOnSheet(HoleId),
+    /// A peg's axis lies in the face's plane: no lateral error can be measured.
+    #[error("peg parallel to the face")]
+    PegParallel,
+    #[error("a trial thread panicked")]
+    ThreadPanicked,
+    #[error("run {0} did not finish")]
+    Unfinished(usize),
+}
 
 /// Tolerance of the truth's continuous check, m.
 const TRUTH_TOLERANCE_M: f64 = 0.1e-3;
 
 /// A model of the true sheet for the truth's collision check (module docs).
-fn truth_model(world: &TrueWorld) -> Result<TubesheetModel, String> {
+fn truth_model(world: &TrueWorld) -> Result<TubesheetModel, TrialError> {
     let s = &world.scenario;
     let site = s.docking.site;
     let (h, roll, pitch) = world
         .local_plane_at_site(&site)
-        .ok_or("the true face has no local plane at the site")?;
+        .ok_or(TrialError::NoLocalPlane)?;
     let nominal = s.nominal_model();
     let planed = nominal.apply(&ModelChange::Plane {
         plane: PlaneEstimate {
@@ -119,15 +149,14 @@ struct TrialIo<'w> {
 }
 
 impl<'w> TrialIo<'w> {
-    fn new(world: &'w TrueWorld, seed: u64) -> Result<Self, String> {
+    fn new(world: &'w TrueWorld, seed: u64) -> Result<Self, TrialError> {
         let s = &world.scenario;
         let renderer = CameraRenderer::new(
             world.holes.clone(),
             world.face,
             world.lighting,
             Materials::default(),
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         let mut ee = s.end_effector.clone();
         ee.plate_from_camera = world.plate_from_camera;
         let truth_scene =
@@ -277,7 +306,7 @@ fn lateral_error(
 }
 
 /// Judges the docked pose against the truth: (entry error, depth error), worst peg each.
-fn judge(world: &TrueWorld, physical: &Joints) -> Result<(f64, f64), String> {
+fn judge(world: &TrueWorld, physical: &Joints) -> Result<(f64, f64), TrialError> {
     let s = &world.scenario;
     let ee = &s.end_effector;
     let base_from_plate = world.base_from_flange(physical) * ee.flange_from_plate;
@@ -287,23 +316,21 @@ fn judge(world: &TrueWorld, physical: &Joints) -> Result<(f64, f64), String> {
         let origin = base_from_plate * Point3::new(ee.pegs[i].x, ee.pegs[i].y, 0.0);
         let (p, n) = world
             .hole_entry_in_base(*id)
-            .ok_or_else(|| format!("{id} is not on the true sheet"))?;
+            .ok_or(TrialError::HoleNotOnSheet(*id))?;
         // The hole axis points into the sheet, as the pegs do.
         let n = if n.dot(&axis) < 0.0 { -n } else { n };
-        let entry = lateral_error(&origin, &axis, &p, &n, 0.0).ok_or("peg parallel to the face")?;
+        let entry = lateral_error(&origin, &axis, &p, &n, 0.0).ok_or(TrialError::PegParallel)?;
         let depth = s.docking.insertion_depth_m;
-        let deep =
-            lateral_error(&origin, &axis, &p, &n, depth).ok_or("peg parallel to the face")?;
+        let deep = lateral_error(&origin, &axis, &p, &n, depth).ok_or(TrialError::PegParallel)?;
         worst = (worst.0.max(entry), worst.1.max(deep));
     }
     Ok(worst)
 }
 
 /// Runs one trial on the world drawn from `seed`.
-pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRun, String> {
+pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRun, TrialError> {
     let s: &Scenario = &cell.scenario;
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, bow_deg)
-        .map_err(|e| e.to_string())?;
+    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, bow_deg)?;
     let mut io = TrialIo::new(&world, seed)?;
     let mut run = TrialRun::default();
     let outcome = (|| -> Result<_, Failure> {
@@ -392,6 +419,74 @@ fn reason_class(r: &str) -> String {
     out
 }
 
+/// 50th and 99th percentiles and the largest value over the runs that had one (`null` for
+/// none).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct Spread {
+    pub p50: f64,
+    pub p99: f64,
+    pub max: f64,
+}
+
+impl Spread {
+    fn of(v: &[f64]) -> Spread {
+        Spread {
+            p50: percentile(v, 0.5),
+            p99: percentile(v, 0.99),
+            max: v.iter().cloned().fold(f64::NAN, f64::max),
+        }
+    }
+}
+
+/// A run that touched the truth.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct CollisionNote {
+    pub run: usize,
+    pub what: String,
+}
+
+/// A run the procedure aborted.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct AbortNote {
+    pub run: usize,
+    pub reason: String,
+}
+
+/// `tubedock trial`'s document (module docs for each judgement).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct TrialReport {
+    pub runs: usize,
+    pub docked: usize,
+    pub aborted: usize,
+    pub truth_collisions: usize,
+    /// Aborts by reason, digits replaced by `#`.
+    pub abort_reasons: BTreeMap<String, u64>,
+    /// Over the pegs of each docked run (and runs judged outside their holes), mm.
+    pub lateral_err_mm: Spread,
+    pub depth_err_mm: Spread,
+    /// Over the calibrated runs, mm.
+    pub camera_mount_err_mm: Spread,
+    pub readings_mean: f64,
+    pub images_mean: f64,
+    /// Docked runs' simulated cycle time, s.
+    pub sim_cycle_s_mean: f64,
+    /// Docked runs' engine time, ms (wall-clock: a timing).
+    pub compute_ms_mean: f64,
+    pub compute_ms_p99: f64,
+    /// The calibrate procedure's engine time, ms (wall-clock: a timing).
+    pub calibration_compute_ms_mean: f64,
+    /// The calibrate procedure's simulated time, s.
+    pub calibration_sim_s_mean: f64,
+    pub collisions: Vec<CollisionNote>,
+    /// The first ten aborts.
+    pub abort_examples: Vec<AbortNote>,
+    pub threads: usize,
+    pub bow_deg: f64,
+    pub seed: u64,
+}
+
+impl Report for TrialReport {}
+
 /// The benchmark: `runs` trials from `seed` on `threads` threads; progress on `progress`.
 pub fn bench_trial(
     cell: &Cell,
@@ -400,18 +495,12 @@ pub fn bench_trial(
     bow_deg: Option<f64>,
     threads: usize,
     progress: &(dyn Fn(usize, usize) + Sync),
-) -> Result<Value, String> {
-    if runs == 0 {
-        return Err("runs must be at least 1, got 0".into());
-    }
-    if let Some(b) = bow_deg
-        && !(b.is_finite() && (0.0..=10.0).contains(&b))
-    {
-        return Err(format!("bow_deg must be within 0–10°, got {b}"));
-    }
+) -> Result<TrialReport, TrialError> {
+    check_count_and_bow("runs", runs, bow_deg)?;
     let next = AtomicUsize::new(0);
     let done = AtomicUsize::new(0);
-    let results: Mutex<Vec<Option<Result<TrialRun, String>>>> = Mutex::new(vec![None; runs]);
+    let results: Mutex<Vec<Option<Result<TrialRun, TrialError>>>> =
+        Mutex::new((0..runs).map(|_| None).collect());
     std::thread::scope(|scope| {
         for _ in 0..threads.max(1) {
             scope.spawn(|| {
@@ -436,11 +525,11 @@ pub fn bench_trial(
     });
     let results = results
         .into_inner()
-        .map_err(|_| "a trial thread panicked")?;
+        .map_err(|_| TrialError::ThreadPanicked)?;
     let mut docked = 0;
     let mut aborted = 0;
     let mut collisions = Vec::new();
-    let mut reasons = serde_json::Map::new();
+    let mut reasons = BTreeMap::<String, u64>::new();
     let mut examples = Vec::new();
     let mut lateral = Vec::new();
     let mut depth = Vec::new();
@@ -449,7 +538,7 @@ pub fn bench_trial(
     let (mut readings, mut images, mut cycle, mut compute, mut cal_ms) =
         (0.0, 0.0, Vec::new(), Vec::new(), Vec::new());
     for (i, r) in results.into_iter().enumerate() {
-        let r = r.ok_or_else(|| format!("run {i} did not finish"))??;
+        let r = r.ok_or(TrialError::Unfinished(i))??;
         readings += r.readings as f64;
         images += r.images as f64;
         cal_ms.push(r.calibration_compute_ms);
@@ -470,15 +559,16 @@ pub fn bench_trial(
             cycle.push(r.sim_cycle_s);
             compute.push(r.compute_ms);
         } else if let Some(c) = r.collision {
-            collisions.push(json!({"run": i, "what": c}));
+            collisions.push(CollisionNote { run: i, what: c });
         } else if let Some(a) = r.abort {
             aborted += 1;
             if examples.len() < 10 {
-                examples.push(json!({"run": i, "reason": a}));
+                examples.push(AbortNote {
+                    run: i,
+                    reason: a.clone(),
+                });
             }
-            let key = reason_class(&a);
-            let n = reasons.get(&key).and_then(Value::as_u64).unwrap_or(0);
-            reasons.insert(key, json!(n + 1));
+            *reasons.entry(reason_class(&a)).or_default() += 1;
         }
     }
     let mean = |v: &[f64]| {
@@ -489,31 +579,28 @@ pub fn bench_trial(
         }
     };
     let n = runs as f64;
-    Ok(json!({
-        "runs": runs,
-        "docked": docked,
-        "aborted": aborted,
-        "truth_collisions": collisions.len(),
-        "abort_reasons": reasons,
-        "lateral_err_mm": {"p50": percentile(&lateral, 0.5), "p99": percentile(&lateral, 0.99),
-            "max": lateral.iter().cloned().fold(f64::NAN, f64::max)},
-        "depth_err_mm": {"p50": percentile(&depth, 0.5), "p99": percentile(&depth, 0.99),
-            "max": depth.iter().cloned().fold(f64::NAN, f64::max)},
-        "camera_mount_err_mm": {"p50": percentile(&mount, 0.5), "p99": percentile(&mount, 0.99),
-            "max": mount.iter().cloned().fold(f64::NAN, f64::max)},
-        "readings_mean": readings / n,
-        "images_mean": images / n,
-        "sim_cycle_s_mean": mean(&cycle),
-        "compute_ms_mean": mean(&compute),
-        "compute_ms_p99": percentile(&compute, 0.99),
-        "calibration_compute_ms_mean": mean(&cal_ms),
-        "calibration_sim_s_mean": mean(&cal_s),
-        "collisions": collisions,
-        "abort_examples": examples,
-        "threads": threads,
-        "bow_deg": bow_deg.unwrap_or(cell.scenario.truth.bow_deg),
-        "seed": seed,
-    }))
+    Ok(TrialReport {
+        runs,
+        docked,
+        aborted,
+        truth_collisions: collisions.len(),
+        abort_reasons: reasons,
+        lateral_err_mm: Spread::of(&lateral),
+        depth_err_mm: Spread::of(&depth),
+        camera_mount_err_mm: Spread::of(&mount),
+        readings_mean: readings / n,
+        images_mean: images / n,
+        sim_cycle_s_mean: mean(&cycle),
+        compute_ms_mean: mean(&compute),
+        compute_ms_p99: percentile(&compute, 0.99),
+        calibration_compute_ms_mean: mean(&cal_ms),
+        calibration_sim_s_mean: mean(&cal_s),
+        collisions,
+        abort_examples: examples,
+        threads,
+        bow_deg: bow_deg.unwrap_or(cell.scenario.truth.bow_deg),
+        seed,
+    })
 }
 
 #[cfg(test)]

@@ -1,45 +1,66 @@
-//! CLI edge of the planner (`tubedock plan`, `tubedock bench plan`): parses the issue's JSON
-//! problem format (millimetres, degrees; tubesheet plane, sensors and polygon in the plate
-//! frame), converts it once to the engine's SI problem, runs the engine, and returns the
-//! output JSON, an SVG picture in the style of the report's figures 5 and 6, or benchmark
-//! figures. Measures time with `Instant`; never prints or touches files (the caller does).
+//! The planner's files (`tubedock plan`): parses the issue's JSON problem format (millimetres,
+//! degrees; tubesheet plane, sensors and polygon in the plate frame), converts it once to the
+//! engine's SI problem, runs the engine, and returns the output document ([`PlanOutput`]) or
+//! an SVG picture in the style of the report's figures 5 and 6; writes an engine problem back
+//! in the same format ([`problem_to_file`]). Measures the engine call with `Instant`; never
+//! prints or touches files (the caller does).
 
 use std::time::Instant;
 
 use nalgebra::Point2;
-use serde::Deserialize;
-use serde_json::{Value, json};
+use serde::{Deserialize, Serialize};
 
 use crate::engine::planning::{
-    Configuration, PlanProblem, PlanReport, Resolution, SearchBounds, SearchOptions, Segment, plan,
-    scenes,
+    Configuration, PlanError, PlanProblem, PlanReport, Resolution, SearchBounds, SearchOptions,
+    Segment, plan,
 };
+use crate::tools::Report;
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct StepJson {
-    xy_mm: f64,
-    yaw_deg: f64,
+/// What the planner file format or the engine refused.
+#[derive(Debug, thiserror::Error)]
+pub enum PlanFileError {
+    /// Not JSON, or not the problem format (serde names the field, line and column).
+    #[error("problem JSON: {0}")]
+    Json(#[from] serde_json::Error),
+    /// A search half-width the format owns is negative or not a number.
+    #[error("problem JSON: {field} must be a finite number >= 0, got {value}")]
+    Bound { field: &'static str, value: f64 },
+    /// The engine refused the problem (it names the field).
+    #[error("problem: {0}")]
+    Problem(#[from] PlanError),
+    /// [`problem_to_file`]: the format's half-widths cannot say asymmetric bounds.
+    #[error("bounds are not symmetric about the start")]
+    AsymmetricBounds,
 }
 
-/// The issue's problem format (mm, degrees).
-#[derive(Debug, Deserialize)]
+/// A resolution or a search half-width in the file's units.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
-struct ProblemJson {
-    hole_centers_mm: Vec<[f64; 2]>,
-    hole_radius_mm: f64,
-    sensors_mm: Vec<[f64; 2]>,
-    margin_mm: f64,
-    plate_polygon_mm: Vec<[f64; 2]>,
+pub struct StepFile {
+    pub xy_mm: f64,
+    pub yaw_deg: f64,
+}
+
+/// The issue's problem format (mm, degrees; holes, obstacles and start in the tubesheet
+/// plane, sensors and plate polygon in the plate frame). `start` is `[x mm, y mm, yaw deg]`,
+/// `bounds` the half-widths of the search around it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PlanProblemFile {
+    pub hole_centers_mm: Vec<[f64; 2]>,
+    pub hole_radius_mm: f64,
+    pub sensors_mm: Vec<[f64; 2]>,
+    pub margin_mm: f64,
+    pub plate_polygon_mm: Vec<[f64; 2]>,
     #[serde(default)]
-    obstacles_mm: Vec<[[f64; 2]; 2]>,
-    start: [f64; 3],
+    pub obstacles_mm: Vec<[[f64; 2]; 2]>,
+    pub start: [f64; 3],
     #[serde(default)]
-    fixed_yaw: bool,
-    resolution: StepJson,
-    bounds: StepJson,
+    pub fixed_yaw: bool,
+    pub resolution: StepFile,
+    pub bounds: StepFile,
     #[serde(default)]
-    rotation_weight_mm_per_rad: Option<f64>,
+    pub rotation_weight_mm_per_rad: Option<f64>,
 }
 
 const M_PER_MM: f64 = 1e-3;
@@ -51,17 +72,14 @@ fn pt(p: &[f64; 2]) -> Point2<f64> {
 /// Parses a problem in the issue's JSON format and converts it to the engine's SI problem.
 /// Errors name the offending field (serde's message for shape errors, ours for values the
 /// JSON format owns; the engine checks the rest when planning).
-pub fn parse_problem(problem_json: &str) -> Result<PlanProblem, String> {
-    let p: ProblemJson =
-        serde_json::from_str(problem_json).map_err(|e| format!("problem JSON: {e}"))?;
-    for (field, v) in [
+pub fn parse_problem(problem_json: &str) -> Result<PlanProblem, PlanFileError> {
+    let p: PlanProblemFile = serde_json::from_str(problem_json)?;
+    for (field, value) in [
         ("bounds.xy_mm", p.bounds.xy_mm),
         ("bounds.yaw_deg", p.bounds.yaw_deg),
     ] {
-        if !(v.is_finite() && v >= 0.0) {
-            return Err(format!(
-                "problem JSON: {field} must be a finite number >= 0, got {v}"
-            ));
+        if !(value.is_finite() && value >= 0.0) {
+            return Err(PlanFileError::Bound { field, value });
         }
     }
     let start = Configuration::new(
@@ -96,8 +114,8 @@ pub fn parse_problem(problem_json: &str) -> Result<PlanProblem, String> {
     })
 }
 
-/// Rounds away float noise below a picometre (values in mm) for readable JSON.
-fn mm(v_m: f64) -> f64 {
+/// A length in m as mm, with float noise below a picometre rounded away for readable JSON.
+pub(crate) fn mm(v_m: f64) -> f64 {
     (v_m / M_PER_MM * 1e9).round() / 1e9
 }
 
@@ -105,13 +123,14 @@ fn deg(v_rad: f64) -> f64 {
     (v_rad.to_degrees() * 1e9).round() / 1e9
 }
 
-fn config_json(c: &Configuration) -> Value {
-    json!([mm(c.x_m), mm(c.y_m), deg(c.yaw_rad)])
+/// A configuration in the file's units: `[x mm, y mm, yaw deg]`.
+fn config_file(c: &Configuration) -> [f64; 3] {
+    [mm(c.x_m), mm(c.y_m), deg(c.yaw_rad)]
 }
 
 /// Writes an engine problem in the issue's JSON format. The bounds must be symmetric about
 /// the start (as the format's half-widths are).
-pub fn problem_to_json(p: &PlanProblem) -> Result<Value, String> {
+pub fn problem_to_file(p: &PlanProblem) -> Result<PlanProblemFile, PlanFileError> {
     let xy_half = p.start.x_m - p.bounds.x_m[0];
     let yaw_half = p.start.yaw_rad - p.bounds.yaw_rad[0];
     let symmetric = SearchBounds::around(&p.start, xy_half, yaw_half);
@@ -121,84 +140,137 @@ pub fn problem_to_json(p: &PlanProblem) -> Result<Value, String> {
         && close(symmetric.y_m, p.bounds.y_m)
         && close(symmetric.yaw_rad, p.bounds.yaw_rad))
     {
-        return Err("bounds are not symmetric about the start".into());
+        return Err(PlanFileError::AsymmetricBounds);
     }
-    let pts = |v: &[Point2<f64>]| {
-        v.iter()
-            .map(|q| json!([mm(q.x), mm(q.y)]))
-            .collect::<Vec<_>>()
-    };
-    Ok(json!({
-        "hole_centers_mm": pts(&p.hole_centers_m),
-        "hole_radius_mm": mm(p.hole_radius_m),
-        "sensors_mm": pts(&p.sensors_in_plate_m),
-        "margin_mm": mm(p.margin_m),
-        "plate_polygon_mm": pts(&p.plate_polygon_in_plate_m),
-        "obstacles_mm": p.obstacles_m.iter().map(|s| json!([[mm(s.a.x), mm(s.a.y)], [mm(s.b.x), mm(s.b.y)]])).collect::<Vec<_>>(),
-        "start": config_json(&p.start),
-        "fixed_yaw": p.fixed_yaw,
-        "resolution": {"xy_mm": mm(p.resolution.xy_m), "yaw_deg": deg(p.resolution.yaw_rad)},
-        "bounds": {"xy_mm": mm(xy_half), "yaw_deg": deg(yaw_half)},
-        "rotation_weight_mm_per_rad": p.rotation_weight_m_per_rad.map(mm),
-    }))
+    let pts = |v: &[Point2<f64>]| v.iter().map(|q| [mm(q.x), mm(q.y)]).collect::<Vec<_>>();
+    Ok(PlanProblemFile {
+        hole_centers_mm: pts(&p.hole_centers_m),
+        hole_radius_mm: mm(p.hole_radius_m),
+        sensors_mm: pts(&p.sensors_in_plate_m),
+        margin_mm: mm(p.margin_m),
+        plate_polygon_mm: pts(&p.plate_polygon_in_plate_m),
+        obstacles_mm: p
+            .obstacles_m
+            .iter()
+            .map(|s| [[mm(s.a.x), mm(s.a.y)], [mm(s.b.x), mm(s.b.y)]])
+            .collect(),
+        start: config_file(&p.start),
+        fixed_yaw: p.fixed_yaw,
+        resolution: StepFile {
+            xy_mm: mm(p.resolution.xy_m),
+            yaw_deg: deg(p.resolution.yaw_rad),
+        },
+        bounds: StepFile {
+            xy_mm: mm(xy_half),
+            yaw_deg: deg(yaw_half),
+        },
+        rotation_weight_mm_per_rad: p.rotation_weight_m_per_rad.map(mm),
+    })
 }
 
-fn timed_plan(p: &PlanProblem) -> Result<(PlanReport, f64), String> {
+/// Plans once and measures the engine call (validation and search), ms.
+pub(crate) fn timed_plan(p: &PlanProblem) -> Result<(PlanReport, f64), PlanError> {
     let t = Instant::now();
-    let report = plan(p).map_err(|e| format!("problem: {e}"))?;
+    let report = plan(p)?;
     Ok((report, t.elapsed().as_secs_f64() * 1e3))
 }
 
-fn output_json(report: &PlanReport, ms: f64) -> Value {
-    match &report.plan {
-        Some(pl) => json!({
-            "found": true,
-            "goal": config_json(&pl.goal),
-            "path": pl.path.iter().map(config_json).collect::<Vec<_>>(),
-            "cost_mm": mm(pl.cost_m),
-            "nodes_expanded": report.stats.nodes_expanded,
-            "nodes_allocated": report.stats.nodes_allocated,
-            "ms": ms,
-        }),
-        None => json!({
-            "found": false,
-            "goal": null,
-            "path": [],
-            "cost_mm": null,
-            "nodes_expanded": report.stats.nodes_expanded,
-            "nodes_allocated": report.stats.nodes_allocated,
-            "ms": ms,
-            "reason": if report.stats.cell_limit_reached {
-                "cell limit reached before a valid configuration was found"
-            } else {
-                "no valid configuration within the search bounds"
+/// `tubedock plan`'s output document (the issue's format): configurations as
+/// `[x mm, y mm, yaw deg]`.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct PlanOutput {
+    pub found: bool,
+    /// The nearest valid configuration; `None` when none was found.
+    pub goal: Option<[f64; 3]>,
+    /// From the start to the goal; empty when none was found.
+    pub path: Vec<[f64; 3]>,
+    pub cost_mm: Option<f64>,
+    pub nodes_expanded: usize,
+    pub nodes_allocated: usize,
+    /// Wall-clock time of the engine call (validation and search; parsing excluded), ms: a
+    /// timing, different on every run.
+    pub ms: f64,
+    /// Why nothing was found (only when `found` is false).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub reason: Option<&'static str>,
+}
+
+impl PlanOutput {
+    fn new(report: &PlanReport, ms: f64) -> PlanOutput {
+        let stats = &report.stats;
+        match &report.plan {
+            Some(pl) => PlanOutput {
+                found: true,
+                goal: Some(config_file(&pl.goal)),
+                path: pl.path.iter().map(config_file).collect(),
+                cost_mm: Some(mm(pl.cost_m)),
+                nodes_expanded: stats.nodes_expanded,
+                nodes_allocated: stats.nodes_allocated,
+                ms,
+                reason: None,
             },
-        }),
+            None => PlanOutput {
+                found: false,
+                goal: None,
+                path: Vec::new(),
+                cost_mm: None,
+                nodes_expanded: stats.nodes_expanded,
+                nodes_allocated: stats.nodes_allocated,
+                ms,
+                reason: Some(if stats.cell_limit_reached {
+                    "cell limit reached before a valid configuration was found"
+                } else {
+                    "no valid configuration within the search bounds"
+                }),
+            },
+        }
+    }
+}
+
+impl Report for PlanOutput {
+    /// One line: the goal, its cost and the search's size, or why nothing was found.
+    fn text(&self) -> Result<String, serde_json::Error> {
+        Ok(match &self.goal {
+            Some(goal) if self.found => format!(
+                "goal {} (cost {:.3} mm, {} steps), {} nodes expanded, {} allocated, {:.2} ms",
+                serde_json::to_string(goal)?,
+                self.cost_mm.unwrap_or(f64::NAN),
+                self.path.len(),
+                self.nodes_expanded,
+                self.nodes_allocated,
+                self.ms
+            ),
+            _ => format!(
+                "no valid configuration within the search bounds ({}); {} nodes expanded",
+                self.reason.unwrap_or("none found"),
+                self.nodes_expanded
+            ),
+        })
     }
 }
 
 /// `tubedock plan PROBLEM.json --json`: the issue's output document, `ms` measured around
 /// the engine call (validation and search; JSON parsing excluded). A problem with no valid
 /// configuration in bounds gives `"found": false` (plus a `"reason"`), not an error.
-pub fn run_plan(problem_json: &str) -> Result<Value, String> {
+pub fn run_plan(problem_json: &str) -> Result<PlanOutput, PlanFileError> {
     let p = parse_problem(problem_json)?;
     let (report, ms) = timed_plan(&p)?;
-    Ok(output_json(&report, ms))
+    Ok(PlanOutput::new(&report, ms))
 }
 
 /// `tubedock plan PROBLEM.json --svg OUT.svg`: the picture alone (see [`plan_and_render`]).
-pub fn render_svg(problem_json: &str) -> Result<String, String> {
+pub fn render_svg(problem_json: &str) -> Result<String, PlanFileError> {
     plan_and_render(problem_json).map(|(_, svg)| svg)
 }
 
-/// Plans once and returns both the output JSON and the SVG picture (holes with their
+/// Plans once and returns both the output document and the SVG picture (holes with their
 /// margin, obstacle segments, the plate and sensor triangle at start and goal, the path of
 /// the reference point and the explored cells as dots, as in the report's figures 5–6).
-pub fn plan_and_render(problem_json: &str) -> Result<(Value, String), String> {
+pub fn plan_and_render(problem_json: &str) -> Result<(PlanOutput, String), PlanFileError> {
     let mut p = parse_problem(problem_json)?;
     p.options.record_explored = true;
     let (report, ms) = timed_plan(&p)?;
-    Ok((output_json(&report, ms), svg(&p, &report)))
+    Ok((PlanOutput::new(&report, ms), svg(&p, &report)))
 }
 
 fn svg(p: &PlanProblem, r: &PlanReport) -> String {
@@ -376,118 +448,11 @@ fn svg(p: &PlanProblem, r: &PlanReport) -> String {
     s
 }
 
-fn median(v: &mut [f64]) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    let n = v.len();
-    if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    }
-}
-
-fn quantile(v: &mut [f64], q: f64) -> f64 {
-    if v.is_empty() {
-        return f64::NAN;
-    }
-    v.sort_by(f64::total_cmp);
-    v[((v.len() - 1) as f64 * q).round() as usize]
-}
-
-fn scene_bench(p: &PlanProblem, runs: usize) -> Value {
-    let mut ms = Vec::with_capacity(runs);
-    let mut last = None;
-    for _ in 0..runs {
-        match timed_plan(p) {
-            Ok((r, t)) => {
-                ms.push(t);
-                last = Some(r);
-            }
-            Err(e) => return json!({"error": e}),
-        }
-    }
-    let Some(r) = last else {
-        return json!({"error": "no runs"});
-    };
-    json!({
-        "runs": runs,
-        "median_ms": median(&mut ms),
-        "found": r.plan.is_some(),
-        "cost_mm": r.plan.as_ref().map(|pl| mm(pl.cost_m)),
-        "nodes_expanded": r.stats.nodes_expanded,
-        "nodes_allocated": r.stats.nodes_allocated,
-        "tree_nodes": r.stats.tree_nodes,
-        "bytes_allocated": r.stats.bytes_allocated,
-        "full_grid_cells": r.stats.full_grid_cells,
-        "allocated_fraction_of_grid": r.stats.nodes_allocated as f64 / r.stats.full_grid_cells as f64,
-    })
-}
-
-/// `tubedock bench plan`: median planning time (ms) at 0.5 mm / 1° within ±40 mm / ±45° for
-/// the figure-5 scene, the figure-6 scene and `random_problems` seeded random problems
-/// (seeds `seed..seed + n`), with memory figures: cells allocated against the full grid.
-/// Target of the issue: ≤ 2 ms each. Run it on an optimised build.
-pub fn bench_plan(seed: u64, random_problems: usize) -> Value {
-    let runs = 21;
-    let fig5 = scene_bench(&scenes::figure5_problem(), runs);
-    let fig6 = scene_bench(&scenes::figure6_problem(), runs);
-    let res = Resolution {
-        xy_m: 0.0005,
-        yaw_rad: 1f64.to_radians(),
-    };
-    let (mut ms, mut alloc, mut frac) = (Vec::new(), Vec::new(), Vec::new());
-    let (mut found, mut errors, mut fixed, mut max_alloc, mut max_bytes) =
-        (0, 0, 0, 0usize, 0usize);
-    let mut full_grid = (u64::MAX, 0u64);
-    for i in 0..random_problems {
-        let p = scenes::random_problem(seed.wrapping_add(i as u64), res, 0.040, 45f64.to_radians());
-        fixed += p.fixed_yaw as usize;
-        match timed_plan(&p) {
-            Ok((r, t)) => {
-                ms.push(t);
-                found += r.plan.is_some() as usize;
-                alloc.push(r.stats.nodes_allocated as f64);
-                frac.push(r.stats.nodes_allocated as f64 / r.stats.full_grid_cells as f64);
-                max_alloc = max_alloc.max(r.stats.nodes_allocated);
-                max_bytes = max_bytes.max(r.stats.bytes_allocated);
-                full_grid = (
-                    full_grid.0.min(r.stats.full_grid_cells),
-                    full_grid.1.max(r.stats.full_grid_cells),
-                );
-            }
-            Err(_) => errors += 1,
-        }
-    }
-    json!({
-        "resolution": {"xy_mm": 0.5, "yaw_deg": 1.0},
-        "bounds": {"xy_mm": 40.0, "yaw_deg": 45.0},
-        "target_median_ms": 2.0,
-        "figure5": fig5,
-        "figure6": fig6,
-        "random": {
-            "seed": seed,
-            "problems": random_problems,
-            "fixed_yaw_problems": fixed,
-            "found": found,
-            "errors": errors,
-            "median_ms": median(&mut ms),
-            "p90_ms": quantile(&mut ms, 0.9),
-            "max_ms": quantile(&mut ms, 1.0),
-            "median_nodes_allocated": median(&mut alloc),
-            "max_nodes_allocated": max_alloc,
-            "max_bytes_allocated": max_bytes,
-            "median_allocated_fraction_of_grid": median(&mut frac),
-            "full_grid_cells_range": [full_grid.0, full_grid.1],
-        },
-    })
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::engine::planning::scenes;
+    use serde_json::{Value, json};
 
     fn fig_json(fixed: bool) -> String {
         let p = if fixed {
@@ -495,7 +460,7 @@ mod tests {
         } else {
             scenes::figure6_problem()
         };
-        problem_to_json(&p).unwrap().to_string()
+        serde_json::to_string(&problem_to_file(&p).unwrap()).unwrap()
     }
 
     #[test]
@@ -518,24 +483,24 @@ mod tests {
 
     #[test]
     fn run_plan_gives_the_issue_output_shape() {
-        let v = run_plan(&fig_json(true)).unwrap();
-        let keys: Vec<&str> = v.as_object().unwrap().keys().map(|k| k.as_str()).collect();
-        for k in [
-            "found",
-            "goal",
-            "path",
-            "cost_mm",
-            "nodes_expanded",
-            "nodes_allocated",
-            "ms",
-        ] {
-            assert!(keys.contains(&k), "missing {k}");
-        }
-        assert_eq!(v["found"], true);
-        let path = v["path"].as_array().unwrap();
-        assert_eq!(path.first().unwrap(), &json!([-5.0, -15.0, 0.0]));
-        assert_eq!(path.last().unwrap(), &v["goal"]);
-        assert!(v["cost_mm"].as_f64().unwrap() > 1.0 && v["ms"].as_f64().unwrap() >= 0.0);
+        let out = run_plan(&fig_json(true)).unwrap();
+        let v = out.document().unwrap();
+        assert_eq!(
+            crate::tools::keys(&v),
+            [
+                "cost_mm",
+                "found",
+                "goal",
+                "ms",
+                "nodes_allocated",
+                "nodes_expanded",
+                "path"
+            ]
+        );
+        assert!(out.found);
+        assert_eq!(out.path.first().unwrap(), &[-5.0, -15.0, 0.0]);
+        assert_eq!(out.path.last(), out.goal.as_ref());
+        assert!(out.cost_mm.unwrap() > 1.0 && out.ms >= 0.0);
     }
 
     #[test]
@@ -543,33 +508,32 @@ mod tests {
         let mut v: Value = serde_json::from_str(&fig_json(true)).unwrap();
         v["bounds"]["xy_mm"] = json!(0.0);
         let out = run_plan(&v.to_string()).unwrap();
-        assert_eq!(out["found"], false);
-        assert!(out["reason"].as_str().unwrap().contains("bounds"));
+        assert!(!out.found);
+        assert!(out.reason.unwrap().contains("bounds"));
+        assert_eq!(out.document().unwrap()["goal"], Value::Null);
     }
 
     #[test]
     fn bad_json_names_the_field() {
+        let err = |v: &Value| run_plan(&v.to_string()).unwrap_err().to_string();
         let mut v: Value = serde_json::from_str(&fig_json(true)).unwrap();
         v["hole_radius_mm"] = json!(-2.0);
-        assert!(
-            run_plan(&v.to_string())
-                .unwrap_err()
-                .contains("hole_radius_m")
-        );
+        assert!(err(&v).contains("hole_radius_m"));
         let mut v: Value = serde_json::from_str(&fig_json(true)).unwrap();
         v["bounds"]["xy_mm"] = json!(-1.0);
-        assert!(
-            run_plan(&v.to_string())
-                .unwrap_err()
-                .contains("bounds.xy_mm")
-        );
+        assert!(err(&v).contains("bounds.xy_mm"));
         let mut v: Value = serde_json::from_str(&fig_json(true)).unwrap();
         v.as_object_mut().unwrap().remove("sensors_mm");
-        assert!(run_plan(&v.to_string()).unwrap_err().contains("sensors_mm"));
+        assert!(err(&v).contains("sensors_mm"));
         let mut v: Value = serde_json::from_str(&fig_json(true)).unwrap();
         v["start"] = json!([0.0, 0.0]);
         assert!(run_plan(&v.to_string()).is_err());
-        assert!(run_plan("not json").unwrap_err().contains("problem JSON"));
+        assert!(
+            run_plan("not json")
+                .unwrap_err()
+                .to_string()
+                .contains("problem JSON")
+        );
     }
 
     #[test]

@@ -1,4 +1,4 @@
-//! `tubedock bench vision`: the hole detector on simulator images with known truth.
+//! `tubedock bench vision`: the hole detector on simulator images, judged against their truth.
 //!
 //! Each image comes from its own seeded true world (bow, frayed rims, lighting, noise, the
 //! true camera), with the camera put about 150 mm under a random hole near the docking site by
@@ -17,17 +17,86 @@ use std::time::Instant;
 use nalgebra::{Isometry3, Point3, UnitQuaternion, Vector3};
 use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde_json::{Value, json};
+use serde::Serialize;
 
 use crate::engine::geometry::HoleId;
 use crate::engine::geometry::poses::flange_for_camera_under;
+use crate::engine::kinematics::KinematicsError;
 use crate::engine::vision::{
-    GrayImage, HoleStatus, ImageDetectParams, PlaneDetectParams, Workspace,
+    GrayImage, HoleStatus, ImageDetectParams, PlaneDetectParams, VisionError, Workspace,
 };
 use crate::engine::vision::{detect_holes_image_with, detect_holes_plane_with};
 use crate::setup::Cell;
-use crate::sim::render::{CameraRenderer, HoleStatus as TrueStatus, Materials};
-use crate::sim::world::TrueWorld;
+use crate::sim::render::{CameraRenderer, HoleStatus as TrueStatus, Materials, RenderError};
+use crate::sim::world::{TrueWorld, WorldError};
+use crate::tools::Report;
+
+/// Why the benchmark stopped (the simulator or the engine refused a frame).
+#[derive(Debug, thiserror::Error)]
+pub enum VisionSimError {
+    #[error(transparent)]
+    World(#[from] WorldError),
+    #[error(transparent)]
+    Render(#[from] RenderError),
+    #[error(transparent)]
+    Kinematics(#[from] KinematicsError),
+    #[error(transparent)]
+    Vision(#[from] VisionError),
+    /// The hole drawn to put the camera under is not on the true sheet.
+    #[error("hole {0} not on the sheet")]
+    HoleNotOnSheet(HoleId),
+    /// The true face has no point or normal under that hole.
+    #[error("the true face has no tangent plane at {0}")]
+    NoTangentPlane(HoleId),
+}
+
+/// What the detector said near a missed hole.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct NearDetection {
+    /// The detector's status, as Rust spells it (`Open`, `Plugged`, ...).
+    pub status: String,
+    pub partial: bool,
+    pub score: f64,
+}
+
+/// A fully visible open hole that image mode did not report open (rim image centre and
+/// radius, px).
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct MissedHole {
+    pub image: usize,
+    pub row: u32,
+    pub col: u32,
+    pub x: f64,
+    pub y: f64,
+    pub r: f64,
+    /// The detection within the gate, if any (then not open).
+    pub found: Option<NearDetection>,
+}
+
+/// `tubedock bench vision`'s document. Errors in px (image mode, against the rim image's
+/// centre unless named) and mm (plane mode); `null` when there was nothing to measure.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct VisionSimBench {
+    pub images: usize,
+    /// Fully visible open holes, those image mode found open, and open detections of nothing.
+    pub holes: usize,
+    pub detected: usize,
+    pub false_positives: usize,
+    /// Plugged or sleeved holes image mode reported open (and whole).
+    pub not_open_reported_open: usize,
+    pub center_err_px_mean: f64,
+    pub center_err_px_p95: f64,
+    pub center_err_vs_projected_centre_px_p95: f64,
+    pub plane_err_mm_mean: f64,
+    pub plane_err_mm_p95: f64,
+    pub plane_err_hole_under_camera_mm_p95: f64,
+    /// Timing (wall-clock, ms) of one image-mode detection.
+    pub ms_median: f64,
+    /// The first 20 missed holes.
+    pub missed: Vec<MissedHole>,
+}
+
+impl Report for VisionSimBench {}
 
 fn percentile(v: &mut [f64], p: f64) -> f64 {
     if v.is_empty() {
@@ -38,7 +107,11 @@ fn percentile(v: &mut [f64], p: f64) -> f64 {
 }
 
 /// Runs the benchmark over `images` simulator frames.
-pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, String> {
+pub fn bench_vision_sim(
+    cell: &Cell,
+    images: usize,
+    seed: u64,
+) -> Result<VisionSimBench, VisionSimError> {
     let s = &cell.scenario;
     let model = s.nominal_model();
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -55,15 +128,13 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
             &cell.arm,
             seed.wrapping_mul(1_000_003) + i as u64,
             None,
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         let renderer = CameraRenderer::new(
             world.holes.clone(),
             world.face,
             world.lighting,
             Materials::default(),
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         let hole = HoleId::new(
             (reference.row as i32 + rng.random_range(-3..=3)) as u16,
             (reference.col as i32 + rng.random_range(-3..=3)) as u16,
@@ -74,25 +145,24 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
         else {
             continue;
         };
-        let Some(q) = cell
-            .arm
-            .inverse_nearest(&target, &s.arm.home_rad)
-            .map_err(|e| e.to_string())?
-        else {
+        let Some(q) = cell.arm.inverse_nearest(&target, &s.arm.home_rad)? else {
             continue;
         };
         let ts_from_camera = world.tubesheet_from_camera(&q);
-        let frame = renderer
-            .render(&world.camera, &ts_from_camera, rng.random())
-            .map_err(|e| e.to_string())?;
-        let img = GrayImage::new(frame.width as usize, frame.height as usize, &frame.pixels)
-            .map_err(|e| e.to_string())?;
+        let frame = renderer.render(&world.camera, &ts_from_camera, rng.random())?;
+        let img = GrayImage::new(frame.width as usize, frame.height as usize, &frame.pixels)?;
 
         // The tangent plane of the true face at the hole under the camera.
-        let th = world.hole(hole).ok_or("hole not on the sheet")?;
+        let th = world
+            .hole(hole)
+            .ok_or(VisionSimError::HoleNotOnSheet(hole))?;
         let [hx, hy] = th.center_xy_m;
-        let origin = world.face_point_in_tubesheet(hx, hy).ok_or("face")?;
-        let normal = world.face_normal_in_tubesheet(hx, hy).ok_or("face")?;
+        let origin = world
+            .face_point_in_tubesheet(hx, hy)
+            .ok_or(VisionSimError::NoTangentPlane(hole))?;
+        let normal = world
+            .face_normal_in_tubesheet(hx, hy)
+            .ok_or(VisionSimError::NoTangentPlane(hole))?;
         let rot = UnitQuaternion::rotation_between(&Vector3::z(), &normal).unwrap_or_default();
         let ts_from_plane = Isometry3::from_parts(origin.coords.into(), rot);
         let plane_from_camera = ts_from_plane.inverse() * ts_from_camera;
@@ -110,8 +180,7 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
         };
 
         let t0 = Instant::now();
-        let found_img = detect_holes_image_with(&mut ws, &img, &ImageDetectParams::default())
-            .map_err(|e| e.to_string())?;
+        let found_img = detect_holes_image_with(&mut ws, &img, &ImageDetectParams::default())?;
         ms.push(t0.elapsed().as_secs_f64() * 1e3);
         let found_plane = detect_holes_plane_with(
             &mut ws,
@@ -119,8 +188,7 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
             &world.camera,
             &plane_from_camera,
             &PlaneDetectParams::default(),
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
 
         let gate_px = 0.5
             * frame
@@ -151,9 +219,19 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
             }
             holes += 1;
             if near.filter(|f| f.status == HoleStatus::Open).is_none() && missed.len() < 20 {
-                missed.push(json!({"image": i, "row": t.row, "col": t.col, "x": t.ellipse_x_px, "y": t.ellipse_y_px,
-                    "r": t.r_px, "found": near.map(|f| json!({"status": format!("{:?}", f.status), "partial": f.partial,
-                    "score": f.score}))}));
+                missed.push(MissedHole {
+                    image: i,
+                    row: t.row,
+                    col: t.col,
+                    x: t.ellipse_x_px,
+                    y: t.ellipse_y_px,
+                    r: t.r_px,
+                    found: near.map(|f| NearDetection {
+                        status: format!("{:?}", f.status),
+                        partial: f.partial,
+                        score: f.score,
+                    }),
+                });
             }
             if let Some(f) = near.filter(|f| f.status == HoleStatus::Open) {
                 detected += 1;
@@ -205,19 +283,19 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
             v.iter().sum::<f64>() / v.len() as f64
         }
     };
-    Ok(json!({
-        "images": images,
-        "holes": holes,
-        "detected": detected,
-        "false_positives": fps,
-        "not_open_reported_open": not_open_as_open,
-        "center_err_px_mean": mean(&err_px),
-        "center_err_px_p95": percentile(&mut err_px.clone(), 0.95),
-        "center_err_vs_projected_centre_px_p95": percentile(&mut err_px_projected, 0.95),
-        "plane_err_mm_mean": mean(&err_mm),
-        "plane_err_mm_p95": percentile(&mut err_mm, 0.95),
-        "plane_err_hole_under_camera_mm_p95": percentile(&mut err_center_mm, 0.95),
-        "ms_median": percentile(&mut ms, 0.5),
-        "missed": missed,
-    }))
+    Ok(VisionSimBench {
+        images,
+        holes,
+        detected,
+        false_positives: fps,
+        not_open_reported_open: not_open_as_open,
+        center_err_px_mean: mean(&err_px),
+        center_err_px_p95: percentile(&mut err_px.clone(), 0.95),
+        center_err_vs_projected_centre_px_p95: percentile(&mut err_px_projected, 0.95),
+        plane_err_mm_mean: mean(&err_mm),
+        plane_err_mm_p95: percentile(&mut err_mm, 0.95),
+        plane_err_hole_under_camera_mm_p95: percentile(&mut err_center_mm, 0.95),
+        ms_median: percentile(&mut ms, 0.5),
+        missed,
+    })
 }
