@@ -100,7 +100,8 @@ pub fn trial(args: TrialArgs) -> anyhow::Result<()> {
         args.bow_deg,
         threads,
         &progress,
-    )?;
+    )
+    .map_err(flat)?;
     print(&report, args.json)
 }
 
@@ -203,6 +204,12 @@ pub enum BenchCommand {
     },
 }
 
+/// A tools error as one message: its text already quotes its cause, which `main`'s `{:#}`
+/// would print a second time.
+fn flat(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("{e}")
+}
+
 /// Prints a report: its `--json` document or its text.
 fn print(report: &impl Report, json: bool) -> anyhow::Result<()> {
     let out = if json { report.json()? } else { report.text()? };
@@ -246,8 +253,9 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             let runtime = tokio::runtime::Builder::new_multi_thread()
                 .enable_all()
                 .build()?;
-            let report =
-                runtime.block_on(eval::load::bench_load(clients, rate_per_client, seconds))?;
+            let report = runtime
+                .block_on(eval::load::bench_load(clients, rate_per_client, seconds))
+                .map_err(flat)?;
             print(&report, json)?
         }
         BenchCommand::Vision {
@@ -267,7 +275,7 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             } else {
                 let cell = tubedock::setup::load_cell(None)?;
                 print(
-                    &eval::vision_sim::bench_vision_sim(&cell, images, seed)?,
+                    &eval::vision_sim::bench_vision_sim(&cell, images, seed).map_err(flat)?,
                     json,
                 )?
             }
@@ -281,7 +289,7 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
                 anyhow::bail!("--iterations must be at least 1");
             }
             print(
-                &eval::vision_synth::bench_vision_single(iterations, seed)?,
+                &eval::vision_synth::bench_vision_single(iterations, seed).map_err(flat)?,
                 json,
             )?
         }
@@ -289,7 +297,7 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             seed,
             problems,
             json,
-        } => print(&eval::plan::bench_plan(seed, problems)?, json)?,
+        } => print(&eval::plan::bench_plan(seed, problems).map_err(flat)?, json)?,
         BenchCommand::Calibration {
             trials,
             noise_px,
@@ -308,7 +316,7 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
             if frames == 0 {
                 anyhow::bail!("--frames must be at least 1");
             }
-            print(&eval::render::bench_render(frames)?, json)?
+            print(&eval::render::bench_render(frames).map_err(flat)?, json)?
         }
         BenchCommand::Range {
             trials,
@@ -321,7 +329,8 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
         } => {
             if toy {
                 print(
-                    &eval::range_toy::bench_range_toy(trials, seed, bow_deg, gross)?,
+                    &eval::range_toy::bench_range_toy(trials, seed, bow_deg, gross)
+                        .map_err(flat)?,
                     json,
                 )?
             } else {
@@ -331,7 +340,8 @@ pub fn bench(cmd: BenchCommand) -> anyhow::Result<()> {
                     config.arm_calibration = None;
                 }
                 print(
-                    &eval::range_sim::bench_range_sim(&cell, trials, seed, bow_deg, &config)?,
+                    &eval::range_sim::bench_range_sim(&cell, trials, seed, bow_deg, &config)
+                        .map_err(flat)?,
                     json,
                 )?
             }

@@ -46,3 +46,46 @@ pub(crate) fn keys(doc: &serde_json::Value) -> Vec<&str> {
         .map(|o| o.keys().map(|k| k.as_str()).collect())
         .unwrap_or_default()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[derive(serde::Serialize)]
+    struct Unsorted {
+        zeta: f64,
+        alpha: Option<f64>,
+        inner: Inner,
+    }
+
+    #[derive(serde::Serialize)]
+    struct Inner {
+        y: u32,
+        x: [f64; 2],
+    }
+
+    impl Report for Unsorted {}
+
+    /// The documents' byte-for-byte contract: keys sorted at every level, a NaN as `null`,
+    /// floats as serde_json writes them, the text pretty-printed.
+    #[test]
+    fn reports_print_sorted_keys_whatever_the_field_order() {
+        let r = Unsorted {
+            zeta: 1.0,
+            alpha: Some(f64::NAN),
+            inner: Inner {
+                y: 2,
+                x: [0.5, 3.0],
+            },
+        };
+        assert_eq!(
+            r.json().unwrap(),
+            r#"{"alpha":null,"inner":{"x":[0.5,3.0],"y":2},"zeta":1.0}"#
+        );
+        assert_eq!(
+            r.text().unwrap(),
+            "{\n  \"alpha\": null,\n  \"inner\": {\n    \"x\": [\n      0.5,\n      3.0\n    ],\n    \"y\": 2\n  },\n  \"zeta\": 1.0\n}"
+        );
+        assert_eq!(keys(&r.document().unwrap()), ["alpha", "inner", "zeta"]);
+    }
+}

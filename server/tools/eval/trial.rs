@@ -69,7 +69,7 @@ pub enum TrialError {
     #[error(transparent)]
     World(#[from] WorldError),
     /// The simulated camera could not be set up.
-    #[error("{0}")]
+    #[error(transparent)]
     Render(#[from] RenderError),
     #[error("the true face has no local plane at the site")]
     NoLocalPlane,
