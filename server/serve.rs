@@ -1,8 +1,21 @@
-//! `tubedock serve`: opens the store, binds the listener, serves the app, and shuts down
-//! gracefully (stop accepting, finish in-flight requests, audit `server.stop`, close the
-//! database) on SIGINT/SIGTERM or when asked by the embedding code (tests).
+//! `tubedock serve` and `tubedock replay`: opens the store, builds the cell, binds the
+//! listener, serves the app, and shuts down gracefully (stop accepting, finish in-flight
+//! requests, audit `server.stop`, close the database) on SIGINT/SIGTERM or when asked by the
+//! embedding code (tests).
+//!
+//! A replay is this same server with one pinned replay session (`record::sessions`): its cell
+//! is the one the file's metadata names, built by [`start_cell`] like the live one (see
+//! [`replay_cells`]); the app's runtime is that session's cell (so `/api/v1/stream` and
+//! `/api/v1/scene` are the recording's); and every call that could command anything is
+//! refused (`api::replay::read_only`). What a replay does not need is not started: no recorder
+//! (a replay writes no recording), no job runner, lease watcher or joint publisher (nothing
+//! moves: the file's joint states are the only ones), no model restore, no free-space watch.
+//! Its database is a throw-away one in a temporary folder (removed when the server stops)
+//! holding one viewer token and the run's audit.
 
 use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -13,7 +26,11 @@ use crate::api::{self, AppState};
 use crate::config::ServeConfig;
 use crate::docking::Runtime;
 use crate::drivers::sim::{SimCell, SimClock};
+use crate::engine::kinematics::Joints;
 use crate::hub::Hub;
+use crate::record::playback::{CellBuilder, Control, Playback, RecordedCell, SPEED_RANGE};
+use crate::record::player::FileIndex;
+use crate::record::sessions::{IDLE_TIMEOUT, MAX_SESSIONS, ReplaySessions};
 use crate::setup::load_cell;
 use crate::sim::world::TrueWorld;
 use crate::store::audit::{self, Actor, AuditEntry};
@@ -52,6 +69,55 @@ impl RunningServer {
 
 /// Opens the database, binds, audits `server.start` and starts serving in a task.
 pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result<RunningServer> {
+    Ok(start_with(config, handle_signals, Serving::Live).await?.0)
+}
+
+/// What a server serves.
+enum Serving<'a> {
+    /// The configuration's cell: commanded through the API, recorded.
+    Live,
+    /// A recording, as the server's one pinned replay session: nothing can be commanded.
+    Replay {
+        file: &'a Path,
+        play: bool,
+        speed: f64,
+    },
+}
+
+/// What only a replay server has: its viewer token and its pinned session's control.
+struct Replaying {
+    token: String,
+    control: Control,
+    index: Arc<FileIndex>,
+}
+
+/// The tasks a live server runs beside the app, stopped when it shuts down.
+#[derive(Default)]
+struct Background {
+    tasks: Vec<tokio::task::JoinHandle<()>>,
+    /// The recorder, told to close its file when the server stops.
+    recorder: Option<(oneshot::Sender<()>, tokio::task::JoinHandle<()>)>,
+}
+
+impl Background {
+    async fn stop(self) {
+        for task in &self.tasks {
+            task.abort();
+        }
+        if let Some((stop, recorder)) = self.recorder {
+            let _ = stop.send(());
+            if recorder.await.is_err() {
+                tracing::error!("the recorder task failed; its file may lack a summary");
+            }
+        }
+    }
+}
+
+async fn start_with(
+    config: &ServeConfig,
+    handle_signals: bool,
+    serving: Serving<'_>,
+) -> anyhow::Result<(RunningServer, Option<Replaying>)> {
     let listener = TcpListener::bind(config.addr).await.map_err(|e| {
         let hint = match e.kind() {
             std::io::ErrorKind::AddrInUse => {
@@ -70,7 +136,17 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     crate::net::max_connections(net.fd_reserve)?;
     // Bound first, so a port in use fails before the database is touched; then the cell, so
     // a bad scenario is refused before anything is written.
-    let runtime = start_cell(config)?;
+    let (runtime, playback, hardware) = match serving {
+        Serving::Live => {
+            let runtime = start_cell(&CellSpec::of(config))?;
+            let hardware = runtime.hardware.kind;
+            (runtime, None, hardware)
+        }
+        Serving::Replay { file, play, speed } => {
+            let playback = Playback::open(file, play, speed, &replay_cells()).await?;
+            (playback.runtime.clone(), Some(playback), "replay")
+        }
+    };
     let db_path = config.db.clone();
     let open_options = crate::store::OpenOptions {
         allow_damaged: config.allow_damaged_db,
@@ -86,6 +162,17 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     })
     .await
     .context("database worker failed")??;
+    let mut details = serde_json::json!({
+        "version": env!("CARGO_PKG_VERSION"),
+        "db": store.path().display().to_string(),
+        "hardware": hardware,
+        "scenario": runtime.cell.source,
+        "seed": config.seed,
+    });
+    if let Some(p) = &playback {
+        details["replay"] = serde_json::json!(p.index.path.display().to_string());
+        details["seed"] = serde_json::json!(RecordedCell::of(&p.index.metadata).seed);
+    }
     store.with_conn(|c| {
         audit::record(
             c,
@@ -94,131 +181,49 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
                 action: "server.start",
                 target: Some(&addr.to_string()),
                 outcome: "ok",
-                details: serde_json::json!({
-                    "version": env!("CARGO_PKG_VERSION"),
-                    "db": store.path().display().to_string(),
-                    "hardware": runtime.hardware.kind,
-                    "scenario": runtime.cell.source,
-                    "seed": config.seed,
-                }),
+                details,
             },
         )
     })?;
-    let initial_admin_token = store.with_conn(|c| {
-        if tokens::count(c)? > 0 {
-            return Ok(None);
-        }
-        // The token and its `token.create` row (carrying the token's hash) in one transaction.
-        let token = tokens::create_by(
-            c,
-            "admin",
-            Role::Admin,
-            &Actor::system(),
-            serde_json::json!({"reason": "first start with no tokens"}),
-        )
-        .map_err(|e| match e {
-            TokenError::Store(e) => e,
-            other => StoreError::Worker(other.to_string()),
-        })?;
-        Ok(Some(token))
-    })?;
-    let model_version = runtime.restore_or_persist_model(&store)?;
-    if let Some(id) = runtime.restore_camera(&store)? {
-        tracing::info!(calibration = id, "restored the active camera calibration");
-    }
-    tracing::debug!(model_version, "tubesheet model ready");
-    let interrupted = store.with_conn(|c| {
-        let ids = jobs::interrupt_unfinished(c)?;
-        for id in &ids {
-            audit::record(
-                c,
-                &AuditEntry {
-                    actor: &Actor::system(),
-                    action: "job.interrupted",
-                    target: Some(&format!("job/{id}")),
-                    outcome: "ok",
-                    details: serde_json::json!({"reason": "the server stopped before the job finished"}),
-                },
-            )?;
-        }
-        Ok(ids)
-    })?;
-    if !interrupted.is_empty() {
-        tracing::warn!(jobs = ?interrupted, "marked jobs left unfinished by the last run as interrupted");
-    }
-    // Every run is recorded, in a folder beside the database; files a killed run left open
-    // are read back and listed as recovered first.
-    let recordings_dir = crate::record::recordings_dir(&config.db);
-    let recover_store = store.clone();
-    let recover_dir = recordings_dir.clone();
-    tokio::task::spawn_blocking(move || {
-        crate::record::recover::recover_open_rows(&recover_store, &recover_dir)
-    })
-    .await
-    .context("recording recovery worker failed")??;
-    let (recorder_stop, recorder_stop_rx) = oneshot::channel::<()>();
-    let recorder = crate::record::spawn_recorder(
-        runtime.clone(),
-        store.clone(),
-        recordings_dir.clone(),
-        config.record,
-        crate::record::writer::RunInfo {
-            version: env!("CARGO_PKG_VERSION").to_string(),
-            scenario: runtime.cell.source.clone(),
-            seed: config.seed,
-            hardware: runtime.hardware.kind.to_string(),
-            model_version,
-            // The recorder names the calibration active as each file opens.
-            calibration_id: runtime.camera().id,
-        },
-        recorder_stop_rx,
-    )?;
-    let audit_queue = crate::store::audit_queue::AuditQueue::start_with(
-        store.clone(),
-        config.audit_refusals_per_source,
+    let mut background = Background::default();
+    let replays = ReplaySessions::new(
+        if playback.is_some() { 1 } else { MAX_SESSIONS },
+        IDLE_TIMEOUT,
+        replay_cells(),
     );
-    // Audit rows waiting in memory because the database refuses them: the run is degraded
-    // (and, by the motion policy, new motion refused) until they are written.
-    let audit_health = runtime.health.clone();
-    audit_queue.on_status(move |s| match &s.failing {
-        Some((_, error)) => audit_health.set(
-            "audit",
-            format!(
-                "{} audit entries kept in memory: the database refuses them ({error})",
-                s.pending
-            ),
-        ),
+    let (audit_queue, initial_admin_token, replaying) = match playback {
+        Some(playback) => {
+            // The one token of a throw-away database: a viewer, who may drive the replay.
+            let token = store.with_conn(|c| {
+                tokens::create(c, REPLAY_VIEWER, Role::Viewer)
+                    .map_err(|e| StoreError::Worker(e.to_string()))
+            })?;
+            let (control, index) = (playback.control.clone(), playback.index.clone());
+            replays.pin(REPLAY_VIEWER.to_string(), playback)?;
+            let replaying = Replaying {
+                token,
+                control,
+                index,
+            };
+            let audit_queue = start_audit_queue(config, &store, &runtime);
+            (audit_queue, None, Some(replaying))
+        }
         None => {
-            audit_health.clear("audit");
+            let (audit_queue, token) =
+                start_live(config, &runtime, &store, &mut background).await?;
+            (audit_queue, token, None)
         }
-    });
-    let publisher = runtime.spawn_joint_publisher();
-    // Degraded operation: the policy, free space watched, job writes the database refused
-    // retried (docking::health, docking::journal).
-    runtime
-        .health
-        .set_refuse_motion(config.health.refuse_motion_when_degraded);
-    let watched = vec![db_folder(&config.db), recordings_dir.clone()];
-    let free_space = crate::docking::health::spawn_free_space_watcher(
-        runtime.health.clone(),
-        watched,
-        config.health,
-    );
-    let reconciler = runtime.journal.spawn_reconciler(store.clone());
-    let runner = runtime.spawn_job_runner(store.clone());
+    };
     let state = AppState {
         store: store.clone(),
         started: Instant::now(),
-        hardware: runtime.hardware.kind,
+        hardware,
         runtime,
         lease: std::sync::Arc::new(api::lease::Lease::new(std::time::Duration::from_secs_f64(
             config.lease_timeout_s,
         ))),
         scheduler_needs_acceptance: config.scheduler_needs_acceptance,
-        replays: crate::record::sessions::ReplaySessions::new(
-            crate::record::sessions::MAX_SESSIONS,
-            crate::record::sessions::IDLE_TIMEOUT,
-        ),
+        replays,
         tokens: api::tokens::TokenCache::start(&store)?,
         audit: audit_queue.clone(),
         limits: std::sync::Arc::new(api::Limits::new(
@@ -228,10 +233,17 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         idempotency_ttl_ms: (config.idempotency_ttl_s * 1000.0) as i64,
         stream: api::stream::StreamLimits::new(config.stream),
     };
-    let lease_watcher = api::lease::spawn_watcher(state.clone());
+    if replaying.is_none() {
+        background
+            .tasks
+            .push(api::lease::spawn_watcher(state.clone()));
+    }
     let shutdown_runtime = state.runtime.clone();
     let state_hub = state.runtime.hub.clone();
-    let app = api::app(state);
+    let app = match replaying {
+        Some(_) => api::replay::read_only(api::app(state)),
+        None => api::app(state),
+    };
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let task_store = store.clone();
     let task = tokio::spawn(async move {
@@ -251,15 +263,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             );
         };
         let served = crate::net::serve(listener, app, &net, tls, shutdown).await;
-        publisher.abort();
-        runner.abort();
-        lease_watcher.abort();
-        free_space.abort();
-        reconciler.abort();
-        let _ = recorder_stop.send(());
-        if recorder.await.is_err() {
-            tracing::error!("the recorder task failed; its file may lack a summary");
-        }
+        background.stop().await;
         // A job still running is interrupted: the arm stops where it is and the job says why.
         let running = shutdown_runtime.current_job();
         if running.is_some() {
@@ -324,14 +328,146 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         tracing::info!("database closed; server stopped");
         Ok(())
     });
-    Ok(RunningServer {
+    let server = RunningServer {
         addr,
         store,
         hub: state_hub,
         initial_admin_token,
         stop: Some(stop_tx),
         task,
+    };
+    Ok((server, replaying))
+}
+
+/// Starts what only a live server runs: the first admin token (on a database without
+/// tokens), the model and camera restored, jobs a killed run left marked interrupted, the
+/// recorder (after recovering files left open), the audit writer, the joint publisher, the
+/// free-space watch, the journal's reconciler and the job runner. Returns the audit writer
+/// and the admin token, if one was created.
+async fn start_live(
+    config: &ServeConfig,
+    runtime: &Arc<Runtime>,
+    store: &Store,
+    background: &mut Background,
+) -> anyhow::Result<(crate::store::audit_queue::AuditQueue, Option<String>)> {
+    let initial_admin_token = store.with_conn(|c| {
+        if tokens::count(c)? > 0 {
+            return Ok(None);
+        }
+        // The token and its `token.create` row (carrying the token's hash) in one transaction.
+        let token = tokens::create_by(
+            c,
+            "admin",
+            Role::Admin,
+            &Actor::system(),
+            serde_json::json!({"reason": "first start with no tokens"}),
+        )
+        .map_err(|e| match e {
+            TokenError::Store(e) => e,
+            other => StoreError::Worker(other.to_string()),
+        })?;
+        Ok(Some(token))
+    })?;
+    let model_version = runtime.restore_or_persist_model(store)?;
+    if let Some(id) = runtime.restore_camera(store)? {
+        tracing::info!(calibration = id, "restored the active camera calibration");
+    }
+    tracing::debug!(model_version, "tubesheet model ready");
+    let interrupted = store.with_conn(|c| {
+        let ids = jobs::interrupt_unfinished(c)?;
+        for id in &ids {
+            audit::record(
+                c,
+                &AuditEntry {
+                    actor: &Actor::system(),
+                    action: "job.interrupted",
+                    target: Some(&format!("job/{id}")),
+                    outcome: "ok",
+                    details: serde_json::json!({"reason": "the server stopped before the job finished"}),
+                },
+            )?;
+        }
+        Ok(ids)
+    })?;
+    if !interrupted.is_empty() {
+        tracing::warn!(jobs = ?interrupted, "marked jobs left unfinished by the last run as interrupted");
+    }
+    // Every run is recorded, in a folder beside the database; files a killed run left open
+    // are read back and listed as recovered first.
+    let recordings_dir = crate::record::recordings_dir(&config.db);
+    let recover_store = store.clone();
+    let recover_dir = recordings_dir.clone();
+    tokio::task::spawn_blocking(move || {
+        crate::record::recover::recover_open_rows(&recover_store, &recover_dir)
     })
+    .await
+    .context("recording recovery worker failed")??;
+    let (recorder_stop, recorder_stop_rx) = oneshot::channel::<()>();
+    let recorder = crate::record::spawn_recorder(
+        runtime.clone(),
+        store.clone(),
+        recordings_dir.clone(),
+        config.record,
+        crate::record::writer::RunInfo {
+            version: env!("CARGO_PKG_VERSION").to_string(),
+            scenario: runtime.cell.source.clone(),
+            seed: config.seed,
+            hardware: runtime.hardware.kind.to_string(),
+            model_version,
+            // The recorder names the calibration active as each file opens.
+            calibration_id: runtime.camera().id,
+        },
+        recorder_stop_rx,
+    )?;
+    let audit_queue = start_audit_queue(config, store, runtime);
+    let publisher = runtime.spawn_joint_publisher();
+    // Degraded operation: the policy, free space watched, job writes the database refused
+    // retried (docking::health, docking::journal).
+    runtime
+        .health
+        .set_refuse_motion(config.health.refuse_motion_when_degraded);
+    let watched = vec![db_folder(&config.db), recordings_dir.clone()];
+    let free_space = crate::docking::health::spawn_free_space_watcher(
+        runtime.health.clone(),
+        watched,
+        config.health,
+    );
+    let reconciler = runtime.journal.spawn_reconciler(store.clone());
+    let runner = runtime.spawn_job_runner(store.clone());
+    background.recorder = Some((recorder_stop, recorder));
+    background
+        .tasks
+        .extend([publisher, free_space, reconciler, runner]);
+    Ok((audit_queue, initial_admin_token))
+}
+
+/// The audit writer: entries queued in memory, written in order; while the database refuses
+/// them the run is degraded (and, by the motion policy, new motion refused).
+fn start_audit_queue(
+    config: &ServeConfig,
+    store: &Store,
+    runtime: &Runtime,
+) -> crate::store::audit_queue::AuditQueue {
+    let audit_queue = crate::store::audit_queue::AuditQueue::start_with(
+        store.clone(),
+        config.audit_refusals_per_source,
+    );
+    // Audit rows waiting in memory because the database refuses them: the run is degraded
+    // (and, by the motion policy, new motion refused) until they are written.
+    let audit_health = runtime.health.clone();
+    audit_queue.on_status(move |s| match &s.failing {
+        Some((_, error)) => audit_health.set(
+            "audit",
+            format!(
+                "{} audit entries kept in memory: the database refuses them ({error})",
+                s.pending
+            ),
+        ),
+        None => {
+            audit_health.clear("audit");
+        }
+    });
+    audit_queue
 }
 
 /// The folder holding the database file (its free space is watched).
@@ -342,21 +478,171 @@ fn db_folder(db: &std::path::Path) -> std::path::PathBuf {
         .unwrap_or_else(|| std::path::PathBuf::from("."))
 }
 
-/// Loads the scenario and starts the simulated cell (the only hardware for now).
-fn start_cell(config: &ServeConfig) -> anyhow::Result<std::sync::Arc<Runtime>> {
-    let cell = load_cell(config.scenario.as_deref())?;
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, config.seed, None)?;
-    let home = cell.scenario.arm.home_rad;
+/// The cell a server runs: the scenario, the truth's seed, where the arm starts, how fast the
+/// simulator's clock runs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CellSpec {
+    /// `None`: the built-in mock-up.
+    pub scenario: Option<PathBuf>,
+    pub seed: u64,
+    /// `None`: the scenario's home pose.
+    pub start_joints: Option<Joints>,
+    /// Simulated seconds per real second.
+    pub sim_speed: f64,
+}
+
+impl CellSpec {
+    /// The live cell of a configuration: its scenario and seed, the arm at home.
+    pub fn of(config: &ServeConfig) -> CellSpec {
+        CellSpec {
+            scenario: config.scenario.clone(),
+            seed: config.seed,
+            start_joints: None,
+            sim_speed: config.sim_speed,
+        }
+    }
+
+    /// The cell a recording was made on (its metadata's scenario, seed and start joints), at
+    /// real-time pace: a replay cell nothing commands.
+    pub fn of_recording(recorded: RecordedCell) -> CellSpec {
+        CellSpec {
+            scenario: recorded.scenario,
+            seed: recorded.seed,
+            start_joints: recorded.start_joints,
+            sim_speed: 1.0,
+        }
+    }
+}
+
+/// Loads the scenario and starts the simulated cell (the only hardware for now): the one cell
+/// builder, for live servers and replays alike.
+pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
+    let cell = load_cell(spec.scenario.as_deref())?;
+    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, spec.seed, None)?;
+    let home = spec.start_joints.unwrap_or(cell.scenario.arm.home_rad);
     let sim = SimCell::new(
         world,
         home,
         SimClock::RealTime {
-            speed: config.sim_speed,
+            speed: spec.sim_speed,
         },
     )
     .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
     let truth = Some(sim.world.clone());
     Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
+}
+
+/// The builder of replay cells (for the pinned session of `tubedock replay` and the replay
+/// sessions of a live server): [`start_cell`] on the recording's [`RecordedCell`].
+pub fn replay_cells() -> CellBuilder {
+    Arc::new(|metadata| {
+        start_cell(&CellSpec::of_recording(RecordedCell::of(metadata))).map_err(Into::into)
+    })
+}
+
+/// The name of a replay server's one token (a viewer), and so the opener of its session.
+const REPLAY_VIEWER: &str = "replay";
+
+/// Options of a replay.
+#[derive(Debug, Clone)]
+pub struct ReplayOptions {
+    pub addr: SocketAddr,
+    /// Start playing at once (else paused at the start).
+    pub play: bool,
+    pub speed: f64,
+}
+
+/// A replay server that is serving: a [`RunningServer`] whose one replay session plays the
+/// file, on a temporary database.
+pub struct ReplayServer {
+    pub addr: SocketAddr,
+    /// A viewer token for this server (its database is temporary).
+    pub token: String,
+    /// The replay cell's hub: the file's messages as they are played.
+    pub hub: Hub,
+    pub control: Control,
+    pub index: Arc<FileIndex>,
+    server: RunningServer,
+    folder: PathBuf,
+}
+
+impl ReplayServer {
+    /// Stops serving and removes the temporary database.
+    pub async fn shutdown(self) -> anyhow::Result<()> {
+        let served = self.server.shutdown().await;
+        remove_folder(&self.folder);
+        served
+    }
+
+    /// Serves until the server stops (by a signal, when started with `handle_signals`), then
+    /// removes the temporary database.
+    pub async fn wait(self) -> anyhow::Result<()> {
+        let served = self.server.wait().await;
+        remove_folder(&self.folder);
+        served
+    }
+}
+
+fn remove_folder(folder: &Path) {
+    if let Err(e) = std::fs::remove_dir_all(folder) {
+        tracing::warn!(folder = %folder.display(), error = %e, "cannot remove the replay's temporary database");
+    }
+}
+
+/// `tubedock replay FILE`: indexes `file`, starts the cell its metadata names, and serves the
+/// viewer on it (stopped by [`ReplayServer::shutdown`]).
+pub async fn start_replay(file: &Path, options: ReplayOptions) -> anyhow::Result<ReplayServer> {
+    replay(file, options, false).await
+}
+
+/// [`start_replay`], stopping on SIGINT or SIGTERM too when `handle_signals`.
+pub async fn replay(
+    file: &Path,
+    options: ReplayOptions,
+    handle_signals: bool,
+) -> anyhow::Result<ReplayServer> {
+    if !SPEED_RANGE.contains(&options.speed) {
+        anyhow::bail!("--speed must be 0.1 to 10 (got {})", options.speed);
+    }
+    let folder = std::env::temp_dir().join(format!(
+        "tubedock-replay-{}-{}",
+        std::process::id(),
+        crate::record::now_ns()
+    ));
+    std::fs::create_dir_all(&folder)
+        .with_context(|| format!("cannot create {}", folder.display()))?;
+    let config = ServeConfig {
+        addr: options.addr,
+        db: folder.join("replay.db"),
+        ..ServeConfig::default()
+    };
+    let serving = Serving::Replay {
+        file,
+        play: options.play,
+        speed: options.speed,
+    };
+    let started = start_with(&config, handle_signals, serving).await;
+    let (server, replaying) = match started {
+        Ok((server, Some(replaying))) => (server, replaying),
+        Ok((server, None)) => {
+            let _ = server.shutdown().await;
+            remove_folder(&folder);
+            anyhow::bail!("the replay server started without its replay session");
+        }
+        Err(e) => {
+            remove_folder(&folder);
+            return Err(e);
+        }
+    };
+    Ok(ReplayServer {
+        addr: server.addr,
+        token: replaying.token,
+        hub: server.hub.clone(),
+        control: replaying.control,
+        index: replaying.index,
+        server,
+        folder,
+    })
 }
 
 async fn termination_signal() -> &'static str {

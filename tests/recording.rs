@@ -924,7 +924,7 @@ async fn control(addr: std::net::SocketAddr, token: &str, body: Value) -> (u16, 
 
 #[tokio::test]
 async fn replay_feeds_the_files_messages_into_the_stream_and_refuses_commands() {
-    use tubedock::record::replay::{ReplayOptions, start_replay};
+    use tubedock::serve::{ReplayOptions, start_replay};
     let dir = tempfile::tempdir().unwrap();
     let path = record_a_move(&dir).await;
     let expected = hub_messages(&path);
@@ -1130,7 +1130,7 @@ async fn a_live_server_replays_a_recording_in_a_session_that_moves_nothing() {
     assert_eq!(status, 201, "{opened}");
     let id = opened["session"].as_u64().unwrap();
     assert_eq!(opened["recording"], 1);
-    assert_eq!(opened["status"]["playing"], false);
+    assert_eq!(opened["playing"], false);
     assert_eq!(opened["control_url"], format!("/api/v1/replays/{id}"));
     let control = opened["control_url"].as_str().unwrap().to_string();
 
@@ -1177,7 +1177,7 @@ async fn a_live_server_replays_a_recording_in_a_session_that_moves_nothing() {
     );
     let (_, shown) = call("GET", control.clone(), None).await;
     assert_eq!(shown["clients"], 1);
-    assert_eq!(shown["status"]["jobs"][0]["kind"], "move");
+    assert_eq!(shown["jobs"][0]["kind"], "move");
 
     // Controls out of range are refused; nothing that commands exists on a session.
     for bad in [

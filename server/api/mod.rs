@@ -16,6 +16,7 @@ pub mod limits;
 pub mod model;
 pub mod openapi;
 pub mod recordings;
+pub mod replay;
 pub mod scene;
 pub mod static_files;
 pub mod stream;
@@ -47,7 +48,7 @@ pub struct AppState {
     pub lease: std::sync::Arc<lease::Lease>,
     /// Whether a scheduler's jobs wait for the lease holder to accept them.
     pub scheduler_needs_acceptance: bool,
-    /// Recordings opened for replay in the browser (see `record::sessions`).
+    /// Recordings opened for replay (see `record::sessions`; `tubedock replay`'s is pinned).
     pub replays: std::sync::Arc<crate::record::sessions::ReplaySessions>,
     /// The tokens the server honours, in memory (authentication never waits on the database).
     pub tokens: std::sync::Arc<tokens::TokenCache>,
@@ -94,6 +95,7 @@ pub fn api_router() -> utoipa_axum::router::OpenApiRouter<AppState> {
         .merge(model::router())
         .merge(openapi::router())
         .merge(recordings::router())
+        .merge(replay::router())
         .merge(scene::router())
         .merge(stream::router());
     utoipa_axum::router::OpenApiRouter::with_openapi(openapi::ApiDoc::openapi()).nest("/api/v1", v1)

@@ -178,15 +178,12 @@ pub fn replay(args: ReplayArgs) -> anyhow::Result<()> {
         .enable_all()
         .build()?;
     runtime.block_on(async {
-        let server = tubedock::record::replay::start_replay(
-            &args.file,
-            tubedock::record::replay::ReplayOptions {
-                addr,
-                play: !args.paused,
-                speed: args.speed,
-            },
-        )
-        .await?;
+        let options = tubedock::serve::ReplayOptions {
+            addr,
+            play: !args.paused,
+            speed: args.speed,
+        };
+        let server = tubedock::serve::replay(&args.file, options, true).await?;
         let i = &server.index;
         println!(
             "replaying {} ({} chunks, {:.1} s, indexed from its {}){}",

@@ -461,10 +461,8 @@ mod tests {
     #[test]
     fn a_model_update_draws_the_tubesheet_face_and_every_hole_as_a_scene() {
         // The mock-up's scene, as the server sends it in every model_update.
-        let cell = crate::setup::load_cell(None).unwrap();
-        let model = cell.scenario.nominal_model();
-        let home = cell.scenario.arm.home_rad;
-        let scene = crate::api::scene::scene_json(&cell.scenario, &cell.arm, &model, &home, None);
+        let cell = crate::serve::CellSpec::of(&crate::config::ServeConfig::default());
+        let scene = crate::serve::start_cell(&cell).unwrap().scene();
         let ts = scene["tubesheet"].clone();
         let message = serde_json::json!({"type": "model_update", "scene_tubesheet": ts});
         let f = frames();

@@ -17,10 +17,12 @@
 //!   names any damage; [`recover`] uses it on start for rows a killed server left `open`.
 //! - [`catalog`]: the `recordings` rows, and the path check that keeps every recording inside
 //!   the recordings folder.
-//! - [`player`], [`replay`]: `tubedock replay` — a chunk index (summary, or one scan), seeks
-//!   by binary search, playback paced into a hub of its own behind the same API and stream.
-//! - [`sessions`]: replay sessions on a live server (a recording opened in the browser), each
-//!   a [`replay::Playback`] with its own cell and hub; bounded, ended when idle.
+//! - [`player`], [`playback`]: a chunk index (summary, or one scan), seeks by binary search,
+//!   playback paced into the hub of a cell of its own, driven by typed commands (no HTTP here:
+//!   `api::replay` translates; `serve` builds the cells).
+//! - [`sessions`]: the replay sessions of a server (a recording opened in the browser, or the
+//!   one pinned session of `tubedock replay FILE`), each a [`playback::Playback`] with its own
+//!   cell and hub; bounded, ended when idle.
 //! - [`bench`](mod@bench): `tubedock bench record` and `bench seek`.
 //!
 //! Times in files are nanoseconds since the Unix epoch (log time = publish time = when the
@@ -30,11 +32,11 @@ pub mod bench;
 pub mod catalog;
 pub mod derive;
 pub mod log;
+pub mod playback;
 pub mod player;
 pub mod read;
 pub mod recorder;
 pub mod recover;
-pub mod replay;
 pub mod schemas;
 pub mod sessions;
 pub mod writer;

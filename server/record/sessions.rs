@@ -1,18 +1,23 @@
-//! Replay sessions on a live server: a recording opened for playback in the browser
+//! Replay sessions of a server: a recording opened for playback in the browser
 //! (`POST /api/v1/recordings/{id}/replay`), each a [`Playback`] with its own cell and hub, so
 //! watching one never touches the live cell, its hub or its lease. At most
 //! [`ReplaySessions::max`] at once; a session with no stream client and no control call for
 //! [`ReplaySessions::idle`] ends by itself (and `DELETE /api/v1/replays/{id}` ends one at
-//! once). Nothing in a session can command anything: its only inputs are play, pause, speed
-//! and seek. A session belongs to whoever opened it: only its opener (or an admin) may drive,
-//! end or stream it ([`ReplaySession::may_be_used_by`]; issue 21, finding 10).
+//! once). `tubedock replay FILE` is a server with one *pinned* session opened at start
+//! ([`ReplaySessions::pin`]), which never ends while the server runs. Nothing in a session can
+//! command anything: its only inputs are play, pause, speed and seek. A session belongs to
+//! whoever opened it: only its opener (or an admin) may drive, end or stream it
+//! ([`ReplaySession::may_be_used_by`]; issue 21, finding 10). The sessions build their cells
+//! with the server's [`CellBuilder`].
 
 use std::collections::BTreeMap;
 use std::sync::atomic::{AtomicU64, AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, Weak};
 use std::time::{Duration, Instant};
 
-use super::replay::Playback;
+use std::path::Path;
+
+use super::playback::{CellBuilder, Playback, PlaybackError};
 
 /// Sessions at most, by default (each holds a replay cell: the scenario's model and a
 /// simulator, a few MB).
@@ -23,8 +28,8 @@ pub const IDLE_TIMEOUT: Duration = Duration::from_secs(120);
 /// One recording being replayed.
 pub struct ReplaySession {
     pub id: u64,
-    /// The `recordings` row it plays.
-    pub recording_id: i64,
+    /// The `recordings` row it plays (`None`: the file `tubedock replay` was given).
+    pub recording_id: Option<i64>,
     /// Who opened it.
     pub opened_by: String,
     pub playback: Playback,
@@ -86,12 +91,14 @@ impl Drop for ClientGuard {
 }
 
 /// Why a session was not opened.
-#[derive(Debug, thiserror::Error, PartialEq)]
+#[derive(Debug, thiserror::Error)]
 pub enum SessionError {
     #[error(
         "{open} replay sessions are open, the most this server keeps: close one (DELETE /api/v1/replays/{{id}}) or wait {idle_s} s for an idle one to end"
     )]
     Full { open: usize, idle_s: u64 },
+    #[error(transparent)]
+    Playback(#[from] PlaybackError),
 }
 
 /// The server's replay sessions.
@@ -102,6 +109,10 @@ pub struct ReplaySessions {
     pub max: usize,
     /// How long an unwatched, unused session lives.
     pub idle: Duration,
+    /// The pinned session's id (`tubedock replay`'s file), if any.
+    pinned: std::sync::OnceLock<u64>,
+    /// Builds each session's cell.
+    cells: CellBuilder,
 }
 
 impl std::fmt::Debug for ReplaySessions {
@@ -115,13 +126,47 @@ impl std::fmt::Debug for ReplaySessions {
 }
 
 impl ReplaySessions {
-    pub fn new(max: usize, idle: Duration) -> Arc<ReplaySessions> {
+    /// At most `max` sessions, each ended after `idle` unwatched and unused, their cells
+    /// built by `cells`.
+    pub fn new(max: usize, idle: Duration, cells: CellBuilder) -> Arc<ReplaySessions> {
         Arc::new(ReplaySessions {
             sessions: Mutex::new(BTreeMap::new()),
             next_id: AtomicU64::new(1),
             max,
             idle,
+            pinned: std::sync::OnceLock::new(),
+            cells,
         })
+    }
+
+    /// Opens `file` (recording `recording_id`) for `opened_by`, paused at its start, as a new
+    /// session; refused early, before the file is indexed, when there is no room.
+    pub async fn open(
+        self: &Arc<Self>,
+        file: &Path,
+        recording_id: i64,
+        opened_by: String,
+    ) -> Result<Arc<ReplaySession>, SessionError> {
+        self.check_room()?;
+        let playback = Playback::open(file, false, 1.0, &self.cells).await?;
+        self.insert(Some(recording_id), opened_by, playback)
+    }
+
+    /// Adds `playback` as the pinned session: never ended for idleness, it lives as long as
+    /// the server (`tubedock replay FILE`). Refused when there is no room.
+    pub fn pin(
+        self: &Arc<Self>,
+        opened_by: String,
+        playback: Playback,
+    ) -> Result<Arc<ReplaySession>, SessionError> {
+        let session = self.add(None, opened_by, playback)?;
+        let _ = self.pinned.set(session.id);
+        Ok(session)
+    }
+
+    /// The pinned session, when the server has one.
+    pub fn pinned(&self) -> Option<Arc<ReplaySession>> {
+        self.get(*self.pinned.get()?)
     }
 
     fn map(&self) -> std::sync::MutexGuard<'_, BTreeMap<u64, Arc<ReplaySession>>> {
@@ -141,34 +186,41 @@ impl ReplaySessions {
     }
 
     /// Adds a session (if there is still room) and starts the watch that ends it when idle.
-    pub fn insert(
+    fn insert(
         self: &Arc<Self>,
-        recording_id: i64,
+        recording_id: Option<i64>,
         opened_by: String,
         playback: Playback,
     ) -> Result<Arc<ReplaySession>, SessionError> {
-        let session = {
-            let mut map = self.map();
-            if map.len() >= self.max {
-                return Err(SessionError::Full {
-                    open: map.len(),
-                    idle_s: self.idle.as_secs(),
-                });
-            }
-            let id = self.next_id.fetch_add(1, Ordering::SeqCst);
-            let session = Arc::new(ReplaySession {
-                id,
-                recording_id,
-                opened_by,
-                playback,
-                last_used: Mutex::new(Instant::now()),
-                clients: AtomicUsize::new(0),
-                ended: tokio::sync::watch::channel(false).0,
-            });
-            map.insert(id, session.clone());
-            session
-        };
+        let session = self.add(recording_id, opened_by, playback)?;
         spawn_idle_watch(Arc::downgrade(self), session.id, self.idle);
+        Ok(session)
+    }
+
+    fn add(
+        &self,
+        recording_id: Option<i64>,
+        opened_by: String,
+        playback: Playback,
+    ) -> Result<Arc<ReplaySession>, SessionError> {
+        let mut map = self.map();
+        if map.len() >= self.max {
+            return Err(SessionError::Full {
+                open: map.len(),
+                idle_s: self.idle.as_secs(),
+            });
+        }
+        let id = self.next_id.fetch_add(1, Ordering::SeqCst);
+        let session = Arc::new(ReplaySession {
+            id,
+            recording_id,
+            opened_by,
+            playback,
+            last_used: Mutex::new(Instant::now()),
+            clients: AtomicUsize::new(0),
+            ended: tokio::sync::watch::channel(false).0,
+        });
+        map.insert(id, session.clone());
         Ok(session)
     }
 
@@ -179,6 +231,11 @@ impl ReplaySessions {
             s.touch();
         }
         s
+    }
+
+    /// Whether `id` is the pinned session (which only ends with the server).
+    pub fn is_pinned(&self, id: u64) -> bool {
+        self.pinned.get() == Some(&id)
     }
 
     /// Ends session `id`: its streams close, and its playback stops with them.
@@ -213,7 +270,7 @@ fn spawn_idle_watch(sessions: Weak<ReplaySessions>, id: u64, idle: Duration) {
                 all.remove(id);
                 tracing::info!(
                     session = id,
-                    recording = session.recording_id,
+                    recording = ?session.recording_id,
                     "replay session ended: idle"
                 );
                 return;
@@ -225,29 +282,12 @@ fn spawn_idle_watch(sessions: Weak<ReplaySessions>, id: u64, idle: Duration) {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::record::schemas::hub_channel;
-    use crate::record::writer::{McapFile, RunInfo};
-
-    /// A closed file of ten joint states 20 ms apart.
-    fn small_file(dir: &std::path::Path) -> std::path::PathBuf {
-        let path = dir.join("small.mcap");
-        let info = RunInfo::simulated("builtin:mockup");
-        let mut f = McapFile::create(&path, &info, 1, 0).unwrap();
-        for i in 0..10u64 {
-            let v = serde_json::json!({"type": "joint_state", "t_s": i, "joints_rad": [0.1 * i as f64, 0, 0, 0, 0, 0], "moving": true});
-            f.write(
-                &hub_channel("joint_state"),
-                1_000_000_000_000 + i * 20_000_000,
-                v.to_string().as_bytes(),
-            )
-            .unwrap();
-        }
-        f.finish().unwrap();
-        path
-    }
+    use crate::record::playback::tests::small_file;
 
     async fn playback(path: &std::path::Path) -> Playback {
-        Playback::open(path, false, 1.0).await.unwrap()
+        Playback::open(path, false, 1.0, &crate::serve::replay_cells())
+            .await
+            .unwrap()
     }
 
     #[tokio::test]
@@ -261,13 +301,17 @@ mod tests {
             playback(&path).await,
             playback(&path).await,
         );
-        let sessions = ReplaySessions::new(2, Duration::from_millis(300));
-        let a = sessions.insert(1, "a".into(), pa).unwrap();
-        let b = sessions.insert(1, "b".into(), pb).unwrap();
+        let sessions =
+            ReplaySessions::new(2, Duration::from_millis(300), crate::serve::replay_cells());
+        let a = sessions.insert(Some(1), "a".into(), pa).unwrap();
+        let b = sessions.insert(Some(1), "b".into(), pb).unwrap();
         assert_ne!(a.id, b.id);
         // Full: refused, with the count and how to make room.
-        let full = sessions.insert(1, "c".into(), pc);
-        assert_eq!(full.err(), Some(SessionError::Full { open: 2, idle_s: 0 }));
+        let full = sessions.insert(Some(1), "c".into(), pc);
+        assert!(
+            matches!(full.err(), Some(SessionError::Full { open: 2, idle_s: 0 })),
+            "refused when full"
+        );
         assert!(sessions.check_room().is_err());
         // b has a stream client: a ends when idle, b stays while watched.
         let watching = b.client();
@@ -284,9 +328,10 @@ mod tests {
     async fn removing_a_session_ends_its_streams() {
         let dir = tempfile::tempdir().unwrap();
         let path = small_file(dir.path());
-        let sessions = ReplaySessions::new(4, Duration::from_secs(60));
+        let sessions =
+            ReplaySessions::new(4, Duration::from_secs(60), crate::serve::replay_cells());
         let s = sessions
-            .insert(7, "a".into(), playback(&path).await)
+            .insert(Some(7), "a".into(), playback(&path).await)
             .unwrap();
         let waiter = {
             let s = s.clone();
@@ -294,7 +339,7 @@ mod tests {
         };
         tokio::time::sleep(Duration::from_millis(20)).await;
         assert!(!waiter.is_finished());
-        assert_eq!(sessions.remove(s.id).map(|r| r.recording_id), Some(7));
+        assert_eq!(sessions.remove(s.id).map(|r| r.recording_id), Some(Some(7)));
         tokio::time::timeout(Duration::from_secs(2), waiter)
             .await
             .expect("ended() resolves on remove")
