@@ -156,6 +156,15 @@ fn routes() -> Vec<Route> {
         ),
         command("DELETE", "/api/v1/replays/{id}", None, [400; 4], [400; 4]),
         public("/api/v1/replays/{id}/stream", 400),
+        // `tubedock replay`'s session: a live server has none (404 for every role).
+        command("GET", "/api/v1/replay", None, [404; 4], [404; 4]),
+        command(
+            "POST",
+            "/api/v1/replay",
+            Some(r#"{"action":"play"}"#),
+            [404; 4],
+            [404; 4],
+        ),
         command(
             "POST",
             "/api/v1/calibrations/{CAL}/activate",

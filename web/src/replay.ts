@@ -1,11 +1,12 @@
 // The replay bar: shown when the page watches a recording instead of a live cell — served by
-// `tubedock replay FILE` (control at /api/v1/replay), or a replay session opened from a running
-// server (POST /api/v1/recordings/{id}/replay; control at /api/v1/replays/{id}, whose document
-// carries the same status under `status`). It polls the control route's status
-// (position, playing, speed, the jobs in the file with their phases) and sends play, pause,
-// speed and seek to it; the stream itself is the ordinary one, so the 3-D scene and the panels
-// follow the file exactly as they follow a live cell. Times on the wire are milliseconds since
-// the Unix epoch (the file's log times).
+// `tubedock replay FILE` (its one session, control at /api/v1/replay), or a replay session
+// opened from a running server (POST /api/v1/recordings/{id}/replay; control at
+// /api/v1/replays/{id}). Every replay route answers the same document: the session and,
+// beside it, the playback status. The bar polls the control route's status (position,
+// playing, speed, the jobs in the file with their phases) and sends play, pause, speed and seek
+// to it; the stream itself is the ordinary one, so the 3-D scene and the panels follow the file
+// exactly as they follow a live cell. Times on the wire are milliseconds since the Unix epoch
+// (the file's log times).
 import { api } from './api';
 
 export interface ReplayEvent {
@@ -21,9 +22,19 @@ export interface ReplayJob {
   events: ReplayEvent[];
 }
 
-/** GET {control}: where playback is. `jobs` is null until the server has read the file's jobs. */
+/** GET {control}: the session and where playback is. `jobs` is null until the server has read
+ * the file's jobs. */
 export interface ReplayStatus {
+  session: number;
+  /** The recording played; null under `tubedock replay FILE`. */
+  recording: number | null;
+  opened_by: string;
+  clients: number;
+  control_url: string;
+  stream_url: string;
   file: string;
+  indexed_from: 'summary' | 'scan';
+  chunks: number;
   start_ms: number;
   end_ms: number;
   position_ms: number;
@@ -57,11 +68,9 @@ export function clock(ms: number): string {
   return `${m}:${(s - m * 60).toFixed(1).padStart(4, '0')}`;
 }
 
-/** The status in a control route's answer: the document itself (`tubedock replay`) or its
- * `status` field (a session). */
+/** A control route's answer, when it is a replay's document. */
 function statusOf(d: unknown): ReplayStatus | null {
-  const v = d as (ReplayStatus & { status?: ReplayStatus }) | null;
-  const s = v && typeof v.position_ms === 'number' ? v : v?.status;
+  const s = d as ReplayStatus | null;
   return s && typeof s.position_ms === 'number' ? s : null;
 }
 
@@ -120,7 +129,7 @@ export class ReplayBar {
   }
 
   private async poll(): Promise<boolean> {
-    const r = await api<ReplayStatus | { status: ReplayStatus }>('GET', this.control);
+    const r = await api<ReplayStatus>('GET', this.control);
     const s = r.ok ? statusOf(r.data) : null;
     if (!s) {
       this.error = `replay status: ${r.error?.message ?? 'not a replay'}${r.status ? ` (${r.status})` : ''}`;
@@ -141,7 +150,7 @@ export class ReplayBar {
   }
 
   async send(body: Record<string, unknown>): Promise<boolean> {
-    const r = await api<ReplayStatus | { status: ReplayStatus }>('POST', this.control, body);
+    const r = await api<ReplayStatus>('POST', this.control, body);
     const s = r.ok ? statusOf(r.data) : null;
     if (!s) {
       const text = `replay ${String(body.action)}: ${r.error?.message ?? 'failed'}${r.status ? ` (${r.status})` : ''}`;
