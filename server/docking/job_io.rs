@@ -12,7 +12,7 @@ use tokio::runtime::Handle;
 use super::Runtime;
 use super::journal::{JobWrite, Written};
 use super::procedure::{CellIo, Image, Stop};
-use crate::drivers::MotionOutcome;
+use crate::drivers::{DriverError, MotionOutcome};
 use crate::engine::collision::TrajectoryCheck;
 use crate::engine::geometry::TubesheetModel;
 use crate::engine::geometry::tubesheet::ModelChange;
@@ -22,6 +22,16 @@ use crate::store::{Store, models};
 
 /// How long a prompt waits for an answer before the job fails.
 pub const PROMPT_TIMEOUT: Duration = Duration::from_secs(30 * 60);
+
+/// How the arm ended a motion short of its end, as the driver said (the `move` job words its
+/// reason from it).
+#[derive(Debug, Clone, PartialEq)]
+pub enum MotionEnd {
+    /// Stopped part-way (e-stop, cancel or abort), at `joints`, `t_s` on the arm's clock.
+    Stopped { joints: Joints, t_s: f64 },
+    /// The arm refused the motion before it began.
+    Refused(DriverError),
+}
 
 pub struct JobIo {
     pub runtime: Arc<Runtime>,
@@ -34,6 +44,8 @@ pub struct JobIo {
     pub auto_accept: bool,
     /// Who answered the last prompt.
     pub answered_by: Option<String>,
+    /// How the last motion the arm was given ended, when it did not complete.
+    pub motion_end: Option<MotionEnd>,
     prompts: usize,
 }
 
@@ -55,6 +67,7 @@ impl JobIo {
             cancel,
             auto_accept,
             answered_by: None,
+            motion_end: None,
             prompts: 0,
         }
     }
@@ -113,6 +126,7 @@ impl CellIo for JobIo {
         match outcome {
             Ok(MotionOutcome::Completed { joints }) => Ok(joints),
             Ok(MotionOutcome::Stopped { joints, t_s }) => {
+                self.motion_end = Some(MotionEnd::Stopped { joints, t_s });
                 Err(self.stopped().unwrap_or_else(|| {
                     Stop::Device(format!(
                         "the arm stopped at {t_s:.2} s before the end of the motion, at {:?} deg",
@@ -120,7 +134,11 @@ impl CellIo for JobIo {
                     ))
                 }))
             }
-            Err(e) => Err(Stop::Device(format!("the arm refused the motion: {e}"))),
+            Err(e) => {
+                let stop = Stop::Device(format!("the arm refused the motion: {e}"));
+                self.motion_end = Some(MotionEnd::Refused(e));
+                Err(stop)
+            }
         }
     }
 

@@ -8,7 +8,8 @@
 //! - `move`: a guarded move to joint angles — `{"joints_deg":[6]}` or `{"joints_rad":[6]}`.
 //!   The path is timed within the arm's limits, checked for collision in the model
 //!   (continuous check, the report's "run the proposed motion in kinematic simulation"), the
-//!   verdict is published as a `trajectory` message, and only a free path is executed.
+//!   verdict is published as a `trajectory` message, and only a free path is executed: the
+//!   procedures' own guarded move ([`Procedure::move_to_joints`]), over the job's [`JobIo`].
 
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
@@ -18,18 +19,17 @@ use serde_json::{Value, json};
 use tokio::sync::mpsc;
 
 use super::Runtime;
-use crate::drivers::MotionOutcome;
-use crate::engine::collision::{CollisionScene, DEFAULT_TOLERANCE_M, TrajectoryCheck};
 use crate::engine::geometry::HoleId;
 use crate::engine::geometry::frames::rot_z;
 use crate::engine::geometry::poses::plate_for_site;
 use crate::engine::kinematics::Joints;
-use crate::engine::planning::trajectory::TimedTrajectory;
 use crate::store::{Store, calibrations, jobs};
 
-use super::job_io::JobIo;
+use super::job_io::{JobIo, MotionEnd};
 use super::journal::{JobWrite, Written};
-use super::procedure::{CalibrationReport, CameraCalibration, Failure, Procedure, Stop};
+use super::procedure::{
+    CalibrationReport, CameraCalibration, Failure, MoveRefusal, Procedure, SceneCache, Stop,
+};
 use std::collections::HashMap;
 
 /// The kinds this runner knows.
@@ -197,7 +197,8 @@ pub struct JobState {
     estop: Mutex<Option<String>>,
     /// Why the running job was aborted ([`Runtime::abort`]), with its id.
     abort: Mutex<Option<(i64, String)>>,
-    scene: Mutex<Option<(u64, Arc<CollisionScene>)>>,
+    /// The collision scene of the model's version, shared by every job's procedure.
+    scenes: Arc<SceneCache>,
     /// Open operator prompts: job id → where the answer goes.
     prompts: Mutex<HashMap<i64, std::sync::mpsc::Sender<(bool, String)>>>,
 }
@@ -211,7 +212,7 @@ impl JobState {
             current: Mutex::new(None),
             estop: Mutex::new(None),
             abort: Mutex::new(None),
-            scene: Mutex::new(None),
+            scenes: Arc::new(SceneCache::default()),
             prompts: Mutex::new(HashMap::new()),
         }
     }
@@ -320,26 +321,6 @@ impl Runtime {
                 None
             }
         }
-    }
-
-    /// The collision scene of the current model version (built once per version).
-    pub fn collision_scene(&self) -> Arc<CollisionScene> {
-        let model = self.model();
-        let mut cache = lock(&self.jobs.scene);
-        if let Some((v, scene)) = cache.as_ref()
-            && *v == model.version
-        {
-            return scene.clone();
-        }
-        let s = &self.cell.scenario;
-        let scene = Arc::new(CollisionScene::new(
-            &self.cell.arm,
-            &s.end_effector,
-            &s.environment,
-            &model,
-        ));
-        *cache = Some((model.version, scene.clone()));
-        scene
     }
 
     /// Runs queued jobs one at a time, for as long as the server runs.
@@ -519,7 +500,10 @@ impl Runtime {
         )
         .await;
         let outcome = match spec {
-            JobSpec::Move { joints_rad } => self.run_move(store, id, joints_rad, &cancel).await,
+            JobSpec::Move { joints_rad } => {
+                self.run_move(store, (id, &kind), joints_rad, cancel.clone())
+                    .await
+            }
             other => {
                 self.run_procedure(store, (id, &kind), other, cancel.clone())
                     .await
@@ -559,48 +543,41 @@ impl Runtime {
             )
             .await;
         self.stop_unrecorded(id, &written);
-        let me = self.clone();
-        let store2 = store.clone();
-        let handle = tokio::runtime::Handle::current();
-        let auto = matches!(spec, JobSpec::Calibrate { auto_accept: true });
-        let kind_s = kind.to_string();
-        let joined = tokio::task::spawn_blocking(move || {
-            let mut io = JobIo::new(
-                me.clone(),
-                store2.clone(),
-                handle,
-                (id, &kind_s),
+        let auto_accept = matches!(spec, JobSpec::Calibrate { auto_accept: true });
+        let joined = self
+            .on_job_io(
+                store,
+                (id, kind),
                 cancel,
-                auto,
-            );
-            let s = &me.cell.scenario;
-            let mut p = Procedure::new(s, &me.cell.arm, me.model(), camera, &mut io);
-            let result: Result<Value, Failure> = match spec {
-                JobSpec::Autodock { site } => p
-                    .autodock(site)
-                    .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
-                JobSpec::Dock { site } => p
-                    .dock(site)
-                    .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
-                JobSpec::Undock => p.undock().map(|q| json!({"joints_rad": q})),
-                JobSpec::Calibrate { .. } => {
-                    let r = p.calibrate();
-                    drop(p);
-                    let accepted_by = io.answered_by.clone();
-                    r.and_then(|r| {
-                        me.store_calibration(&store2, id, &r, accepted_by.as_deref())
-                            .map_err(|e| Failure::Abort {
-                                phase: "calibration".into(),
-                                reason: format!("could not store the calibration: {e}"),
+                auto_accept,
+                move |me, store, io| {
+                    let mut p = me.procedure(camera, io);
+                    let result: Result<Value, Failure> = match spec {
+                        JobSpec::Autodock { site } => p
+                            .autodock(site)
+                            .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
+                        JobSpec::Dock { site } => p
+                            .dock(site)
+                            .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
+                        JobSpec::Undock => p.undock().map(|q| json!({"joints_rad": q})),
+                        JobSpec::Calibrate { .. } => {
+                            let r = p.calibrate();
+                            drop(p);
+                            let accepted_by = io.answered_by.clone();
+                            r.and_then(|r| {
+                                me.store_calibration(store, id, &r, accepted_by.as_deref())
+                                    .map_err(|e| Failure::Abort {
+                                        phase: "calibration".into(),
+                                        reason: format!("could not store the calibration: {e}"),
+                                    })
                             })
-                    })
-                }
-                JobSpec::Move { .. } => Ok(Value::Null),
-            };
-            result
-        })
-        .await
-        .map_err(|e| crate::store::StoreError::Worker(e.to_string()))?;
+                        }
+                        JobSpec::Move { .. } => Ok(Value::Null),
+                    };
+                    result
+                },
+            )
+            .await?;
         if self.hardware.arm.state().moving {
             self.hardware.arm.stop();
         }
@@ -723,123 +700,142 @@ impl Runtime {
         Ok(json!({"calibration_id": id, "params": params, "residuals": residuals}))
     }
 
-    /// A guarded move. `Ok(Err((state, reason)))` is a job that ended without success.
-    async fn run_move(
-        &self,
+    /// Runs `f` on a blocking thread (the procedures are synchronous) with the job's
+    /// [`JobIo`].
+    async fn on_job_io<R: Send + 'static>(
+        self: &Arc<Self>,
         store: &Store,
-        id: i64,
-        target: Joints,
-        cancel: &AtomicBool,
-    ) -> Result<Result<Value, (&'static str, String)>, crate::store::StoreError> {
-        let start = self.hardware.arm.state().joints;
-        let (v, a) = self.hardware.arm.limits();
-        let trajectory = match TimedTrajectory::new(&[start, target], &v, &a) {
-            Ok(t) => t,
-            Err(e) => return Ok(Err(("failed", format!("cannot time the move: {e}")))),
-        };
-        let scene = self.collision_scene();
-        let path = trajectory.waypoints.clone();
-        let times = trajectory.times_s.clone();
-        let check = tokio::task::spawn_blocking(move || {
-            scene.check_trajectory(&path, Some(&times), DEFAULT_TOLERANCE_M)
+        (id, kind): (i64, &str),
+        cancel: Arc<AtomicBool>,
+        auto_accept: bool,
+        f: impl FnOnce(&Arc<Runtime>, &Store, &mut JobIo) -> R + Send + 'static,
+    ) -> Result<R, crate::store::StoreError> {
+        let me = self.clone();
+        let store = store.clone();
+        let handle = tokio::runtime::Handle::current();
+        let kind = kind.to_string();
+        tokio::task::spawn_blocking(move || {
+            let mut io = JobIo::new(
+                me.clone(),
+                store.clone(),
+                handle,
+                (id, &kind),
+                cancel,
+                auto_accept,
+            );
+            f(&me, &store, &mut io)
         })
         .await
-        .map_err(|e| crate::store::StoreError::Worker(e.to_string()))?;
-        let check = match check {
-            Ok(c) => c,
-            Err(e) => {
-                return Ok(Err((
-                    "failed",
-                    format!("the collision check could not be computed: {e}"),
-                )));
-            }
+        .map_err(|e| crate::store::StoreError::Worker(e.to_string()))
+    }
+
+    /// A procedure over the job's I/O, on the current model, sharing the cell's collision
+    /// scenes.
+    fn procedure<'a>(
+        &'a self,
+        camera: CameraCalibration,
+        io: &'a mut JobIo,
+    ) -> Procedure<'a, JobIo> {
+        Procedure::new(
+            &self.cell.scenario,
+            &self.cell.arm,
+            self.model(),
+            camera,
+            io,
+        )
+        .with_scenes(self.jobs.scenes.clone())
+    }
+
+    /// The `move` job: the procedures' guarded move ([`Procedure::move_to_joints`]).
+    /// `Ok(Err((state, reason)))` is a job that ended without success.
+    async fn run_move(
+        self: &Arc<Self>,
+        store: &Store,
+        (id, kind): (i64, &str),
+        target: Joints,
+        cancel: Arc<AtomicBool>,
+    ) -> Result<Result<Value, (&'static str, String)>, crate::store::StoreError> {
+        let camera = self.camera();
+        let flag = cancel.clone();
+        let (moved, motion_end) = self
+            .on_job_io(store, (id, kind), cancel, false, move |me, _, io| {
+                let moved = me.procedure(camera, io).move_to_joints(target);
+                (moved, io.motion_end.take())
+            })
+            .await?;
+        Ok(self.move_outcome(id, moved, motion_end, &flag))
+    }
+
+    /// The `move` job's result, or its final state and reason: worded from how the arm ended
+    /// the motion ([`MotionEnd`]) and who stopped it (e-stop, the lease's abort, a cancel).
+    fn move_outcome(
+        &self,
+        id: i64,
+        moved: Result<Joints, Failure>,
+        motion_end: Option<MotionEnd>,
+        cancel: &AtomicBool,
+    ) -> Result<Value, (&'static str, String)> {
+        let failure = match moved {
+            Ok(joints) => return Ok(json!({"joints_rad": joints})),
+            Err(f) => f,
         };
-        self.hub.publish(
-            json!({"type": "trajectory", "job_id": id, "joints_rad": trajectory.waypoints,
-            "times_s": trajectory.times_s, "check": check}),
-        );
-        if let TrajectoryCheck::Collision { collision, t, .. } = &check {
-            let reason = format!(
-                "collision check failed: {} would touch {} at t = {:.2} s (depth {:.1} mm); the arm did not move",
-                collision.link,
-                collision.obstacle,
-                t,
-                collision.depth_m * 1e3
-            );
-            self.event(
-                store,
-                (id, "move"),
-                "running",
-                "check",
-                reason.clone(),
-                json!({"check": check, "progress": 0.1}),
-            )
-            .await;
-            return Ok(Err(("failed", reason)));
-        }
-        self.event(
-            store,
-            (id, "move"),
-            "running",
-            "check",
-            "collision check passed".into(),
-            json!({"check": check, "progress": 0.1}),
-        )
-        .await;
-        self.event(
-            store,
-            (id, "move"),
-            "running",
-            "motion",
-            format!("moving for {:.2} s", trajectory.duration_s()),
-            json!({"duration_s": trajectory.duration_s(), "progress": 0.2}),
-        )
-        .await;
-        let outcome = self.hardware.arm.follow(trajectory).await;
-        match outcome {
-            Ok(MotionOutcome::Completed { joints }) => Ok(Ok(json!({"joints_rad": joints}))),
-            Ok(MotionOutcome::Stopped { joints, t_s }) => {
+        match (failure, motion_end) {
+            (
+                Failure::Refused {
+                    refusal: MoveRefusal::Untimed(e),
+                    ..
+                },
+                _,
+            ) => Err(("failed", format!("cannot time the move: {e}"))),
+            (Failure::Refused { refusal, .. }, _) => Err(("failed", refusal.to_string())),
+            (_, Some(MotionEnd::Stopped { joints, t_s })) => {
+                let deg = joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0);
                 if let Some(who) = self.estopped_by() {
-                    Ok(Err((
+                    Err((
                         "failed",
                         format!(
-                            "stopped by e-stop ({who}) at {:.2} s; the arm is stopped at {:?}",
-                            t_s,
-                            joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
+                            "stopped by e-stop ({who}) at {t_s:.2} s; the arm is stopped at {deg:?}"
                         ),
-                    )))
+                    ))
                 } else if let Some(reason) = self.take_abort(id) {
                     self.hardware.arm.reset_stop();
-                    Ok(Err((
+                    Err((
                         "failed",
-                        format!(
-                            "{reason}; the arm stopped at {:.2} s at {:?} deg",
-                            t_s,
-                            joints.map(|q| (q.to_degrees() * 100.0).round() / 100.0)
-                        ),
-                    )))
+                        format!("{reason}; the arm stopped at {t_s:.2} s at {deg:?} deg"),
+                    ))
                 } else if cancel.load(Ordering::SeqCst) {
                     self.hardware.arm.reset_stop();
-                    Ok(Err((
+                    Err((
                         "cancelled",
                         "cancelled; the arm stopped where it was".to_string(),
-                    )))
+                    ))
                 } else {
-                    Ok(Err((
+                    Err((
                         "failed",
                         "the arm stopped before the end of the move".to_string(),
-                    )))
+                    ))
                 }
             }
             // Stopped before the motion began (a cancel or abort during the check).
-            Err(_) if self.estopped_by().is_none() && cancel.load(Ordering::SeqCst) => {
+            _ if self.estopped_by().is_none() && cancel.load(Ordering::SeqCst) => {
                 self.hardware.arm.reset_stop();
-                Ok(Err(match self.take_abort(id) {
+                Err(match self.take_abort(id) {
                     Some(reason) => ("failed", format!("{reason}; the arm did not move")),
                     None => ("cancelled", "cancelled before the arm moved".to_string()),
-                }))
+                })
             }
-            Err(e) => Ok(Err(("failed", format!("the arm refused the move: {e}")))),
+            (_, Some(MotionEnd::Refused(e))) => {
+                Err(("failed", format!("the arm refused the move: {e}")))
+            }
+            // The e-stop latched while the move was checked: it never reached the arm.
+            (Failure::Stopped(Stop::Estop(_)), None) => Err((
+                "failed",
+                format!(
+                    "stopped by e-stop ({}) before the arm moved",
+                    self.estopped_by().unwrap_or_default()
+                ),
+            )),
+            (f, None) => Err(("failed", f.reason())),
         }
     }
 }
