@@ -31,7 +31,7 @@ pub struct Runtime {
     /// plain value the simulator built at start-up.
     pub truth: Option<TruthOverlay>,
     /// The job queue, the job running now, the e-stop latch, the collision scene cache.
-    pub jobs: jobs::JobState,
+    pub jobs: jobs::JobControl,
     /// The active camera calibration.
     pub camera: RwLock<procedure::CameraCalibration>,
     /// Why the server is degraded, if it is (`health::Health::set` / `clear`).
@@ -66,7 +66,7 @@ impl Runtime {
             hub,
             model: RwLock::new(model),
             truth,
-            jobs: jobs::JobState::new(),
+            jobs: jobs::JobControl::new(),
             camera: RwLock::new(camera),
             journal: Arc::new(journal::JobJournal::new(health.clone())),
             health,

@@ -1,333 +1,25 @@
-//! The job runner: jobs are persisted (`jobs`, `job_events`), queued, and run one at a time
-//! (every job kind here moves the arm). Each step is an event, written to the store and
-//! published on the hub at once. Cancel stops the arm at the next control step (the moves
-//! here have no pegs in holes, so anywhere on the path is a safe point); e-stop stops it now,
-//! fails the running job, and latches until an operator resets it.
-//!
-//! Job kinds (params are validated at submission, so nothing half-applied is ever queued):
-//! - `move`: a guarded move to joint angles — `{"joints_deg":[6]}` or `{"joints_rad":[6]}`.
-//!   The path is timed within the arm's limits, checked for collision in the model
-//!   (continuous check, the report's "run the proposed motion in kinematic simulation"), the
-//!   verdict is published as a `trajectory` message, and only a free path is executed: the
-//!   procedures' own guarded move ([`Procedure::move_to_joints`]), over the job's [`JobIo`].
+//! The job runner: the queue run one job at a time, each step written (through the journal)
+//! and published; the `move` job and the docking procedures run on a blocking thread over the
+//! job's [`JobIo`], and each ends with its state and reason in one write.
 
+use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{Arc, Mutex};
 
-use serde::Deserialize;
 use serde_json::{Value, json};
-use tokio::sync::mpsc;
 
-use super::Runtime;
-use crate::engine::geometry::HoleId;
-use crate::engine::geometry::frames::rot_z;
-use crate::engine::geometry::poses::plate_for_site;
+use super::runtime::lock;
+use super::spec::{JobSpec, validate};
+use crate::docking::Runtime;
+use crate::docking::job_io::{JobIo, MotionEnd};
+use crate::docking::journal::{JobWrite, Written};
+use crate::docking::procedure::{
+    CalibrationReport, CameraCalibration, Failure, MoveRefusal, Procedure, Stop,
+};
 use crate::engine::kinematics::Joints;
-use crate::protocol::{self, Estop, Event, JobEvent};
+use crate::protocol::{self, JobEvent};
 use crate::store::{Store, calibrations, jobs};
 
-use super::job_io::{JobIo, MotionEnd};
-use super::journal::{JobWrite, Written};
-use super::procedure::{
-    CalibrationReport, CameraCalibration, Failure, MoveRefusal, Procedure, SceneCache, Stop,
-};
-use std::collections::HashMap;
-
-/// The kinds this runner knows.
-pub const KINDS: &[&str] = &["move", "autodock", "dock", "undock", "calibrate"];
-
-/// A validated job.
-#[derive(Debug, Clone, PartialEq)]
-pub enum JobSpec {
-    Move { joints_rad: Joints },
-    Autodock { site: [HoleId; 4] },
-    Dock { site: [HoleId; 4] },
-    Undock,
-    Calibrate { auto_accept: bool },
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct SiteParams {
-    /// Four holes `[row, col]`, peg 1..4.
-    site: Option<Vec<[u16; 2]>>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CalibrateParams {
-    #[serde(default)]
-    auto_accept: bool,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct NoParams {}
-
-/// A docking site from the params, or the scenario's default: four holes on the sheet whose
-/// nominal centres the plate's pegs fit within 1 mm.
-fn site_from(runtime: &Runtime, params: &Value) -> Result<[HoleId; 4], String> {
-    let p: SiteParams = if params.is_null() {
-        SiteParams { site: None }
-    } else {
-        serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?
-    };
-    let s = &runtime.cell.scenario;
-    let Some(v) = p.site else {
-        return Ok(s.docking.site);
-    };
-    if v.len() != 4 {
-        return Err(format!(
-            "params.site: needs 4 holes [row, col], got {}",
-            v.len()
-        ));
-    }
-    let site = [
-        HoleId::new(v[0][0], v[0][1]),
-        HoleId::new(v[1][0], v[1][1]),
-        HoleId::new(v[2][0], v[2][1]),
-        HoleId::new(v[3][0], v[3][1]),
-    ];
-    for (i, h) in site.iter().enumerate() {
-        if !s.grid.contains(*h) {
-            return Err(format!("params.site[{i}]: {h} is not on the sheet"));
-        }
-    }
-    let nominal = s.nominal_model();
-    let ee = &s.end_effector;
-    let (x, y, yaw) =
-        plate_for_site(&nominal, ee, &site).ok_or("params.site: a hole is not on the sheet")?;
-    for (i, h) in site.iter().enumerate() {
-        let peg = ee.pegs[i];
-        let r = rot_z(yaw) * nalgebra::Vector3::new(peg.x, peg.y, 0.0);
-        let c = nominal
-            .hole_center_in_tubesheet(*h)
-            .ok_or("params.site: hole")?;
-        let miss = ((x + r.x - c.x).powi(2) + (y + r.y - c.y).powi(2)).sqrt();
-        if miss > 1e-3 {
-            return Err(format!(
-                "params.site: the holes do not match the pegs' pattern (peg {} misses {h} by {:.1} mm)",
-                i + 1,
-                miss * 1e3
-            ));
-        }
-    }
-    Ok(site)
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MoveParams {
-    joints_deg: Option<Vec<f64>>,
-    joints_rad: Option<Vec<f64>>,
-}
-
-/// Checks a submission: the kind is known and its params are complete and in range. The error
-/// names the field.
-pub fn validate(runtime: &Runtime, kind: &str, params: &Value) -> Result<JobSpec, String> {
-    match kind {
-        "move" => {
-            let p: MoveParams =
-                serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?;
-            let (values, field, to_rad) = match (&p.joints_deg, &p.joints_rad) {
-                (Some(v), None) => (v, "params.joints_deg", true),
-                (None, Some(v)) => (v, "params.joints_rad", false),
-                _ => {
-                    return Err(
-                        "params: give exactly one of joints_deg or joints_rad (6 values)".into(),
-                    );
-                }
-            };
-            if values.len() != 6 {
-                return Err(format!("{field}: needs 6 values, got {}", values.len()));
-            }
-            let mut q = [0.0; 6];
-            for (j, joint) in runtime.cell.arm.joints().iter().enumerate() {
-                let v = values[j];
-                if !v.is_finite() {
-                    return Err(format!("{field}[{j}] ({}) is not a number", joint.name));
-                }
-                q[j] = if to_rad { v.to_radians() } else { v };
-                if q[j] < joint.lower_rad || q[j] > joint.upper_rad {
-                    return Err(format!(
-                        "{field}[{j}]: {} = {v} is past its limits {:.1}..{:.1} deg",
-                        joint.name,
-                        joint.lower_rad.to_degrees(),
-                        joint.upper_rad.to_degrees()
-                    ));
-                }
-            }
-            Ok(JobSpec::Move { joints_rad: q })
-        }
-        "autodock" => Ok(JobSpec::Autodock {
-            site: site_from(runtime, params)?,
-        }),
-        "dock" => Ok(JobSpec::Dock {
-            site: site_from(runtime, params)?,
-        }),
-        "undock" => {
-            if !params.is_null() {
-                serde_json::from_value::<NoParams>(params.clone())
-                    .map_err(|e| format!("params: {e}"))?;
-            }
-            Ok(JobSpec::Undock)
-        }
-        "calibrate" => {
-            let p: CalibrateParams = if params.is_null() {
-                CalibrateParams { auto_accept: false }
-            } else {
-                serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?
-            };
-            Ok(JobSpec::Calibrate {
-                auto_accept: p.auto_accept,
-            })
-        }
-        other => Err(format!(
-            "kind: unknown job kind {other:?} (known: {})",
-            KINDS.join(", ")
-        )),
-    }
-}
-
-/// What the runner keeps between jobs.
-pub struct JobState {
-    tx: mpsc::UnboundedSender<i64>,
-    rx: Mutex<Option<mpsc::UnboundedReceiver<i64>>>,
-    current: Mutex<Option<(i64, Arc<AtomicBool>)>>,
-    /// Who pressed e-stop, while it is latched.
-    estop: Mutex<Option<String>>,
-    /// Why the running job was aborted ([`Runtime::abort`]), with its id.
-    abort: Mutex<Option<(i64, String)>>,
-    /// The collision scene of the model's version, shared by every job's procedure.
-    scenes: Arc<SceneCache>,
-    /// Open operator prompts: job id → where the answer goes.
-    prompts: Mutex<HashMap<i64, std::sync::mpsc::Sender<(bool, String)>>>,
-}
-
-impl JobState {
-    pub fn new() -> JobState {
-        let (tx, rx) = mpsc::unbounded_channel();
-        JobState {
-            tx,
-            rx: Mutex::new(Some(rx)),
-            current: Mutex::new(None),
-            estop: Mutex::new(None),
-            abort: Mutex::new(None),
-            scenes: Arc::new(SceneCache::default()),
-            prompts: Mutex::new(HashMap::new()),
-        }
-    }
-}
-
-impl Default for JobState {
-    fn default() -> Self {
-        JobState::new()
-    }
-}
-
-fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
-    m.lock().unwrap_or_else(|p| p.into_inner())
-}
-
 impl Runtime {
-    /// Queues a stored job.
-    pub fn enqueue(&self, id: i64) {
-        let _ = self.jobs.tx.send(id);
-    }
-
-    /// The id of the job running now.
-    pub fn current_job(&self) -> Option<i64> {
-        lock(&self.jobs.current).as_ref().map(|(id, _)| *id)
-    }
-
-    /// Who latched the e-stop, if it is latched.
-    pub fn estopped_by(&self) -> Option<String> {
-        lock(&self.jobs.estop).clone()
-    }
-
-    /// E-stop: the arm stops now, the running job fails with the reason, and the latch holds
-    /// until [`Runtime::reset_estop`].
-    pub fn estop(&self, who: &str) {
-        *lock(&self.jobs.estop) = Some(who.to_string());
-        self.hardware.arm.stop();
-        self.hub.publish(Event::Estop(Estop {
-            latched: true,
-            by: who.to_string(),
-        }));
-    }
-
-    /// Clears the e-stop latch so that motion is accepted again.
-    pub fn reset_estop(&self, who: &str) -> bool {
-        let was = lock(&self.jobs.estop).take().is_some();
-        self.hardware.arm.reset_stop();
-        self.hub.publish(Event::Estop(Estop {
-            latched: false,
-            by: who.to_string(),
-        }));
-        was
-    }
-
-    /// Asks a job to stop: a queued job is cancelled when its turn comes, a running one stops
-    /// the arm at the next control step. Returns whether the job was running.
-    pub fn cancel(&self, id: i64) -> bool {
-        if let Some((running, flag)) = lock(&self.jobs.current).as_ref()
-            && *running == id
-        {
-            flag.store(true, Ordering::SeqCst);
-            self.hardware.arm.stop();
-            return true;
-        }
-        false
-    }
-
-    /// Opens a prompt for a job; the answer arrives on the receiver.
-    pub fn open_prompt(&self, id: i64) -> std::sync::mpsc::Receiver<(bool, String)> {
-        let (tx, rx) = std::sync::mpsc::channel();
-        lock(&self.jobs.prompts).insert(id, tx);
-        rx
-    }
-
-    /// Closes a job's prompt.
-    pub fn close_prompt(&self, id: i64) {
-        lock(&self.jobs.prompts).remove(&id);
-    }
-
-    /// Answers a job's open prompt as `who`; `false` when the job has none.
-    pub fn answer_prompt(&self, id: i64, accept: bool, who: &str) -> bool {
-        match lock(&self.jobs.prompts).remove(&id) {
-            Some(tx) => tx.send((accept, who.to_string())).is_ok(),
-            None => false,
-        }
-    }
-
-    /// Stops job `id` if it is the one running and fails it with `reason`: like a cancel (the
-    /// arm stops at the next control step, no latch), but the job ends `failed`. Returns
-    /// whether it was running. The API's control lease uses it when motion loses its operator.
-    pub fn abort(&self, id: i64, reason: String) -> bool {
-        let current = lock(&self.jobs.current);
-        if let Some((running, flag)) = current.as_ref()
-            && *running == id
-        {
-            *lock(&self.jobs.abort) = Some((id, reason));
-            flag.store(true, Ordering::SeqCst);
-            self.hardware.arm.stop();
-            return true;
-        }
-        false
-    }
-
-    /// The abort reason recorded for job `id`, taken.
-    fn take_abort(&self, id: i64) -> Option<String> {
-        let mut abort = lock(&self.jobs.abort);
-        match abort.take() {
-            Some((job, reason)) if job == id => Some(reason),
-            other => {
-                *abort = other;
-                None
-            }
-        }
-    }
-
     /// Runs queued jobs one at a time, for as long as the server runs.
     pub fn spawn_job_runner(self: &Arc<Self>, store: Store) -> tokio::task::JoinHandle<()> {
         let me = self.clone();
@@ -606,39 +298,6 @@ impl Runtime {
         })
     }
 
-    /// The active camera calibration (the scenario's nominal camera before any).
-    pub fn camera(&self) -> CameraCalibration {
-        self.camera
-            .read()
-            .map(|c| c.clone())
-            .unwrap_or_else(|p| p.into_inner().clone())
-    }
-
-    /// Switches the cell to a calibration.
-    pub fn set_camera(&self, camera: CameraCalibration) {
-        *self.camera.write().unwrap_or_else(|p| p.into_inner()) = camera;
-    }
-
-    /// Loads the active calibration from the store (the nominal camera when there is none).
-    pub fn restore_camera(&self, store: &Store) -> Result<Option<i64>, crate::store::StoreError> {
-        let Some(row) = store.with_conn(calibrations::active)? else {
-            return Ok(None);
-        };
-        match CameraCalibration::from_stored(row.id, &row.params) {
-            Some(c) => {
-                self.set_camera(c);
-                Ok(Some(row.id))
-            }
-            None => {
-                tracing::warn!(
-                    id = row.id,
-                    "the active calibration does not read back; using the nominal camera"
-                );
-                Ok(None)
-            }
-        }
-    }
-
     /// Stores an accepted calibration as the active one and switches to it (audited).
     fn store_calibration(
         &self,
@@ -648,7 +307,7 @@ impl Runtime {
         accepted_by: Option<&str>,
     ) -> Result<Value, crate::store::StoreError> {
         let params = json!({"intrinsics": r.camera.intrinsics,
-            "flange_from_camera": super::procedure::iso_json(&r.camera.flange_from_camera)});
+            "flange_from_camera": crate::docking::procedure::iso_json(&r.camera.flange_from_camera)});
         let covariance = r.camera.flange_from_camera_covariance.map(|m| {
             json!(
                 m.row_iter()
