@@ -9,7 +9,8 @@
 //!   The path is timed within the arm's limits, checked for collision in the model
 //!   (continuous check, the report's "run the proposed motion in kinematic simulation"), the
 //!   verdict is published as a `trajectory` message, and only a free path is executed: the
-//!   procedures' own guarded move ([`Procedure::move_to_joints`]), over the job's [`JobIo`].
+//!   procedures' own guarded move ([`Procedure::move_to_joints`](crate::docking::procedure::Procedure::move_to_joints)),
+//!   over the job's [`JobIo`](crate::docking::job_io::JobIo).
 //!
 //! Its parts: [`spec`] validates a submission into a [`JobSpec`]; [`runner`] runs the queue
 //! (one job at a time, each step written and published, the docking procedures on a blocking
