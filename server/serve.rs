@@ -345,7 +345,13 @@ fn db_folder(db: &std::path::Path) -> std::path::PathBuf {
 /// Loads the scenario and starts the simulated cell (the only hardware for now).
 fn start_cell(config: &ServeConfig) -> anyhow::Result<std::sync::Arc<Runtime>> {
     let cell = load_cell(config.scenario.as_deref())?;
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, config.seed, None)?;
+    let world = TrueWorld::draw(
+        cell.scenario.clone(),
+        &cell.truth,
+        &cell.arm,
+        config.seed,
+        None,
+    )?;
     let home = cell.scenario.arm.home_rad;
     let sim = SimCell::new(
         world,

@@ -11,13 +11,13 @@ use tubedock::sim::world::TrueWorld;
 
 fn world(seed: u64) -> (tubedock::setup::Cell, TrueWorld) {
     let cell = load_cell(None).unwrap();
-    let w = TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, None).unwrap();
+    let w = TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, seed, None).unwrap();
     (cell, w)
 }
 
 #[test]
 fn same_seed_same_world_different_seed_different_world() {
-    let (_, a) = world(7);
+    let (cell, a) = world(7);
     let (_, b) = world(7);
     let (_, c) = world(8);
     assert_eq!(a.height_m, b.height_m);
@@ -26,8 +26,8 @@ fn same_seed_same_world_different_seed_different_world() {
     assert_ne!(a.height_m, c.height_m);
     // Deviations stay within the scenario's bounds.
     let s = &a.scenario;
-    assert!((a.height_m - s.nominal_height_m).abs() <= s.truth.height_dev_mm * 1e-3);
-    assert!(a.roll_rad.abs() <= s.truth.attitude_dev_deg.to_radians());
+    assert!((a.height_m - s.nominal_height_m).abs() <= cell.truth.height_dev_mm * 1e-3);
+    assert!(a.roll_rad.abs() <= cell.truth.attitude_dev_deg.to_radians());
     for h in &a.holes {
         let n = s
             .grid

@@ -215,7 +215,13 @@ pub fn render(args: RenderArgs) -> anyhow::Result<()> {
                 .with_context(|| format!("the arm cannot reach the camera pose under {hole}"))?
         }
     };
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, args.seed, None)?;
+    let world = TrueWorld::draw(
+        cell.scenario.clone(),
+        &cell.truth,
+        &cell.arm,
+        args.seed,
+        None,
+    )?;
     let renderer = CameraRenderer::new(
         world.holes.clone(),
         world.face,

@@ -1159,7 +1159,14 @@ mod tests {
     }
 
     fn flat_world(cell: &Cell, seed: u64) -> TrueWorld {
-        TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, Some(0.0)).unwrap()
+        TrueWorld::draw(
+            cell.scenario.clone(),
+            &cell.truth,
+            &cell.arm,
+            seed,
+            Some(0.0),
+        )
+        .unwrap()
     }
 
     fn phase(cell: &Cell, config: RangeConfig) -> RangePhase {

@@ -128,7 +128,8 @@ pub fn bench_record(args: BenchRecordArgs) -> anyhow::Result<Value> {
         anyhow::bail!("--seconds must be at least 1 and the rates positive");
     }
     let cell = crate::setup::load_cell(None)?;
-    let world = crate::sim::world::TrueWorld::draw(cell.scenario.clone(), &cell.arm, 1, None)?;
+    let world =
+        crate::sim::world::TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, 1, None)?;
     let home = cell.scenario.arm.home_rad;
     let sim = SimCell::new(world, home, SimClock::RealTime { speed: 1.0 })
         .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;

@@ -581,7 +581,13 @@ fn replay_cell(
         .and_then(|s| s.parse().ok())
         .unwrap_or(1);
     let cell = crate::setup::load_cell(scenario.as_deref())?;
-    let world = crate::sim::world::TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, None)?;
+    let world = crate::sim::world::TrueWorld::draw(
+        cell.scenario.clone(),
+        &cell.truth,
+        &cell.arm,
+        seed,
+        None,
+    )?;
     let home = start_joints(metadata, &cell.scenario.arm.home_rad);
     let sim = SimCell::new(world, home, SimClock::RealTime { speed: 1.0 })
         .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;

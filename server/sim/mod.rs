@@ -1,8 +1,10 @@
 //! The simulator: the ground truth that stands in for the plant — a true world drawn from the
-//! scenario by seeded deviations ([`world`]), the simulated camera ([`render`]) and range
-//! triad ([`triad`]). It stays separate from the model the engine sees; the drivers in
-//! `crate::drivers::sim` put it behind the hardware traits.
+//! scenario by seeded deviations ([`world`]) within the bounds of the scenario file's
+//! `[truth]` table ([`truth`]), the simulated camera ([`render`]) and range triad ([`triad`]).
+//! It stays separate from the model the engine sees; the drivers in `crate::drivers::sim` put
+//! it behind the hardware traits.
 
 pub mod render;
 pub mod triad;
+pub mod truth;
 pub mod world;

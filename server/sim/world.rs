@@ -1,4 +1,5 @@
-//! The ground truth: a true world drawn from the scenario's nominal one by seeded deviations.
+//! The ground truth: a true world drawn from the scenario's nominal one by seeded deviations,
+//! each within its bound in the simulator's [`TruthSpec`].
 //!
 //! The truth is what the plant really is — the sheet's true height and attitude, its bow (a
 //! curved face, not a plane), every hole's true position, status and frayed rim, the camera's
@@ -24,6 +25,7 @@ use crate::engine::geometry::{HoleId, HoleStatus, Scenario};
 use crate::engine::kinematics::{ArmModel, Joints};
 
 use super::render::{self, Fray, Lighting, TrueFace, TrueHole};
+use super::truth::TruthSpec;
 
 /// Why a true world could not be drawn.
 #[derive(Debug, Clone, PartialEq, thiserror::Error)]
@@ -77,16 +79,18 @@ pub fn model_status(s: render::HoleStatus) -> HoleStatus {
 }
 
 impl TrueWorld {
-    /// Draws a true world around the scenario's nominal one. `bow_deg` overrides the scenario's
-    /// bow when given. The same seed gives the same world, bit for bit.
+    /// Draws a true world around the scenario's nominal one, each deviation within its bound
+    /// in `truth`. `bow_deg` overrides the truth's bow when given. The same seed gives the same
+    /// world, bit for bit.
     pub fn draw(
         scenario: Arc<Scenario>,
+        truth: &TruthSpec,
         nominal_arm: &ArmModel,
         seed: u64,
         bow_deg: Option<f64>,
     ) -> Result<TrueWorld, WorldError> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x7475_6265_646f_636b);
-        let t = &scenario.truth;
+        let t = truth;
         let mm = 1e-3;
         let height_m = scenario.nominal_height_m + uniform(&mut rng, t.height_dev_mm * mm);
         let roll_rad = uniform(&mut rng, t.attitude_dev_deg.to_radians());

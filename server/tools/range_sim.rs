@@ -219,7 +219,8 @@ pub fn run_sim_trial(
     split: bool,
 ) -> Result<SimTrial, String> {
     let s = &cell.scenario;
-    let world = TrueWorld::draw(s.clone(), &cell.arm, seed, bow_deg).map_err(|e| e.to_string())?;
+    let world = TrueWorld::draw(s.clone(), &cell.truth, &cell.arm, seed, bow_deg)
+        .map_err(|e| e.to_string())?;
     let site = s.docking.site;
     let (th, tr, tp) = world
         .local_plane_at_site(&site)
@@ -585,7 +586,8 @@ mod tests {
     #[test]
     fn true_calibration_errors_rebuild_the_true_arm() {
         let cell = load_cell(None).unwrap();
-        let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, 4, Some(0.0)).unwrap();
+        let world =
+            TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, 4, Some(0.0)).unwrap();
         let c = true_calibration_errors(&world, &cell.arm);
         let zeros: [f64; JOINT_COUNT] = c.as_slice()[..JOINT_COUNT].try_into().unwrap();
         let rebuilt = cell

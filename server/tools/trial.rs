@@ -302,7 +302,7 @@ fn judge(world: &TrueWorld, physical: &Joints) -> Result<(f64, f64), String> {
 /// Runs one trial on the world drawn from `seed`.
 pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRun, String> {
     let s: &Scenario = &cell.scenario;
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, bow_deg)
+    let world = TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, seed, bow_deg)
         .map_err(|e| e.to_string())?;
     let mut io = TrialIo::new(&world, seed)?;
     let mut run = TrialRun::default();
@@ -511,7 +511,7 @@ pub fn bench_trial(
         "collisions": collisions,
         "abort_examples": examples,
         "threads": threads,
-        "bow_deg": bow_deg.unwrap_or(cell.scenario.truth.bow_deg),
+        "bow_deg": bow_deg.unwrap_or(cell.truth.bow_deg),
         "seed": seed,
     }))
 }
@@ -548,7 +548,8 @@ mod tests {
     fn dock_catches_a_drifted_hole_and_aborts() {
         let cell = crate::setup::load_cell(None).unwrap();
         let s = &cell.scenario;
-        let mut world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, 3, None).unwrap();
+        let mut world =
+            TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, 3, None).unwrap();
         let (camera, model) = {
             let mut io = TrialIo::new(&world, 3).unwrap();
             let camera = {

@@ -52,6 +52,7 @@ pub fn bench_vision_sim(cell: &Cell, images: usize, seed: u64) -> Result<Value, 
     for i in 0..images {
         let world = TrueWorld::draw(
             cell.scenario.clone(),
+            &cell.truth,
             &cell.arm,
             seed.wrapping_mul(1_000_003) + i as u64,
             None,

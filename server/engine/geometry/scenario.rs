@@ -1,11 +1,17 @@
-//! The scenario: everything that describes a cell — tubesheet spec and placement, channel-head
-//! environment, end effector, arm, sensors and the simulator's deviation knobs — read from TOML.
+//! The scenario: everything a real cell knows about itself — tubesheet spec and placement,
+//! channel-head environment, end effector, arm, sensors, calibration fixture — read from TOML.
 //!
 //! The shipped default (`server/scenarios/mockup.toml`, embedded) reproduces the source
-//! report's mock-up. A user's file is laid over it key by key, so it names only what it changes;
-//! unknown keys and impossible values are errors naming the key. The file is in millimetres and
-//! degrees; [`Scenario`] holds SI values. Parsing is pure: the caller reads the file (and the
-//! URDF it names).
+//! report's mock-up. A user's file is laid over it key by key ([`overlay_on_mockup`]), so it
+//! names only what it changes; unknown keys and impossible values are errors naming the key.
+//! The file is in millimetres and degrees; [`Scenario`] holds SI values. Parsing is pure: the
+//! caller reads the file (and the URDF it names).
+//!
+//! The same file carries a `[truth]` table: the simulator's deviations of the true world from
+//! this nominal one. It is not the cell's business: [`Scenario`] skips it, and the simulator
+//! reads it from the same text with its own parser, which shares this module's overlay and
+//! field checks ([`positive`], [`non_negative`], [`fraction`], [`invalid`]) so that its errors
+//! read like these.
 
 use std::sync::Arc;
 
@@ -35,7 +41,8 @@ pub enum ScenarioError {
     },
 }
 
-fn invalid(field: &str, problem: &str, value: impl std::fmt::Debug) -> ScenarioError {
+/// The error for a field whose value is impossible: names the field, the reason and the value.
+pub fn invalid(field: &str, problem: &str, value: impl std::fmt::Debug) -> ScenarioError {
     ScenarioError::Invalid {
         field: field.to_string(),
         problem: problem.to_string(),
@@ -55,7 +62,10 @@ struct RawScenario {
     arm: RawArm,
     sensors: RawSensors,
     calibration: RawCalibration,
-    truth: TruthSpec,
+    /// The simulator's `[truth]` table: skipped here (see the module's doc), so that the file
+    /// may carry it and a misspelt top-level table is still refused.
+    #[serde(default, rename = "truth")]
+    _truth: serde::de::IgnoredAny,
 }
 
 #[derive(Debug, Clone, Deserialize)]
@@ -193,35 +203,6 @@ struct RawCamera {
     kappa2: f64,
     sx: f64,
     noise_grey: f64,
-}
-
-/// The simulator's deviation knobs (file units: mm, degrees, fractions). Uniform bounds: the
-/// truth draws each deviation from `[-dev, +dev]` with the scenario's seed.
-#[derive(Debug, Clone, PartialEq, Deserialize, serde::Serialize)]
-#[serde(deny_unknown_fields)]
-pub struct TruthSpec {
-    pub height_dev_mm: f64,
-    pub attitude_dev_deg: f64,
-    pub bow_deg: f64,
-    pub bow_span_mm: f64,
-    pub hole_position_dev_mm: f64,
-    /// The drilled docking holes' own position deviation: they were drilled for the pegs'
-    /// pattern (the mock-up overdrilled them to 0.8125 in), so they sit closer to it.
-    pub drilled_position_dev_mm: f64,
-    pub fray_mm: f64,
-    pub plugged_fraction: f64,
-    pub sleeved_fraction: f64,
-    pub camera_f_rel_dev: f64,
-    pub camera_kappa1_rel_dev: f64,
-    pub camera_sx_dev: f64,
-    pub camera_center_dev_px: f64,
-    pub camera_mount_dev_mm: f64,
-    pub camera_mount_dev_deg: f64,
-    pub joint_zero_offset_deg: f64,
-    pub link_length_dev_mm: f64,
-    pub lighting_falloff: f64,
-    pub calibration_target_dev_mm: f64,
-    pub calibration_target_dev_deg: f64,
 }
 
 // ---- The engine's view (SI) ----------------------------------------------------------------
@@ -393,7 +374,6 @@ pub struct Scenario {
     pub arm: ArmSpec,
     pub range: RangeSpec,
     pub camera: CameraSpec,
-    pub truth: TruthSpec,
 }
 
 impl Scenario {
@@ -403,16 +383,10 @@ impl Scenario {
         Scenario::from_toml_str("").expect("the embedded mock-up scenario is valid")
     }
 
-    /// Parses a scenario file laid over the mock-up defaults, and validates it.
+    /// Parses a scenario file laid over the mock-up defaults, and validates it. The file's
+    /// `[truth]` table is skipped (the simulator reads and checks it).
     pub fn from_toml_str(text: &str) -> Result<Scenario, ScenarioError> {
-        let mut base: toml::Table =
-            toml::from_str(MOCKUP_TOML).map_err(|e| ScenarioError::Toml(e.to_string()))?;
-        let user: toml::Table =
-            toml::from_str(text).map_err(|e| ScenarioError::Toml(one_line(&e.to_string())))?;
-        merge(&mut base, user);
-        let raw: RawScenario = toml::Value::Table(base)
-            .try_into()
-            .map_err(|e: toml::de::Error| ScenarioError::Schema(one_line(&e.to_string())))?;
+        let raw: RawScenario = overlay_on_mockup(text)?;
         raw.validate()
     }
 
@@ -438,6 +412,21 @@ impl Scenario {
     }
 }
 
+/// Lays a scenario file over the mock-up defaults and reads the tables `T` describes (serde:
+/// a `T` without `deny_unknown_fields` skips the tables it does not name). A syntax error is
+/// [`ScenarioError::Toml`]; a misspelt key or a value of the wrong type is
+/// [`ScenarioError::Schema`], naming the key's path.
+pub fn overlay_on_mockup<T: serde::de::DeserializeOwned>(text: &str) -> Result<T, ScenarioError> {
+    let mut base: toml::Table =
+        toml::from_str(MOCKUP_TOML).map_err(|e| ScenarioError::Toml(e.to_string()))?;
+    let user: toml::Table =
+        toml::from_str(text).map_err(|e| ScenarioError::Toml(one_line(&e.to_string())))?;
+    merge(&mut base, user);
+    toml::Value::Table(base)
+        .try_into()
+        .map_err(|e: toml::de::Error| ScenarioError::Schema(one_line(&e.to_string())))
+}
+
 fn one_line(s: &str) -> String {
     s.split_whitespace().collect::<Vec<_>>().join(" ")
 }
@@ -454,7 +443,8 @@ fn merge(base: &mut toml::Table, over: toml::Table) {
     }
 }
 
-fn positive(field: &str, v: f64) -> Result<f64, ScenarioError> {
+/// `v` when it is a finite positive number, else the error naming `field`.
+pub fn positive(field: &str, v: f64) -> Result<f64, ScenarioError> {
     if v.is_finite() && v > 0.0 {
         Ok(v)
     } else {
@@ -462,7 +452,8 @@ fn positive(field: &str, v: f64) -> Result<f64, ScenarioError> {
     }
 }
 
-fn non_negative(field: &str, v: f64) -> Result<f64, ScenarioError> {
+/// `v` when it is finite and not negative, else the error naming `field`.
+pub fn non_negative(field: &str, v: f64) -> Result<f64, ScenarioError> {
     if v.is_finite() && v >= 0.0 {
         Ok(v)
     } else {
@@ -478,7 +469,8 @@ fn finite(field: &str, v: f64) -> Result<f64, ScenarioError> {
     }
 }
 
-fn fraction(field: &str, v: f64) -> Result<f64, ScenarioError> {
+/// `v` when it lies in [0, 1], else the error naming `field`.
+pub fn fraction(field: &str, v: f64) -> Result<f64, ScenarioError> {
     if (0.0..=1.0).contains(&v) {
         Ok(v)
     } else {
@@ -684,47 +676,6 @@ impl RawScenario {
                 * Isometry3::translation(0.0, 0.0, (near_m - face_gap_m) / 2.0),
             half_extents_m: Vector3::new(0.045, 0.020, (near_m + face_gap_m) / 2.0),
         });
-        let truth = self.truth;
-        for (field, v) in [
-            ("truth.height_dev_mm", truth.height_dev_mm),
-            ("truth.attitude_dev_deg", truth.attitude_dev_deg),
-            ("truth.bow_deg", truth.bow_deg),
-            ("truth.hole_position_dev_mm", truth.hole_position_dev_mm),
-            (
-                "truth.drilled_position_dev_mm",
-                truth.drilled_position_dev_mm,
-            ),
-            ("truth.fray_mm", truth.fray_mm),
-            ("truth.camera_f_rel_dev", truth.camera_f_rel_dev),
-            ("truth.camera_kappa1_rel_dev", truth.camera_kappa1_rel_dev),
-            ("truth.camera_sx_dev", truth.camera_sx_dev),
-            ("truth.camera_center_dev_px", truth.camera_center_dev_px),
-            ("truth.camera_mount_dev_mm", truth.camera_mount_dev_mm),
-            ("truth.camera_mount_dev_deg", truth.camera_mount_dev_deg),
-            ("truth.joint_zero_offset_deg", truth.joint_zero_offset_deg),
-            ("truth.link_length_dev_mm", truth.link_length_dev_mm),
-            (
-                "truth.calibration_target_dev_mm",
-                truth.calibration_target_dev_mm,
-            ),
-            (
-                "truth.calibration_target_dev_deg",
-                truth.calibration_target_dev_deg,
-            ),
-        ] {
-            non_negative(field, v)?;
-        }
-        positive("truth.bow_span_mm", truth.bow_span_mm)?;
-        fraction("truth.plugged_fraction", truth.plugged_fraction)?;
-        fraction("truth.sleeved_fraction", truth.sleeved_fraction)?;
-        fraction("truth.lighting_falloff", truth.lighting_falloff)?;
-        if truth.bow_deg >= 45.0 {
-            return Err(invalid(
-                "truth.bow_deg",
-                "must be below 45 degrees",
-                truth.bow_deg,
-            ));
-        }
         let tp = &t.prior;
         Ok(Scenario {
             grid,
@@ -748,7 +699,6 @@ impl RawScenario {
             arm,
             range,
             camera,
-            truth,
         })
     }
 }
@@ -1088,14 +1038,13 @@ mod tests {
         assert!((p.radius_at(p.length_m) - p.max_radius_m).abs() < 1e-15);
     }
 
+    /// The `[truth]` table is the simulator's: the cell's scenario is the same with or without
+    /// it, and a misspelt top-level table is still refused.
     #[test]
-    fn overlay_changes_only_named_keys() {
+    fn truth_table_is_skipped() {
         let s = Scenario::from_toml_str("[truth]\nbow_deg = 3.0\n").unwrap();
-        assert_eq!(s.truth.bow_deg, 3.0);
-        assert_eq!(
-            s.truth.height_dev_mm,
-            Scenario::mockup().truth.height_dev_mm
-        );
+        assert_eq!(s, Scenario::mockup());
+        assert!(err("[truthx]\nbow_deg = 1.0\n").contains("unknown field `truthx`"));
     }
 
     fn err(text: &str) -> String {
@@ -1124,7 +1073,6 @@ mod tests {
             err("[docking]\nsite = [[8, 45], [8, 49], [12, 45], [900, 49]]\n")
                 .contains("not on the sheet")
         );
-        assert!(err("[truth]\nplugged_fraction = 1.5\n").contains("truth.plugged_fraction"));
         assert!(err("[sensors.range]\nmin_mm = 700.0\n").contains("sensors.range.min_mm"));
         assert!(err("not toml at all").contains("TOML"));
         assert!(err("[end_effector.peg]\nmax_diameter_mm = 25.0\n").contains("max_diameter_mm"));
