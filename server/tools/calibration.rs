@@ -13,8 +13,8 @@ use serde_json::{Value, json};
 
 use crate::engine::calibration::{
     CalibrationInput, CalibrationOptions, CalibrationPoint, TwoPlaneTarget, calibrate,
-    draw_synthetic_camera, synthesize_scene,
 };
+use crate::sim::synth::calibration::{draw_synthetic_camera, synthesize_scene};
 
 /// The input format.
 #[derive(Debug, Deserialize)]
@@ -171,7 +171,7 @@ mod tests {
     fn scene_json(
         seed: u64,
         noise_px: f64,
-    ) -> (String, crate::engine::calibration::SyntheticCamera) {
+    ) -> (String, crate::sim::synth::calibration::SyntheticCamera) {
         let target = TwoPlaneTarget::report_default();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let cam = draw_synthetic_camera(&mut rng, &target, 6f64.to_radians());

@@ -1,17 +1,17 @@
 //! CLI-side functions of the vision area (not engine: file decoding, timing): the
 //! `detect-holes` subcommand's per-image JSON line and the `bench vision` figures on the
-//! seeded synthetic generator ([`crate::engine::vision::synth`]). Nothing here prints.
+//! seeded synthetic generator ([`crate::sim::synth::vision`]). Nothing here prints.
 
 use std::time::Instant;
 
 use nalgebra::Point2;
 use serde_json::{Value, json};
 
-use crate::engine::vision::synth::{SynthKind, SynthOptions, SynthView, Visibility, render_view};
 use crate::engine::vision::{
     GrayImage, HoleStatus, ImageDetectParams, PlaneDetectParams, Polarity, Workspace,
     detect_holes_image, detect_holes_image_with, detect_holes_plane_with,
 };
+use crate::sim::synth::vision::{SynthKind, SynthOptions, SynthView, Visibility, render_view};
 
 fn round_to(v: f64, digits: i32) -> f64 {
     let s = 10f64.powi(digits);
@@ -128,10 +128,10 @@ struct Tally {
 fn score_view(
     view: &SynthView,
     found: &[(Point2<f64>, HoleStatus, bool, nalgebra::Matrix2<f64>)],
-    truth_centre: &dyn Fn(&crate::engine::vision::synth::SynthHole) -> Option<Point2<f64>>,
+    truth_centre: &dyn Fn(&crate::sim::synth::vision::SynthHole) -> Option<Point2<f64>>,
     gate: f64,
     tally: &mut Tally,
-    errors_to: &mut dyn FnMut(f64, &crate::engine::vision::synth::SynthHole, Point2<f64>),
+    errors_to: &mut dyn FnMut(f64, &crate::sim::synth::vision::SynthHole, Point2<f64>),
 ) {
     let mut used = vec![false; found.len()];
     for hole in &view.holes {

@@ -387,7 +387,7 @@ fn blob_centroid(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::calibration::synth::gaussian;
+    use crate::engine::calibration::test_support::gaussian;
     use rand::{RngExt, SeedableRng};
     use rand_chacha::ChaCha8Rng;
 

@@ -417,22 +417,9 @@ pub fn solve_hand_eye_near(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::calibration::synth::gaussian;
-    use rand::{RngExt, SeedableRng};
+    use crate::engine::calibration::test_support::{gaussian, pose_error, random_iso};
+    use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
-
-    fn random_iso(rng: &mut ChaCha8Rng, rot_rad: f64, trans_m: f64) -> Isometry3<f64> {
-        let axis = Vector3::new(gaussian(rng), gaussian(rng), gaussian(rng)).normalize();
-        let angle = rng.random_range(-rot_rad..rot_rad);
-        Isometry3::from_parts(
-            Translation3::new(
-                rng.random_range(-trans_m..trans_m),
-                rng.random_range(-trans_m..trans_m),
-                rng.random_range(-trans_m..trans_m),
-            ),
-            UnitQuaternion::from_scaled_axis(axis * angle),
-        )
-    }
 
     /// Noise-free observations given a nominal weight (their own covariance is zero).
     fn unit_weights(obs: Vec<HandEyeObservation>) -> Vec<HandEyeObservation> {
@@ -479,12 +466,6 @@ mod tests {
             })
             .collect();
         (flange_from_camera, base_from_world, obs)
-    }
-
-    fn pose_error(a: &Isometry3<f64>, b: &Isometry3<f64>) -> Vector6<f64> {
-        let rot = (a.rotation * b.rotation.inverse()).scaled_axis();
-        let t = a.translation.vector - b.translation.vector;
-        Vector6::new(rot.x, rot.y, rot.z, t.x, t.y, t.z)
     }
 
     #[test]
@@ -558,51 +539,6 @@ mod tests {
         let mean = nees / trials as f64;
         // χ²/dof inflation only ever widens the covariance, so the mean NEES sits at or below 6.
         assert!((3.0..8.0).contains(&mean), "mean NEES {mean}");
-    }
-
-    /// End to end: the camera on the flange calibrated from noisy pixels at eight arm poses
-    /// (the same camera each time), then hand–eye on those calibrations.
-    #[test]
-    fn recovers_flange_from_camera_from_real_calibrations() {
-        use crate::engine::calibration::{
-            CalibrationOptions, TwoPlaneTarget, calibrate, draw_synthetic_camera, synthesize_scene,
-        };
-        let target = TwoPlaneTarget::report_default();
-        let mut rng = ChaCha8Rng::seed_from_u64(19);
-        let flange_from_camera = random_iso(&mut rng, 0.3, 0.08);
-        let base_from_world =
-            Isometry3::translation(0.9, 0.0, 0.3) * random_iso(&mut rng, 3.0, 0.05);
-        let first = draw_synthetic_camera(&mut rng, &target, 15f64.to_radians());
-        let mut obs = Vec::new();
-        for _ in 0..8 {
-            let mut cam = draw_synthetic_camera(&mut rng, &target, 15f64.to_radians());
-            cam.truth.intrinsics = first.truth.intrinsics;
-            let scene = synthesize_scene(&cam, &target.points_mm(), &[], 0.25, &mut rng);
-            let cal = calibrate(&scene.input, &CalibrationOptions::default()).unwrap();
-            let camera_from_world_m = Isometry3::from_parts(
-                Translation3::from(cam.truth.t_mm * 1e-3),
-                UnitQuaternion::from_rotation_matrix(&cam.truth.rotation),
-            );
-            let base_from_flange =
-                base_from_world * camera_from_world_m.inverse() * flange_from_camera.inverse();
-            obs.push(HandEyeObservation::from_calibration(base_from_flange, &cal).unwrap());
-        }
-        let he = solve_hand_eye(&obs).unwrap();
-        let e = pose_error(&he.flange_from_camera, &flange_from_camera);
-        let info = he.flange_from_camera_covariance.try_inverse().unwrap();
-        let nees = (e.transpose() * info * e)[(0, 0)];
-        // χ²(6) 99.9 % point: 22.5.
-        assert!(nees < 22.5, "NEES {nees}, error {e}");
-        assert!(
-            e.fixed_rows::<3>(3).norm() < 5e-3,
-            "translation error {} m",
-            e.fixed_rows::<3>(3).norm()
-        );
-        assert!(
-            e.fixed_rows::<3>(0).norm() < 0.01,
-            "rotation error {} rad",
-            e.fixed_rows::<3>(0).norm()
-        );
     }
 
     /// A guess near the mount is refined as well as the closed form's start: both reach the

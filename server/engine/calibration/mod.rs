@@ -24,11 +24,12 @@
 mod detect;
 mod hand_eye;
 mod linear;
-mod model;
+pub(crate) mod model;
 mod multiview;
 mod refine;
-mod synth;
 mod target;
+#[cfg(test)]
+pub(crate) mod test_support;
 
 pub use detect::{
     DarkBlob, DetectError, DetectOptions, dark_blobs, detect_target_points,
@@ -37,7 +38,6 @@ pub use detect::{
 pub use hand_eye::{HandEyeCalibration, HandEyeObservation, solve_hand_eye, solve_hand_eye_near};
 pub use model::{CameraParams, NPARAM, P_K2, PARAMETER_NAMES};
 pub use multiview::{MultiViewCalibration, SharedIntrinsics, ViewPoints, ViewPose, refine_views};
-pub use synth::{SyntheticCamera, SyntheticScene, draw_synthetic_camera, synthesize_scene};
 pub use target::TwoPlaneTarget;
 
 use nalgebra::{

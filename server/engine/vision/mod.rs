@@ -4,8 +4,9 @@
 //!
 //! Owns: the edge detector ([`canny`]), the circle Hough transform (`hough`), the robust
 //! circle fit (`circle`), hole-status classification (open / plugged / sleeved, from the
-//! interior intensity profile), matching of found holes to predicted ones ([`matching`]) and a
-//! seeded synthetic image generator with known truth ([`synth`]) for tests and benchmarks.
+//! interior intensity profile) and matching of found holes to predicted ones ([`matching`]).
+//! The seeded synthetic tubesheet views the pipeline's tests and benchmark run on are the
+//! simulator's.
 //!
 //! Two modes share one pipeline:
 //! - image mode ([`detect_holes_image`]): everything in pixels, (0,0) the centre of the
@@ -24,7 +25,6 @@ pub mod canny;
 pub(crate) mod circle;
 pub(crate) mod hough;
 pub mod matching;
-pub mod synth;
 pub mod update;
 
 use nalgebra::{Isometry3, Matrix2, Point2, Point3};

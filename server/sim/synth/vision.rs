@@ -1,5 +1,6 @@
 //! Seeded synthetic tubesheet images with known truth, for the vision tests and benchmark
-//! (not a substitute for the simulator's renderer; it follows the scenario's facts).
+//! (not a substitute for the simulator's renderer ([`crate::sim::render`]); it follows the
+//! scenario's facts). Pure: randomness only from the seed.
 //!
 //! The scene: the tubesheet face is the plane z = 0 of the `plane` frame (metres), z along the
 //! face normal into the tubes; holes of radius `hole_radius_m` on a square grid of `pitch_m`
@@ -20,6 +21,7 @@ use rand::{RngExt, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
 use crate::engine::camera::TsaiIntrinsics;
+use crate::engine::vision::circle::{FitPoint, fit_kasa};
 
 /// What a synthetic hole is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -549,19 +551,19 @@ impl SynthView {
     /// circle fit can at best find; differs from the projected centre by the perspective and
     /// distortion bias).
     pub fn image_circle_centre_px(&self, hole: &SynthHole) -> Option<Point2<f64>> {
-        let pts: Option<Vec<super::circle::FitPoint>> = (0..360)
+        let pts: Option<Vec<FitPoint>> = (0..360)
             .map(|i| {
                 let a = (i as f64).to_radians();
                 let p = hole.centre_in_plane_m
                     + nalgebra::Vector2::new(a.cos(), a.sin()) * hole.radius_m;
-                self.project(p).map(|q| super::circle::FitPoint {
+                self.project(p).map(|q| FitPoint {
                     x: q.x,
                     y: q.y,
                     weight: 1.0,
                 })
             })
             .collect();
-        super::circle::fit_kasa(&pts?).map(|(x, y, _)| Point2::new(x, y))
+        fit_kasa(&pts?).map(|(x, y, _)| Point2::new(x, y))
     }
 
     /// How much of the hole's rim the image shows (4 px border margin).

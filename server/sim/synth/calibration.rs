@@ -2,16 +2,16 @@
 //! viewing the two-plane target at about 6 in (152 mm), with Gaussian pixel noise. Used by the
 //! tests and the calibration benchmark; pure (randomness only from the generator passed in).
 //!
-//! Frames and units as in the parent module: `camera_from_world` with world = target frame,
-//! mm; pixels px.
+//! Frames and units as in [`crate::engine::calibration`]: `camera_from_world` with world =
+//! target frame, mm; pixels px.
 
 use nalgebra::{Point2, Point3, Rotation3, Unit, Vector3};
 use rand::RngExt;
 use rand_chacha::ChaCha8Rng;
 
-use super::model::CameraParams;
-use super::target::TwoPlaneTarget;
-use super::{CalibrationInput, CalibrationPoint};
+use crate::engine::calibration::{
+    CalibrationInput, CalibrationPoint, CameraParams, TwoPlaneTarget,
+};
 use crate::engine::camera::TsaiIntrinsics;
 
 /// A drawn camera: the truth, and the nominal centre a calibration is given.
@@ -26,7 +26,7 @@ pub struct SyntheticCamera {
 /// A synthetic scene: the calibration input (noisy pixels) and the truth behind it.
 #[derive(Debug, Clone, PartialEq)]
 pub struct SyntheticScene {
-    /// Input to [`super::calibrate`], held-out points included.
+    /// Input to [`crate::engine::calibration::calibrate`], held-out points included.
     pub input: CalibrationInput,
     /// Noise-free pixels of the fit points.
     pub true_pixels: Vec<Point2<f64>>,
@@ -36,7 +36,7 @@ pub struct SyntheticScene {
 }
 
 /// One standard normal deviate (Box–Muller).
-pub(super) fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
+pub fn gaussian(rng: &mut ChaCha8Rng) -> f64 {
     let u1: f64 = 1.0 - rng.random::<f64>();
     let u2: f64 = rng.random::<f64>();
     (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()
