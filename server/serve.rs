@@ -518,7 +518,7 @@ impl CellSpec {
 /// builder, for live servers and replays alike.
 pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
     let cell = load_cell(spec.scenario.as_deref())?;
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, spec.seed, None)?;
+    let world = TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, spec.seed, None)?;
     let home = spec.start_joints.unwrap_or(cell.scenario.arm.home_rad);
     let sim = SimCell::new(
         world,

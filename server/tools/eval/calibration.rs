@@ -1,15 +1,14 @@
 //! `tubedock bench calibration --trials N --noise-px S --seed K`: Tsai's calibration judged
 //! on seeded synthetic two-plane targets at about 6 in, whose true camera is known
-//! ([`crate::engine::calibration::draw_synthetic_camera`]). Units: mm for the world, px for
+//! ([`crate::sim::synth::calibration::draw_synthetic_camera`]). Units: mm for the world, px for
 //! the image. No timings: every figure is the same for the same seed.
 
 use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::engine::calibration::{
-    CalibrationOptions, TwoPlaneTarget, calibrate, draw_synthetic_camera, synthesize_scene,
-};
+use crate::engine::calibration::{CalibrationOptions, TwoPlaneTarget, calibrate};
+use crate::sim::synth::calibration::{draw_synthetic_camera, synthesize_scene};
 use crate::tools::Report;
 
 /// `tubedock bench calibration`'s document (the fields plus the noise floor).

@@ -330,7 +330,7 @@ fn judge(world: &TrueWorld, physical: &Joints) -> Result<(f64, f64), TrialError>
 /// Runs one trial on the world drawn from `seed`.
 pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRun, TrialError> {
     let s: &Scenario = &cell.scenario;
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, seed, bow_deg)?;
+    let world = TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, seed, bow_deg)?;
     let mut io = TrialIo::new(&world, seed)?;
     let mut run = TrialRun::default();
     let outcome = (|| -> Result<_, Failure> {
@@ -598,7 +598,7 @@ pub fn bench_trial(
         collisions,
         abort_examples: examples,
         threads,
-        bow_deg: bow_deg.unwrap_or(cell.scenario.truth.bow_deg),
+        bow_deg: bow_deg.unwrap_or(cell.truth.bow_deg),
         seed,
     })
 }
@@ -635,7 +635,8 @@ mod tests {
     fn dock_catches_a_drifted_hole_and_aborts() {
         let cell = crate::setup::load_cell(None).unwrap();
         let s = &cell.scenario;
-        let mut world = TrueWorld::draw(cell.scenario.clone(), &cell.arm, 3, None).unwrap();
+        let mut world =
+            TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, 3, None).unwrap();
         let (camera, model) = {
             let mut io = TrialIo::new(&world, 3).unwrap();
             let camera = {

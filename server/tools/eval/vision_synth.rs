@@ -1,6 +1,6 @@
 //! `tubedock bench vision --synthetic` and `tubedock bench vision-single`: the hole detector
 //! judged on the seeded synthetic generator's views, whose true holes are known
-//! ([`crate::engine::vision::synth`]), and timed on one 640×480 view. Counts and errors are
+//! ([`crate::sim::synth::vision`]), and timed on one 640×480 view. Counts and errors are
 //! the same for the same seed; the `ms_*` fields are wall-clock timings.
 
 use std::time::Instant;
@@ -8,11 +8,11 @@ use std::time::Instant;
 use nalgebra::Point2;
 use serde::Serialize;
 
-use crate::engine::vision::synth::{SynthKind, SynthOptions, SynthView, Visibility, render_view};
 use crate::engine::vision::{
     GrayImage, HoleStatus, ImageDetectParams, PlaneDetectParams, VisionError, Workspace,
     detect_holes_image_with, detect_holes_plane_with,
 };
+use crate::sim::synth::vision::{SynthKind, SynthOptions, SynthView, Visibility, render_view};
 use crate::tools::Report;
 use crate::tools::formats::images::round_to;
 
@@ -120,10 +120,10 @@ struct Tally {
 fn score_view(
     view: &SynthView,
     found: &[(Point2<f64>, HoleStatus, bool, nalgebra::Matrix2<f64>)],
-    truth_centre: &dyn Fn(&crate::engine::vision::synth::SynthHole) -> Option<Point2<f64>>,
+    truth_centre: &dyn Fn(&crate::sim::synth::vision::SynthHole) -> Option<Point2<f64>>,
     gate: f64,
     tally: &mut Tally,
-    errors_to: &mut dyn FnMut(f64, &crate::engine::vision::synth::SynthHole, Point2<f64>),
+    errors_to: &mut dyn FnMut(f64, &crate::sim::synth::vision::SynthHole, Point2<f64>),
 ) {
     let mut used = vec![false; found.len()];
     for hole in &view.holes {

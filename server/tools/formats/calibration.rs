@@ -134,7 +134,8 @@ pub fn run_calibrate(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::calibration::{TwoPlaneTarget, draw_synthetic_camera, synthesize_scene};
+    use crate::engine::calibration::TwoPlaneTarget;
+    use crate::sim::synth::calibration::{draw_synthetic_camera, synthesize_scene};
     use rand::SeedableRng;
     use rand_chacha::ChaCha8Rng;
     use serde_json::{Value, json};
@@ -142,7 +143,7 @@ mod tests {
     fn scene_json(
         seed: u64,
         noise_px: f64,
-    ) -> (String, crate::engine::calibration::SyntheticCamera) {
+    ) -> (String, crate::sim::synth::calibration::SyntheticCamera) {
         let target = TwoPlaneTarget::report_default();
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         let cam = draw_synthetic_camera(&mut rng, &target, 6f64.to_radians());

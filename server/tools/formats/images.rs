@@ -183,7 +183,7 @@ pub fn detect_holes_file(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::engine::vision::synth::{SynthOptions, render_view};
+    use crate::sim::synth::vision::{SynthOptions, render_view};
 
     #[test]
     fn detect_holes_file_writes_the_issue_format_and_refuses_non_images() {
