@@ -5,7 +5,8 @@
 //! `self::` and, in the binary's files, `tubedock::`) and every `crate::a::b` path written in
 //! code, resolved to the file that defines the longest prefix. Test modules count for the
 //! directions (a test that needs the simulator does not belong in the engine) but not for
-//! the wire-message rule (tests build malformed messages on purpose).
+//! circles (a test may build what it tests from the layers above) nor for the wire-message
+//! rule (tests build malformed messages on purpose).
 
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -174,6 +175,8 @@ struct Source {
     file: PathBuf,
     /// Code without comments and strings' contents.
     code: String,
+    /// The same without its tests (what the file needs to build, not to be tested).
+    code_without_tests: String,
     /// The raw text up to its first `#[cfg(test)]` (tests of a file sit at its end), for the
     /// wire-message rule, which reads strings.
     raw_before_tests: String,
@@ -189,9 +192,11 @@ fn sources() -> Vec<Source> {
                     .map_or(t.to_string(), |i| t[..i].to_string())
             };
             let test_file = file.file_name().is_some_and(|n| n == "tests.rs");
+            let code = code_only(&raw);
             Source {
                 raw_before_tests: if test_file { String::new() } else { cut(&raw) },
-                code: code_only(&raw),
+                code_without_tests: if test_file { String::new() } else { cut(&code) },
+                code,
                 file,
             }
         })
@@ -199,24 +204,32 @@ fn sources() -> Vec<Source> {
 }
 
 /// Every file `source` takes something from (resolved), with the paths that say so.
-fn imports(source: &Source, known: &BTreeSet<PathBuf>) -> BTreeMap<PathBuf, BTreeSet<String>> {
+fn imports(
+    source: &Source,
+    known: &BTreeSet<PathBuf>,
+    with_tests: bool,
+) -> BTreeMap<PathBuf, BTreeSet<String>> {
     let in_binary = source.file.starts_with("cli") || source.file == Path::new("main.rs");
     let mut paths = Vec::new();
-    let code = &source.code;
+    let code = if with_tests {
+        &source.code
+    } else {
+        &source.code_without_tests
+    };
     // `use` declarations, possibly over several lines.
     let mut rest = code.as_str();
     while let Some(i) = rest.find("use ") {
         let before = rest[..i].chars().last();
         let after = &rest[i + 4..];
-        if before.is_none_or(|c| !c.is_alphanumeric() && c != '_') {
-            if let Some(end) = after.find(';') {
-                let tree: String = after[..end]
-                    .split_whitespace()
-                    .collect::<Vec<_>>()
-                    .join(" ");
-                if !tree.contains('(') && !tree.contains('=') {
-                    paths.extend(expand(&tree));
-                }
+        if before.is_none_or(|c| !c.is_alphanumeric() && c != '_')
+            && let Some(end) = after.find(';')
+        {
+            let tree: String = after[..end]
+                .split_whitespace()
+                .collect::<Vec<_>>()
+                .join(" ");
+            if !tree.contains('(') && !tree.contains('=') {
+                paths.extend(expand(&tree));
             }
         }
         rest = after;
@@ -285,7 +298,7 @@ fn dependencies_point_one_way() {
         let Some((_, forbidden)) = rules.iter().find(|(m, _)| *m == from) else {
             continue;
         };
-        for (target, how) in imports(s, &known) {
+        for (target, how) in imports(s, &known, true) {
             let to = top(&target);
             if forbidden.contains(&to.as_str()) {
                 broken.push(format!(
@@ -313,7 +326,7 @@ fn no_import_circle_between_files() {
         .map(|s| {
             // A module's file and its own submodules are one place (`mod.rs` declares them).
             let own = module_of(&s.file);
-            let targets = imports(s, &known)
+            let targets = imports(s, &known, false)
                 .into_keys()
                 .filter(|t| {
                     let m = module_of(t);
@@ -432,9 +445,9 @@ fn the_reader_finds_what_it_must() {
     let sources = sources();
     let known: BTreeSet<PathBuf> = sources.iter().map(|s| s.file.clone()).collect();
     let of = |f: &str| sources.iter().find(|s| s.file == Path::new(f)).unwrap();
-    let hub = imports(of("hub.rs"), &known);
+    let hub = imports(of("hub.rs"), &known, false);
     assert!(hub.contains_key(Path::new("protocol/mod.rs")), "{hub:?}");
-    let stream = imports(of("api/stream.rs"), &known);
+    let stream = imports(of("api/stream.rs"), &known, false);
     assert!(
         stream.contains_key(Path::new("api/mod.rs")),
         "super:: resolves: {stream:?}"

@@ -494,7 +494,7 @@ async fn cancel(
         publish_job_event(&state, done, "finished", done.reason.as_deref());
     } else if !state.runtime.cancel(id) {
         let now = state.store.call(move |c| jobs::get(c, id)).await?;
-        let now_state = now.map(|j| j.state).unwrap_or(job.state.clone());
+        let now_state = now.map(|j| j.state).unwrap_or(job.state);
         return Err(refuse(
             &state,
             caller.actor(),

@@ -456,10 +456,10 @@ async fn replay_stream(
             return;
         };
         if let Err(e) = check_owner(&caller, &session, "stream") {
-            let refusal = json!({"type": "error", "error": {"code": e.code, "message": e.message}});
+            let refusal = crate::protocol::Event::error(&e.code, e.message.clone());
             refuse(&state, caller.actor(), "replay.stream", e).await;
             let _ = socket
-                .send(axum::extract::ws::Message::Text(refusal.to_string().into()))
+                .send(axum::extract::ws::Message::Text(refusal.to_json().into()))
                 .await;
             let _ = socket
                 .send(axum::extract::ws::Message::Close(Some(

@@ -133,12 +133,12 @@ impl Runtime {
             .lock()
             .unwrap_or_else(|p| p.into_inner())
             .clone();
-        Event::Snapshot(Snapshot {
+        Event::Snapshot(Box::new(Snapshot {
             scene: self.scene(),
             joints_rad: state.joints.to_vec(),
             t_s: state.t_s,
             job,
-        })
+        }))
     }
 
     /// Publishes a change of a job (every `job_event` goes through here), keeping the latest

@@ -177,7 +177,8 @@ pub struct StreamErrorDetail {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum Event {
-    Snapshot(Snapshot),
+    /// Boxed: the scene makes it far larger than every other message.
+    Snapshot(Box<Snapshot>),
     JointState(JointState),
     JobEvent(JobEvent),
     Trajectory(Trajectory),
