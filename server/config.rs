@@ -140,6 +140,16 @@ pub struct ServeArgs {
     /// reading) before the client is dropped [default: 5].
     #[arg(long, env = "TUBEDOCK_STREAM_SEND_TIMEOUT_S", value_name = "S")]
     pub stream_send_timeout_s: Option<f64>,
+    // Retention for readers that resume (hub::Retention; SSE `Last-Event-ID`).
+    /// Messages the hub keeps for SSE clients that resume [default: 10000].
+    #[arg(long, env = "TUBEDOCK_RETENTION_MESSAGES", value_name = "N")]
+    pub retention_messages: Option<u64>,
+    /// Bytes of message JSON the hub keeps for SSE clients that resume [default: 67108864].
+    #[arg(long, env = "TUBEDOCK_RETENTION_BYTES", value_name = "BYTES")]
+    pub retention_bytes: Option<u64>,
+    /// Seconds a message is kept for SSE clients that resume [default: 600].
+    #[arg(long, env = "TUBEDOCK_RETENTION_S", value_name = "S")]
+    pub retention_s: Option<f64>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -177,6 +187,12 @@ pub struct ConfigFile {
     pub stream_ping_s: Option<f64>,
     pub stream_pong_timeout_s: Option<f64>,
     pub stream_send_timeout_s: Option<f64>,
+    pub retention_messages: Option<u64>,
+    pub retention_bytes: Option<u64>,
+    pub retention_s: Option<f64>,
+    /// `[[webhook]]` tables, one per webhook (`push::webhooks`).
+    #[serde(default, rename = "webhook")]
+    pub webhooks: Vec<crate::push::webhooks::WebhookTable>,
 }
 
 /// The resolved configuration the server runs with.
@@ -212,6 +228,10 @@ pub struct ServeConfig {
     pub net: crate::net::NetConfig,
     /// The WebSocket stream's limits: first message, unauthenticated sockets, liveness.
     pub stream: crate::api::stream::StreamConfig,
+    /// What the hub keeps for readers that resume (SSE `Last-Event-ID`).
+    pub retention: crate::hub::Retention,
+    /// Where the hub's messages are POSTed (`[[webhook]]` tables of the file).
+    pub webhooks: Vec<crate::push::webhooks::WebhookConfig>,
 }
 
 impl Default for ServeConfig {
@@ -236,6 +256,8 @@ impl Default for ServeConfig {
             allow_broken_audit: false,
             net: crate::net::NetConfig::default(),
             stream: crate::api::stream::StreamConfig::default(),
+            retention: crate::hub::Retention::default(),
+            webhooks: Vec::new(),
         }
     }
 }
@@ -274,6 +296,8 @@ pub enum ConfigError {
          than the ping interval, or every client is closed between two pings"
     )]
     PongBeforePing { pong_s: f64, ping_s: f64 },
+    #[error("invalid {0}")]
+    Webhook(#[from] crate::push::webhooks::WebhookError),
 }
 
 impl ConfigFile {
@@ -533,6 +557,39 @@ impl ServeConfig {
                 ping_s: seconds(stream.ping_interval),
             });
         }
+        let retention_defaults = crate::hub::Retention::default();
+        let retention = crate::hub::Retention {
+            max_messages: ranged(
+                "retention_messages",
+                args.retention_messages.map(|n| n as f64),
+                file.retention_messages.map(|n| n as f64),
+                retention_defaults.max_messages as f64,
+                1.0..=10_000_000.0,
+                "a whole number of messages from 1 to 10000000",
+            )? as usize,
+            max_bytes: ranged(
+                "retention_bytes",
+                args.retention_bytes.map(|n| n as f64),
+                file.retention_bytes.map(|n| n as f64),
+                retention_defaults.max_bytes as f64,
+                1024.0..=68_719_476_736.0,
+                "bytes from 1024 to 68719476736 (64 GiB)",
+            )? as usize,
+            max_age: std::time::Duration::from_secs_f64(ranged(
+                "retention_s",
+                args.retention_s,
+                file.retention_s,
+                seconds(retention_defaults.max_age),
+                0.0..=604_800.0,
+                "seconds from 0 to 604800 (a week)",
+            )?),
+        };
+        let webhooks = file
+            .webhooks
+            .iter()
+            .enumerate()
+            .map(|(i, table)| table.resolve(i + 1))
+            .collect::<Result<Vec<_>, _>>()?;
         Ok(ServeConfig {
             addr,
             db,
@@ -556,6 +613,8 @@ impl ServeConfig {
             allow_broken_audit: pick(args.allow_broken_audit, file.allow_broken_audit, false).0,
             net,
             stream,
+            retention,
+            webhooks,
         })
     }
 }
@@ -681,6 +740,52 @@ mod tests {
             ..Default::default()
         };
         assert!(ServeConfig::resolve(&args).unwrap().allow_broken_audit);
+    }
+
+    #[test]
+    fn retention_and_webhooks_come_from_the_file_and_bad_ones_are_named() {
+        let c = ServeConfig::resolve(&ServeArgs::default()).unwrap();
+        assert_eq!(c.retention, crate::hub::Retention::default());
+        assert!(c.webhooks.is_empty());
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("c.toml");
+        let secret = dir.path().join("secret");
+        std::fs::write(&secret, "s3cret\n").unwrap();
+        std::fs::write(
+            &path,
+            format!(
+                "retention_messages = 50\nretention_s = 30\n\
+                 [[webhook]]\nurl = \"http://127.0.0.1:9000/a\"\nsecret = \"k\"\ntypes = [\"estop\"]\n\
+                 [[webhook]]\nurl = \"http://127.0.0.1:9001/b\"\nsecret_file = {:?}\n\
+                 types = [\"job_event\"]\njob = 7\nmax_tries = 3\n",
+                secret.display().to_string()
+            ),
+        )
+        .unwrap();
+        let args = ServeArgs {
+            config: Some(path.clone()),
+            retention_messages: Some(70),
+            ..Default::default()
+        };
+        let c = ServeConfig::resolve(&args).unwrap();
+        assert_eq!(c.retention.max_messages, 70, "the flag beats the file");
+        assert_eq!(c.retention.max_age.as_secs(), 30);
+        assert_eq!(c.webhooks.len(), 2);
+        assert_eq!(c.webhooks[1].job, Some(7));
+        assert_eq!(c.webhooks[1].max_tries, 3);
+        std::fs::write(
+            &path,
+            "[[webhook]]\nurl = \"https://plant/hook\"\nsecret = \"k\"\ntypes = [\"estop\"]\n",
+        )
+        .unwrap();
+        let err = ServeConfig::resolve(&args).unwrap_err().to_string();
+        assert!(err.contains("https") && err.contains("webhook 1"), "{err}");
+        let bad = ServeArgs {
+            retention_messages: Some(0),
+            ..Default::default()
+        };
+        let err = ServeConfig::resolve(&bad).unwrap_err().to_string();
+        assert!(err.contains("retention_messages"), "{err}");
     }
 
     #[test]

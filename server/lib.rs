@@ -13,6 +13,7 @@ pub mod engine;
 pub mod hub;
 pub mod net;
 pub mod protocol;
+pub mod push;
 pub mod record;
 pub mod serve;
 pub mod setup;

@@ -192,6 +192,9 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
             audit_health.clear("audit");
         }
     });
+    // Webhooks: each its own queue and task, reading the hub, auditing every delivery.
+    let webhooks =
+        crate::push::webhooks::spawn(&runtime.hub, audit_queue.clone(), &config.webhooks);
     let publisher = runtime.spawn_joint_publisher();
     // Degraded operation: the policy, free space watched, job writes the database refused
     // retried (docking::health, docking::journal).
@@ -231,6 +234,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
     let lease_watcher = api::lease::spawn_watcher(state.clone());
     let shutdown_runtime = state.runtime.clone();
     let state_hub = state.runtime.hub.clone();
+    let closing_hub = state_hub.clone();
     let app = api::app(state);
     let (stop_tx, stop_rx) = oneshot::channel::<()>();
     let task_store = store.clone();
@@ -249,6 +253,8 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
                 reason,
                 "shutting down: no new connections, finishing requests in flight"
             );
+            // Event streams (SSE) end, so the requests in flight can finish.
+            closing_hub.close();
         };
         let served = crate::net::serve(listener, app, &net, tls, shutdown).await;
         publisher.abort();
@@ -256,6 +262,7 @@ pub async fn start(config: &ServeConfig, handle_signals: bool) -> anyhow::Result
         lease_watcher.abort();
         free_space.abort();
         reconciler.abort();
+        webhooks.iter().for_each(|w| w.abort());
         let _ = recorder_stop.send(());
         if recorder.await.is_err() {
             tracing::error!("the recorder task failed; its file may lack a summary");
@@ -356,7 +363,8 @@ fn start_cell(config: &ServeConfig) -> anyhow::Result<std::sync::Arc<Runtime>> {
     )
     .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
     let truth = Some(sim.world.overlay());
-    Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
+    let hub = Hub::with_retention(config.retention);
+    Ok(Runtime::new(cell, sim.hardware(), hub, truth))
 }
 
 async fn termination_signal() -> &'static str {

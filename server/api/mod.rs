@@ -8,6 +8,7 @@ pub mod audit;
 pub mod auth;
 pub mod calibrations;
 pub mod error;
+pub mod events;
 pub mod headers;
 pub mod health;
 pub mod jobs;
@@ -88,6 +89,7 @@ pub fn api_router() -> utoipa_axum::router::OpenApiRouter<AppState> {
     let v1 = utoipa_axum::router::OpenApiRouter::new()
         .merge(audit::router())
         .merge(calibrations::router())
+        .merge(events::router())
         .merge(health::router())
         .merge(jobs::router())
         .merge(lease::router())

@@ -61,6 +61,7 @@ admin. Errors are `{\"error\":{\"code\",\"message\"}}`."
         (name = "audit", description = "Who did what, and what was refused"),
         (name = "calibrations", description = "Camera calibrations: stored, listed, activated"),
         (name = "recordings", description = "The MCAP recordings of every run"),
+        (name = "events", description = "The stream's messages as Server-Sent Events, for plant systems"),
         (name = "viewer", description = "What the browser viewer reads")
     )
 )]
