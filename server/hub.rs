@@ -174,7 +174,7 @@ impl Hub {
             .map(|(_, m)| m.clone())
             .collect();
         let first_kept = missed.first().map_or(ring.last_seq + 1, |m| m.seq);
-        let lost = first_kept.saturating_sub(after + 1);
+        let lost = first_kept.saturating_sub(after.saturating_add(1));
         Resume {
             missed,
             lost,

@@ -493,17 +493,21 @@ async fn post(hook: &WebhookConfig, delivery: &str, m: &Published) -> Result<Sta
         )
         .body(Body::from(m.json.clone()))
         .map_err(|e| format!("cannot build the request: {e}"))?;
-    let answered = sender.send_request(request);
+    let mut answered = std::pin::pin!(sender.send_request(request));
     let mut connection = std::pin::pin!(connection);
+    let failed = |e: hyper::Error| format!("request to {}: {e}", hook.authority);
     // The connection is driven until the answer's head arrives; dropping it then closes it.
     tokio::select! {
-        answer = answered => answer
-            .map(|r| r.status())
-            .map_err(|e| format!("request to {}: {e}", hook.authority)),
-        ended = connection.as_mut() => Err(match ended {
-            Ok(()) => format!("{} closed the connection without answering", hook.authority),
-            Err(e) => format!("connection to {}: {e}", hook.authority),
-        }),
+        biased;
+        answer = answered.as_mut() => answer.map(|r| r.status()).map_err(failed),
+        ended = connection.as_mut() => match answered.await {
+            // The answer came in the same read as the close (`Connection: close`).
+            Ok(r) => Ok(r.status()),
+            Err(e) => Err(match ended {
+                Ok(()) => format!("{} closed the connection without answering", hook.authority),
+                Err(_) => failed(e),
+            }),
+        },
     }
 }
 
