@@ -221,7 +221,7 @@ mod tests {
 
     fn estop(n: usize) -> Event {
         Event::Estop(Estop {
-            latched: n % 2 == 0,
+            latched: n.is_multiple_of(2),
             by: format!("op{n}"),
         })
     }
