@@ -132,6 +132,14 @@ fn routes() -> Vec<Route> {
         read("/api/v1/lease"),
         read("/api/v1/estop"),
         read("/api/v1/calibrations"),
+        // The event stream never ends; an unknown type is refused after authentication.
+        command(
+            "GET",
+            "/api/v1/events?types=teleport",
+            None,
+            [400; 4],
+            [400; 4],
+        ),
         read("/api/v1/calibrations/{CAL}"),
         read("/api/v1/recordings"),
         read("/api/v1/recordings/{REC}"),

@@ -189,9 +189,22 @@ impl Filter {
     )
 )]
 async fn events(
-    _caller: Caller,
+    caller: Caller,
     State(state): State<AppState>,
     headers: HeaderMap,
+    q: Result<Query<EventsParams>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    match open(&state, &headers, q) {
+        Ok(response) => Ok(response),
+        // A refused read is audited like every refusal.
+        Err(e) => Err(super::auth::refuse(&state, caller.actor(), "GET /api/v1/events", e).await),
+    }
+}
+
+/// Checks the query and the `Last-Event-ID`, and opens the stream.
+fn open(
+    state: &AppState,
+    headers: &HeaderMap,
     q: Result<Query<EventsParams>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
     let Query(q) = q?;
