@@ -214,6 +214,15 @@ async fn start_with(
             (audit_queue, token, None)
         }
     };
+    // Webhooks (a live server's): each its own queue and task, reading the hub, auditing
+    // every delivery.
+    if replaying.is_none() {
+        background.tasks.extend(crate::push::webhooks::spawn(
+            &runtime.hub,
+            audit_queue.clone(),
+            &config.webhooks,
+        ));
+    }
     let state = AppState {
         store: store.clone(),
         started: Instant::now(),
@@ -240,6 +249,7 @@ async fn start_with(
     }
     let shutdown_runtime = state.runtime.clone();
     let state_hub = state.runtime.hub.clone();
+    let closing_hub = state_hub.clone();
     let app = match replaying {
         Some(_) => api::replay::read_only(api::app(state)),
         None => api::app(state),
@@ -261,6 +271,8 @@ async fn start_with(
                 reason,
                 "shutting down: no new connections, finishing requests in flight"
             );
+            // Event streams (SSE) end, so the requests in flight can finish.
+            closing_hub.close();
         };
         let served = crate::net::serve(listener, app, &net, tls, shutdown).await;
         background.stop().await;
@@ -489,6 +501,8 @@ pub struct CellSpec {
     pub start_joints: Option<Joints>,
     /// Simulated seconds per real second.
     pub sim_speed: f64,
+    /// What the cell's hub keeps for resuming readers (SSE).
+    pub retention: crate::hub::Retention,
 }
 
 impl CellSpec {
@@ -499,6 +513,7 @@ impl CellSpec {
             seed: config.seed,
             start_joints: None,
             sim_speed: config.sim_speed,
+            retention: config.retention,
         }
     }
 
@@ -510,6 +525,7 @@ impl CellSpec {
             seed: recorded.seed,
             start_joints: recorded.start_joints,
             sim_speed: 1.0,
+            retention: crate::hub::Retention::default(),
         }
     }
 }
@@ -518,7 +534,13 @@ impl CellSpec {
 /// builder, for live servers and replays alike.
 pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
     let cell = load_cell(spec.scenario.as_deref())?;
-    let world = TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, spec.seed, None)?;
+    let world = TrueWorld::draw(
+        cell.scenario.clone(),
+        &cell.truth,
+        &cell.arm,
+        spec.seed,
+        None,
+    )?;
     let home = spec.start_joints.unwrap_or(cell.scenario.arm.home_rad);
     let sim = SimCell::new(
         world,
@@ -529,7 +551,8 @@ pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
     )
     .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
     let truth = Some(sim.world.overlay());
-    Ok(Runtime::new(cell, sim.hardware(), Hub::new(), truth))
+    let hub = Hub::with_retention(spec.retention);
+    Ok(Runtime::new(cell, sim.hardware(), hub, truth))
 }
 
 /// The builder of replay cells (for the pinned session of `tubedock replay` and the replay
