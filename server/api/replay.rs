@@ -456,7 +456,7 @@ async fn replay_stream(
             return;
         };
         if let Err(e) = check_owner(&caller, &session, "stream") {
-            let refusal = crate::protocol::Event::error(&e.code, e.message.clone());
+            let refusal = crate::protocol::Event::error(e.code, e.message.clone());
             refuse(&state, caller.actor(), "replay.stream", e).await;
             let _ = socket
                 .send(axum::extract::ws::Message::Text(refusal.to_json().into()))

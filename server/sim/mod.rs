@@ -5,6 +5,8 @@
 //! ([`synth`]). It stays separate from the model the engine sees; the drivers in
 //! `crate::drivers::sim` put it behind the hardware traits.
 
+#[cfg(test)]
+mod ranging_tests;
 pub mod render;
 pub mod synth;
 pub mod triad;
