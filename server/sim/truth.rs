@@ -4,7 +4,7 @@
 //! The knobs are the simulator's, not the cell's: a real cell has no such table, and
 //! [`crate::engine::geometry::Scenario`] skips it. They are read from the same file, laid over
 //! the mock-up's `[truth]` table key by key (the engine's
-//! [`overlay_on_mockup`](crate::engine::geometry::scenario::overlay_on_mockup)), so that a file
+//! [`overlay_on_mockup`]), so that a file
 //! names only the knobs it changes; a misspelt knob or an impossible value is an error naming
 //! `truth.<key>`, in the words the cell's own checks use. Parsing is pure. File units: mm,
 //! degrees, fractions.
