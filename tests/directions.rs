@@ -234,8 +234,9 @@ fn imports(
         }
         rest = after;
     }
-    // `crate::a::b` (and `tubedock::a` in the binary) written in code.
-    for anchor in ["crate::", "tubedock::"] {
+    // `crate::a::b`, `super::a::b`, `self::a::b` (and `tubedock::a` in the binary) written in
+    // code.
+    for anchor in ["crate::", "super::", "self::", "tubedock::"] {
         let mut rest = code.as_str();
         while let Some(i) = rest.find(anchor) {
             let before = rest[..i].chars().last();
@@ -243,7 +244,8 @@ fn imports(
                 .chars()
                 .take_while(|c| c.is_alphanumeric() || *c == '_' || *c == ':')
                 .collect();
-            if before.is_none_or(|c| !c.is_alphanumeric() && c != '_') {
+            // Not the inner part of a longer path (`super::super::x`, `a::crate::x`).
+            if before.is_none_or(|c| !c.is_alphanumeric() && c != '_' && c != ':') {
                 paths.push(tail.trim_end_matches(':').to_string());
             }
             rest = &rest[i + anchor.len()..];

@@ -388,7 +388,9 @@ pub async fn end_lease(state: &AppState, holder: &Holder, reason: &str) -> Ended
             .await;
         match cancelled {
             Ok(Some(job)) => {
-                super::jobs::publish_job_event(state, &job, "finished", job.reason.as_deref());
+                state
+                    .runtime
+                    .publish_job_row(&job, "finished", job.reason.as_deref());
                 ended.cancelled.push(id);
                 continue;
             }
