@@ -227,10 +227,12 @@ async fn start_with(
         store: store.clone(),
         started: Instant::now(),
         hardware,
-        runtime,
-        lease: std::sync::Arc::new(api::lease::Lease::new(std::time::Duration::from_secs_f64(
-            config.lease_timeout_s,
-        ))),
+        runtime: runtime.clone(),
+        lease: crate::docking::lease::LeaseControl::new(
+            runtime.clone(),
+            store.clone(),
+            audit_queue.clone(),
+        ),
         scheduler_needs_acceptance: config.scheduler_needs_acceptance,
         replays,
         tokens: api::tokens::TokenCache::start(&store)?,
@@ -243,9 +245,12 @@ async fn start_with(
         stream: api::stream::StreamLimits::new(config.stream),
     };
     if replaying.is_none() {
-        background
-            .tasks
-            .push(api::lease::spawn_watcher(state.clone()));
+        let tokens = state.tokens.clone();
+        background.tasks.push(
+            state
+                .lease
+                .spawn_watcher(state.tokens.changes(), move |name| tokens.is_active(name)),
+        );
     }
     let shutdown_runtime = state.runtime.clone();
     let state_hub = state.runtime.hub.clone();
@@ -503,6 +508,8 @@ pub struct CellSpec {
     pub sim_speed: f64,
     /// What the cell's hub keeps for resuming readers (SSE).
     pub retention: crate::hub::Retention,
+    /// How long the control lease outlives its holder's connection.
+    pub lease_timeout: std::time::Duration,
 }
 
 impl CellSpec {
@@ -514,6 +521,7 @@ impl CellSpec {
             start_joints: None,
             sim_speed: config.sim_speed,
             retention: config.retention,
+            lease_timeout: std::time::Duration::from_secs_f64(config.lease_timeout_s),
         }
     }
 
@@ -526,6 +534,10 @@ impl CellSpec {
             start_joints: recorded.start_joints,
             sim_speed: 1.0,
             retention: crate::hub::Retention::default(),
+            // Nothing commands a replay cell: the lease is never taken.
+            lease_timeout: std::time::Duration::from_secs_f64(
+                crate::config::DEFAULT_LEASE_TIMEOUT_S,
+            ),
         }
     }
 }
@@ -552,7 +564,13 @@ pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
     .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
     let truth = Some(sim.world.overlay());
     let hub = Hub::with_retention(spec.retention);
-    Ok(Runtime::new(cell, sim.hardware(), hub, truth))
+    Ok(Runtime::new(
+        cell,
+        sim.hardware(),
+        hub,
+        truth,
+        spec.lease_timeout,
+    ))
 }
 
 /// The builder of replay cells (for the pinned session of `tubedock replay` and the replay

@@ -442,6 +442,22 @@ fn no_hand_built_wire_message_outside_protocol() {
 }
 
 #[test]
+fn api_never_publishes_to_the_hub() {
+    // `api/` translates HTTP to calls into the cell and back: what reaches the hub is the
+    // cell's to say (the runtime, the lease, the runner), never a handler's.
+    let found: Vec<String> = sources()
+        .into_iter()
+        .filter(|s| s.file.starts_with("api"))
+        .filter(|s| s.code_without_tests.contains("publish"))
+        .map(|s| s.file.display().to_string())
+        .collect();
+    assert!(
+        found.is_empty(),
+        "api/ files that publish (or call a publish_* function): {found:?}"
+    );
+}
+
+#[test]
 fn the_reader_finds_what_it_must() {
     // The rules above are only as good as the reading: check it on known facts.
     let sources = sources();

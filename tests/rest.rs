@@ -740,3 +740,74 @@ async fn the_job_cursor_walks_ten_thousand_jobs_each_once_in_order() {
     assert_eq!(failed, expected_failed);
     server.shutdown().await.unwrap();
 }
+
+/// A cancel that lands as the runner takes the job (the moment between reading it queued and
+/// starting it) either stops it through the runner or cancels it before it starts: a job
+/// answered "done" never starts (no `start` event, no start time), and every job ends.
+#[tokio::test]
+async fn a_job_cancelled_as_the_runner_takes_it_never_starts() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = tubedock::serve::start(&config(&dir, 50.0, 10.0, true), false)
+        .await
+        .unwrap();
+    let addr = server.addr;
+    let alice = token(&server, "alice", Role::Operator);
+    let (mut done, mut requested) = (0, 0);
+    // At least 40 rounds, and on (up to 160) until both outcomes were met: how the delays
+    // fall against the runner depends on the machine's load.
+    for round in 0..160 {
+        if round >= 40 && done > 0 && requested > 0 {
+            break;
+        }
+        // A job ahead of it, so that the cancel meets the job queued, being taken, or running.
+        let (ahead, body) = if round % 2 == 0 {
+            (MOVE_SMALL, MOVE_HOME)
+        } else {
+            (MOVE_HOME, MOVE_SMALL)
+        };
+        let (status, first) = call(addr, "POST", "/api/v1/jobs", Some(ahead), &alice).await;
+        assert_eq!(status, 202, "{first}");
+        let (status, job) = call(addr, "POST", "/api/v1/jobs", Some(body), &alice).await;
+        assert_eq!(status, 202, "{job}");
+        let id = job["id"].as_i64().unwrap();
+        tokio::time::sleep(Duration::from_millis(round as u64 * 37 % 300)).await;
+        let path = format!("/api/v1/jobs/{id}/cancel");
+        let (status, answer) = call(addr, "POST", &path, None, &alice).await;
+        let ended = wait_for_end(addr, &alice, id).await;
+        wait_for_end(addr, &alice, first["id"].as_i64().unwrap()).await;
+        let (_, detail) = call(addr, "GET", &format!("/api/v1/jobs/{id}"), None, &alice).await;
+        let started = detail["events"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .any(|e| e["phase"] == "start");
+        match (status, answer["cancel"].as_str()) {
+            (200, Some("done")) => {
+                done += 1;
+                assert_eq!(ended["state"], "cancelled", "{ended}");
+                assert!(!started, "a job cancelled before it started ran: {detail}");
+                assert!(ended["started"].is_null(), "{ended}");
+            }
+            (200, Some("requested")) => {
+                requested += 1;
+                assert!(
+                    started,
+                    "a stop was requested of a job that never began: {detail}"
+                );
+                assert!(
+                    ["cancelled", "succeeded"].contains(&ended["state"].as_str().unwrap()),
+                    "{ended}"
+                );
+            }
+            // It ended before the cancel arrived.
+            (409, _) => assert_eq!(ended["state"], "succeeded", "{ended}"),
+            other => panic!("cancel answered {other:?}: {answer}"),
+        }
+    }
+    eprintln!("cancels: {done} before the start, {requested} of a running job");
+    assert!(
+        done > 0 && requested > 0,
+        "done {done}, requested {requested}"
+    );
+    server.shutdown().await.unwrap();
+}

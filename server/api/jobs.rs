@@ -23,6 +23,7 @@ use super::auth::{Caller, audit_ok, refuse};
 use super::lease;
 use super::openapi::ErrorBody;
 use super::{ApiError, ApiJson, AppState};
+use crate::docking::jobs::{CancelRefusal, Cancelled};
 use crate::protocol::JobState;
 use crate::store::jobs::{self, EventRow, JobQuery, JobRow};
 use crate::store::tokens::Role;
@@ -111,11 +112,6 @@ pub struct EstopCleared {
     /// `clear`.
     pub estop: String,
     pub was_latched: bool,
-}
-
-/// Publishes a job's change as the runner does (`job_event`).
-pub fn publish_job_event(state: &AppState, job: &jobs::JobRow, phase: &str, message: Option<&str>) {
-    state.runtime.publish_job_row(job, phase, message);
 }
 
 /// Submits a job. An operator's motion job takes the control lease when it is free and is
@@ -240,7 +236,7 @@ async fn submit(
             "waiting_for_operator"
         } else {
             // Without acceptance a scheduler's job still runs only under an operator's lease.
-            lease::expire_due(&state).await;
+            state.lease.expire_due().await;
             if state.lease.lock().holder().is_none() {
                 return Err(refuse(
                     &state,
@@ -306,12 +302,9 @@ async fn submit(
         .await?;
     if created {
         if job.state == JobState::Queued {
-            if lease::moves_arm(&job.kind) {
-                state.lease.lock().add_job(job.id);
-            }
-            state.runtime.enqueue(job.id);
+            state.runtime.queue_job(&job);
         } else {
-            publish_job_event(&state, &job, "submitted", Some(waiting_message));
+            state.runtime.job_waiting(&job, waiting_message);
         }
     }
     drop(gate);
@@ -479,50 +472,33 @@ async fn cancel(
         .require(&state, Role::Scheduler, "job.cancel", "cancel jobs")
         .await?;
     let Path(id) = id?;
-    let Some(job) = state.store.call(move |c| jobs::get(c, id)).await? else {
-        return Err(ApiError::not_found(format!("no job {id}")));
+    let (was, cancel) = match state
+        .runtime
+        .cancel_job(&state.store, id, &caller.name)
+        .await
+    {
+        Ok(Cancelled::Done { was }) => (was, "done"),
+        Ok(Cancelled::Requested { was }) => (was, "requested"),
+        Err(CancelRefusal::NoSuchJob(_)) => {
+            return Err(ApiError::not_found(format!("no job {id}")));
+        }
+        Err(e @ CancelRefusal::Ended { .. }) => {
+            let e = ApiError::new(StatusCode::CONFLICT, "conflict", e.to_string());
+            return Err(refuse(&state, caller.actor(), "job.cancel", e).await);
+        }
+        Err(CancelRefusal::Store(e)) => return Err(e.into()),
     };
-    let who = caller.name.clone();
-    // Not started: cancelled in one statement; running: the runner stops the arm.
-    let cancelled = state
-        .store
-        .call(move |c| {
-            jobs::cancel_unstarted(c, id, &format!("cancelled by {who} before it started"))
-        })
-        .await?;
-    if let Some(done) = &cancelled {
-        publish_job_event(&state, done, "finished", done.reason.as_deref());
-    } else if !state.runtime.cancel(id) {
-        let now = state.store.call(move |c| jobs::get(c, id)).await?;
-        let now_state = now.map(|j| j.state).unwrap_or(job.state);
-        return Err(refuse(
-            &state,
-            caller.actor(),
-            "job.cancel",
-            ApiError::new(
-                StatusCode::CONFLICT,
-                "conflict",
-                format!("job {id} is already {now_state}"),
-            ),
-        )
-        .await);
-    }
     audit_ok(
         &state,
         &caller,
         "job.cancel",
         format!("job/{id}"),
-        json!({"was": job.state}),
+        json!({"was": was}),
     )
     .await;
     Ok(Json(CancelAnswer {
         id,
-        cancel: if cancelled.is_some() {
-            "done"
-        } else {
-            "requested"
-        }
-        .to_string(),
+        cancel: cancel.to_string(),
     }))
 }
 
@@ -589,16 +565,7 @@ async fn accept(
         json!({"kind": accepted.kind, "submitted_by": accepted.submitted_by}),
     )
     .await;
-    if lease::moves_arm(&accepted.kind) {
-        state.lease.lock().add_job(id);
-    }
-    state.runtime.enqueue(id);
-    publish_job_event(
-        &state,
-        &accepted,
-        "accepted",
-        Some(&format!("accepted by {}", caller.name)),
-    );
+    state.runtime.job_accepted(&accepted, &caller.name);
     Ok(Json(accepted))
 }
 
@@ -678,10 +645,7 @@ async fn reset_estop(
         .require(&state, Role::Operator, "estop.reset", "reset the e-stop")
         .await?;
     // Resetting re-enables motion: not while someone else holds the lease.
-    {
-        let _gate = state.lease.gate().await;
-        lease::expire_due(&state).await;
-    }
+    state.lease.expire_now().await;
     lease::check_not_held_by_other(&state, &caller, "estop.reset").await?;
     let was = state.runtime.reset_estop(&caller.name);
     audit_ok(
@@ -750,10 +714,7 @@ async fn answer(
         )
         .await?;
     // An answer moves the arm (or makes a calibration active): only the lease holder's.
-    {
-        let _gate = state.lease.gate().await;
-        lease::expire_due(&state).await;
-    }
+    state.lease.expire_now().await;
     let holder = state.lease.lock().holder().map(|h| h.name.clone());
     if holder.as_deref() != Some(caller.name.as_str()) {
         let message = match holder {

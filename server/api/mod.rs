@@ -46,7 +46,7 @@ pub struct AppState {
     pub hardware: &'static str,
     pub runtime: std::sync::Arc<crate::docking::Runtime>,
     /// The control lease (who may command motion).
-    pub lease: std::sync::Arc<lease::Lease>,
+    pub lease: crate::docking::lease::LeaseControl,
     /// Whether a scheduler's jobs wait for the lease holder to accept them.
     pub scheduler_needs_acceptance: bool,
     /// Recordings opened for replay (see `record::sessions`; `tubedock replay`'s is pinned).

@@ -9,6 +9,7 @@ pub mod health;
 pub mod job_io;
 pub mod jobs;
 pub mod journal;
+pub mod lease;
 pub mod procedure;
 pub mod ranging;
 
@@ -40,6 +41,8 @@ pub struct Runtime {
     pub journal: Arc<journal::JobJournal>,
     /// The latest `job_event` of a job that has not ended (the snapshot's `job`).
     active_job: Mutex<Option<JobEvent>>,
+    /// The control lease: who may command motion, and the jobs queued or running under it.
+    pub lease: Arc<lease::Lease>,
 }
 
 impl std::fmt::Debug for Runtime {
@@ -56,6 +59,7 @@ impl Runtime {
         hardware: Hardware,
         hub: Hub,
         truth: Option<TruthOverlay>,
+        lease_timeout: std::time::Duration,
     ) -> Arc<Runtime> {
         let model = cell.scenario.nominal_model();
         let camera = procedure::CameraCalibration::nominal(&cell.scenario);
@@ -71,6 +75,7 @@ impl Runtime {
             journal: Arc::new(journal::JobJournal::new(health.clone())),
             health,
             active_job: Mutex::new(None),
+            lease: Arc::new(lease::Lease::new(lease_timeout)),
         })
     }
 
@@ -151,6 +156,11 @@ impl Runtime {
             } else if active.as_ref().is_some_and(|a| a.job_id == event.job_id) {
                 *active = None;
             }
+        }
+        // Every job's end passes here (the runner's and a cancellation before it ran): the
+        // lease forgets the job.
+        if event.state.is_final() {
+            self.lease.job_finished(event.job_id);
         }
         self.hub.publish(Event::JobEvent(event));
     }

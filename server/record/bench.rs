@@ -131,7 +131,13 @@ pub fn bench_record(args: BenchRecordArgs) -> anyhow::Result<Value> {
     let sim = SimCell::new(world, home, SimClock::RealTime { speed: 1.0 })
         .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
     let truth = Some(sim.world.overlay());
-    let runtime: Arc<Runtime> = Runtime::new(cell, sim.hardware(), Hub::new(), truth);
+    let runtime: Arc<Runtime> = Runtime::new(
+        cell,
+        sim.hardware(),
+        Hub::new(),
+        truth,
+        std::time::Duration::from_secs_f64(crate::config::DEFAULT_LEASE_TIMEOUT_S),
+    );
     let png = camera_png(&runtime, &sim.world)?;
     let frame = Event::CameraFrame(CameraFrame {
         png_base64: base64_encode(&png),

@@ -15,11 +15,12 @@
 //! Its parts: [`spec`] validates a submission into a [`JobSpec`]; [`runner`] runs the queue
 //! (one job at a time, each step written and published, the docking procedures on a blocking
 //! thread); [`runtime`] holds the cell's controls over its jobs ([`JobControl`]: queue, cancel,
-//! abort, e-stop, prompts) and the active camera calibration.
+//! abort, withdrawal, e-stop, prompts) and the active camera calibration. The control lease
+//! that supervises them is [`crate::docking::lease`].
 
 pub mod runner;
 pub mod runtime;
 pub mod spec;
 
-pub use runtime::JobControl;
+pub use runtime::{CancelRefusal, Cancelled, HeldBack, JobControl, JobStop, Withdrawal};
 pub use spec::{JobSpec, KINDS, validate};

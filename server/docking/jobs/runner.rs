@@ -19,6 +19,9 @@ use crate::engine::kinematics::Joints;
 use crate::protocol::{self, JobEvent};
 use crate::store::{Store, calibrations, jobs};
 
+/// How a job ended: its kind, final state, reason and result.
+type Ending = (String, &'static str, Option<String>, Option<Value>);
+
 impl Runtime {
     /// Runs queued jobs one at a time, for as long as the server runs.
     pub fn spawn_job_runner(self: &Arc<Self>, store: Store) -> tokio::task::JoinHandle<()> {
@@ -27,9 +30,7 @@ impl Runtime {
         tokio::spawn(async move {
             let Some(mut rx) = rx else { return };
             while let Some(id) = rx.recv().await {
-                if let Err(e) = me.run_job(&store, id).await {
-                    tracing::error!(job = id, error = %e, "job runner could not record a job");
-                }
+                me.run_job(&store, id).await;
             }
         })
     }
@@ -120,11 +121,35 @@ impl Runtime {
         self.publish_event((id, kind), state, "finished", &message, data);
     }
 
-    async fn run_job(
+    async fn run_job(self: &Arc<Self>, store: &Store, id: i64) {
+        // The job is the runner's before it is read: from here a cancel or the lease's end
+        // stops it through the flag, and before here it is withdrawn (a cancellation being
+        // written, [`Runtime::withdraw`]) and not begun at all.
+        let cancel = Arc::new(AtomicBool::new(false));
+        if !self.begin(id, cancel.clone()) {
+            return;
+        }
+        let ran = self.run_begun(store, id, &cancel).await;
+        *lock(&self.jobs.current) = None;
+        // A cancel or abort that came after the motion ended (or before it began) still
+        // stopped the arm: clear it, and forget an abort reason no path took.
+        if cancel.load(Ordering::SeqCst) && self.estopped_by().is_none() {
+            self.hardware.arm.reset_stop();
+        }
+        self.take_abort(id);
+        if let Some((kind, state, reason, result)) = ran {
+            self.finish(store, id, &kind, state, reason, result).await;
+        }
+    }
+
+    /// [`Runtime::run_job`] once the job is the runner's: the job's kind and how it ended
+    /// (`None`: there was nothing to run), to be written once it is no longer current.
+    async fn run_begun(
         self: &Arc<Self>,
         store: &Store,
         id: i64,
-    ) -> Result<(), crate::store::StoreError> {
+        cancel: &Arc<AtomicBool>,
+    ) -> Option<Ending> {
         // A job that cannot be read is tried again; then it ends (kept in the journal and
         // published), so that it is not left queued with the lease unable to let go of it.
         let mut read = store.call(move |c| jobs::get(c, id)).await;
@@ -137,46 +162,34 @@ impl Runtime {
         }
         let job = match read {
             Ok(Some(job)) => job,
-            Ok(None) => return Ok(()),
+            Ok(None) => return None,
             Err(e) => {
+                tracing::error!(job = id, error = %e, "job runner could not read a job");
                 let reason = format!(
                     "refused before any motion: the job could not be read from the database ({e})"
                 );
-                self.finish(store, id, "", "failed", Some(reason), None)
-                    .await;
-                return Err(e);
+                return Some((String::new(), "failed", Some(reason), None));
             }
         };
         if job.state != protocol::JobState::Queued {
-            return Ok(());
+            return None;
         }
         let kind = job.kind.clone();
+        let refused = |reason: String| Some((kind.clone(), "failed", Some(reason), None));
         let spec = match validate(self, &job.kind, &job.params) {
             Ok(s) => s,
-            Err(reason) => {
-                self.finish(store, id, &kind, "failed", Some(reason), None)
-                    .await;
-                return Ok(());
-            }
+            Err(reason) => return refused(reason),
         };
         if let Some(who) = self.estopped_by() {
-            let reason = format!(
+            return refused(format!(
                 "refused before any motion: the e-stop is latched (by {who}); reset it first"
-            );
-            self.finish(store, id, &kind, "failed", Some(reason), None)
-                .await;
-            return Ok(());
+            ));
         }
         // Every kind moves the arm: none starts while the run cannot be recorded or audited.
         if let Some(why) = self.health.motion_refusal() {
-            let reason = format!("refused before any motion: {why}");
-            self.finish(store, id, &kind, "failed", Some(reason), None)
-                .await;
-            return Ok(());
+            return refused(format!("refused before any motion: {why}"));
         }
         let version = self.model().version;
-        let cancel = Arc::new(AtomicBool::new(false));
-        *lock(&self.jobs.current) = Some((id, cancel.clone()));
         let started = self
             .journal
             .write_async(
@@ -208,18 +221,12 @@ impl Runtime {
                     .await
             }
         };
-        *lock(&self.jobs.current) = None;
-        // A cancel or abort that came after the motion ended still stopped the arm: clear it.
-        if cancel.load(Ordering::SeqCst) && self.estopped_by().is_none() {
-            self.hardware.arm.reset_stop();
-        }
         let (state, reason, result) = match outcome {
             Ok(Ok(result)) => ("succeeded", None, Some(result)),
             Ok(Err((state, reason))) => (state, Some(reason), None),
             Err(e) => ("failed", Some(format!("internal error: {e}")), None),
         };
-        self.finish(store, id, &kind, state, reason, result).await;
-        Ok(())
+        Some((kind, state, reason, result))
     }
 
     /// A docking procedure ([`super::procedure`]) on a blocking thread.

@@ -2,16 +2,19 @@
 //! queueing, the running job, cancel and abort, the e-stop latch, operator prompts, and the
 //! active camera calibration.
 
-use std::collections::HashMap;
+use std::collections::{HashMap, HashSet};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 
 use tokio::sync::mpsc;
 
 use crate::docking::Runtime;
+use crate::docking::lease::moves_arm;
 use crate::docking::procedure::{CameraCalibration, SceneCache};
+use crate::protocol::JobState;
 use crate::protocol::{Estop, Event};
-use crate::store::{Store, calibrations};
+use crate::store::jobs::JobRow;
+use crate::store::{Store, StoreError, calibrations, jobs};
 
 /// What the runner keeps between jobs, for the cell to control them with: the queue, the job
 /// running now and its cancel flag, the e-stop latch, an abort's reason, the collision scenes and
@@ -28,6 +31,67 @@ pub struct JobControl {
     pub(super) scenes: Arc<SceneCache>,
     /// Open operator prompts: job id → where the answer goes.
     pub(super) prompts: Mutex<HashMap<i64, std::sync::mpsc::Sender<(bool, String)>>>,
+    /// Jobs withdrawn from the runner while their cancellation is written
+    /// ([`Runtime::withdraw`]): the runner does not begin them. Locked after `current`.
+    pub(super) withdrawn: Mutex<HashSet<i64>>,
+}
+
+/// How [`Runtime::withdraw`] stops a job the runner has begun.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum JobStop {
+    /// A cancel: the job ends `cancelled`.
+    Cancel,
+    /// An abort with its reason (the control lease lost): the job ends `failed`.
+    Abort(String),
+}
+
+/// What [`Runtime::withdraw`] did.
+#[derive(Debug)]
+pub enum Withdrawal<'a> {
+    /// The runner has begun the job: it is stopping (the arm at once) and the runner ends it.
+    Stopping,
+    /// The runner has not begun it and will not while the guard lives: the caller writes its
+    /// cancellation (a job queued or waiting) or finds it ended, then drops the guard.
+    HeldBack(HeldBack<'a>),
+}
+
+/// What [`Runtime::cancel_job`] did.
+#[derive(Debug)]
+pub enum Cancelled {
+    /// It had not started (it `was` queued or waiting): it is cancelled, and announced.
+    Done { was: JobState },
+    /// It runs (it `was` as read when asked): the arm stops at the next control step and the
+    /// runner ends it `cancelled`.
+    Requested { was: JobState },
+}
+
+/// Why [`Runtime::cancel_job`] did nothing.
+#[derive(Debug, thiserror::Error)]
+pub enum CancelRefusal {
+    #[error("job {0} does not exist")]
+    NoSuchJob(i64),
+    #[error("job {id} is already {state}")]
+    Ended { id: i64, state: JobState },
+    #[error(transparent)]
+    Store(#[from] StoreError),
+}
+
+/// Keeps a job withdrawn from the runner until dropped.
+pub struct HeldBack<'a> {
+    control: &'a JobControl,
+    id: i64,
+}
+
+impl std::fmt::Debug for HeldBack<'_> {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("HeldBack").field("id", &self.id).finish()
+    }
+}
+
+impl Drop for HeldBack<'_> {
+    fn drop(&mut self) {
+        lock(&self.control.withdrawn).remove(&self.id);
+    }
 }
 
 impl JobControl {
@@ -41,6 +105,7 @@ impl JobControl {
             abort: Mutex::new(None),
             scenes: Arc::new(SceneCache::default()),
             prompts: Mutex::new(HashMap::new()),
+            withdrawn: Mutex::new(HashSet::new()),
         }
     }
 }
@@ -59,6 +124,64 @@ impl Runtime {
     /// Queues a stored job.
     pub fn enqueue(&self, id: i64) {
         let _ = self.jobs.tx.send(id);
+    }
+
+    /// Hands a job stored `queued` to the runner, under the control lease when it moves the
+    /// arm (call with the lease's gate held, after the lease was claimed for it).
+    pub fn queue_job(&self, job: &JobRow) {
+        if moves_arm(&job.kind) {
+            self.lease.lock().add_job(job.id);
+        }
+        self.enqueue(job.id);
+    }
+
+    /// Announces a scheduler's job stored waiting for an operator to accept it.
+    pub fn job_waiting(&self, job: &JobRow, message: &str) {
+        self.publish_job_row(job, "submitted", Some(message));
+    }
+
+    /// Queues a scheduler's job an operator accepted ([`Runtime::queue_job`]) and announces it.
+    pub fn job_accepted(&self, job: &JobRow, by: &str) {
+        self.queue_job(job);
+        self.publish_job_row(job, "accepted", Some(&format!("accepted by {by}")));
+    }
+
+    /// Cancels job `id` for `who`: one not started is cancelled now (in one statement, while
+    /// it is withdrawn from the runner, so that it cannot start in between); one the runner has
+    /// begun stops the arm at the next control step. Any scheduler or operator may cancel,
+    /// lease or not: stopping is always safe.
+    pub async fn cancel_job(
+        &self,
+        store: &Store,
+        id: i64,
+        who: &str,
+    ) -> Result<Cancelled, CancelRefusal> {
+        let Some(job) = store.call(move |c| jobs::get(c, id)).await? else {
+            return Err(CancelRefusal::NoSuchJob(id));
+        };
+        let why = format!("cancelled by {who} before it started");
+        let done = match self.withdraw(id, JobStop::Cancel) {
+            Withdrawal::Stopping => return Ok(Cancelled::Requested { was: job.state }),
+            Withdrawal::HeldBack(_held) => {
+                store
+                    .call(move |c| jobs::cancel_unstarted(c, id, &why))
+                    .await?
+            }
+        };
+        match done {
+            Some(done) => {
+                self.publish_job_row(&done, "finished", done.reason.as_deref());
+                Ok(Cancelled::Done { was: job.state })
+            }
+            // Not queued or waiting, and not the runner's: it has ended.
+            None => {
+                let now = store.call(move |c| jobs::get(c, id)).await?;
+                Err(CancelRefusal::Ended {
+                    id,
+                    state: now.map_or(job.state, |j| j.state),
+                })
+            }
+        }
     }
 
     /// The id of the job running now.
@@ -93,19 +216,6 @@ impl Runtime {
         was
     }
 
-    /// Asks a job to stop: a queued job is cancelled when its turn comes, a running one stops
-    /// the arm at the next control step. Returns whether the job was running.
-    pub fn cancel(&self, id: i64) -> bool {
-        if let Some((running, flag)) = lock(&self.jobs.current).as_ref()
-            && *running == id
-        {
-            flag.store(true, Ordering::SeqCst);
-            self.hardware.arm.stop();
-            return true;
-        }
-        false
-    }
-
     /// Opens a prompt for a job; the answer arrives on the receiver.
     pub fn open_prompt(&self, id: i64) -> std::sync::mpsc::Receiver<(bool, String)> {
         let (tx, rx) = std::sync::mpsc::channel();
@@ -128,7 +238,7 @@ impl Runtime {
 
     /// Stops job `id` if it is the one running and fails it with `reason`: like a cancel (the
     /// arm stops at the next control step, no latch), but the job ends `failed`. Returns
-    /// whether it was running. The API's control lease uses it when motion loses its operator.
+    /// whether it was running.
     pub fn abort(&self, id: i64, reason: String) -> bool {
         let current = lock(&self.jobs.current);
         if let Some((running, flag)) = current.as_ref()
@@ -140,6 +250,40 @@ impl Runtime {
             return true;
         }
         false
+    }
+
+    /// Stops job `id` if the runner has begun it (its cancel flag raised, the arm stopped at
+    /// the next control step; an abort also records its reason), or withdraws it from the runner while the caller writes its cancellation: with
+    /// the runner's `begin` under the same lock, there is no moment in which a job
+    /// is neither, so the caller never waits on the runner and a cancelled job never starts.
+    pub fn withdraw(&self, id: i64, stop: JobStop) -> Withdrawal<'_> {
+        let current = lock(&self.jobs.current);
+        if let Some((running, flag)) = current.as_ref()
+            && *running == id
+        {
+            if let JobStop::Abort(reason) = stop {
+                *lock(&self.jobs.abort) = Some((id, reason));
+            }
+            flag.store(true, Ordering::SeqCst);
+            self.hardware.arm.stop();
+            return Withdrawal::Stopping;
+        }
+        lock(&self.jobs.withdrawn).insert(id);
+        Withdrawal::HeldBack(HeldBack {
+            control: &self.jobs,
+            id,
+        })
+    }
+
+    /// Makes job `id` the runner's current one, with its cancel flag, unless it is withdrawn
+    /// ([`Runtime::withdraw`]); the runner calls it before it reads the job.
+    pub(super) fn begin(&self, id: i64, cancel: Arc<AtomicBool>) -> bool {
+        let mut current = lock(&self.jobs.current);
+        if lock(&self.jobs.withdrawn).contains(&id) {
+            return false;
+        }
+        *current = Some((id, cancel));
+        true
     }
 
     /// The abort reason recorded for job `id`, taken.
