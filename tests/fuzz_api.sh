@@ -99,11 +99,15 @@ EOF
 
 # As an admin (everything is allowed, so the handlers' own checks are reached), then as a
 # viewer (every command is refused: the refusals must match the document too).
+# GET /events is an endless stream: schemathesis reads each answer until 20 events or the
+# request timeout, so it has a pass of its own with a short timeout (with the others' 20 s, its
+# 60 cases would take 20 minutes of a quiet stream).
 cd "$work"
 status=0
 fuzz() {
-  local who="$1" bearer="$2" examples="$3"
-  echo "==> schemathesis $SCHEMATHESIS as $who ($examples cases per operation and phase at most)"
+  local who="$1" bearer="$2" examples="$3" timeout="$4"
+  shift 4
+  echo "==> schemathesis $SCHEMATHESIS as $who ($examples cases per operation and phase at most${*:+; $*})"
   "$venv/bin/schemathesis" run "${url}api/v1/openapi.json" \
     --header "Authorization: Bearer $bearer" \
     --checks not_a_server_error,status_code_conformance,content_type_conformance,response_headers_conformance,response_schema_conformance \
@@ -111,13 +115,15 @@ fuzz() {
     --max-examples "$examples" \
     ${FUZZ_SEED:+--seed "$FUZZ_SEED"} \
     --workers 1 \
-    --request-timeout 20 \
+    --request-timeout "$timeout" \
     --generation-database none \
-    --no-color || status=$?
+    --no-color "$@" || status=$?
 }
 max="${FUZZ_MAX_EXAMPLES:-60}"
-fuzz admin "$token" "$max"
-fuzz viewer "$viewer_token" "$(( (max + 2) / 3 ))"
+events=/api/v1/events
+fuzz admin "$token" "$max" 20 --exclude-path "$events"
+fuzz viewer "$viewer_token" "$(( (max + 2) / 3 ))" 20 --exclude-path "$events"
+fuzz admin "$token" "$(( (max + 3) / 4 ))" 2 --include-path "$events"
 if grep -q "panicked" "$work/serve.err"; then
   echo "the server panicked during the run:" >&2
   grep -A3 "panicked" "$work/serve.err" >&2

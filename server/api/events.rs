@@ -172,6 +172,18 @@ impl Filter {
 /// by `types` and `job`; with `Last-Event-ID` (or `after`), first what the hub retained after
 /// that id; a `gap` event (data: `Gap`) where messages were lost or the server run changed;
 /// a `: keep-alive` comment every 15 s without events.
+/// One event of the stream as it is written (`id:`, `event:` and `data:` lines); the
+/// document describes each event with it (OpenAPI 3.1's reading of an event stream's schema).
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, ToSchema)]
+pub struct ServerSentEvent {
+    /// `<run>-<seq>`: send it back as `Last-Event-ID` to resume after this event.
+    pub id: String,
+    /// The message's `type` (`job_event`, `lease`, ...), or `gap`.
+    pub event: String,
+    /// The message's JSON, exactly as the WebSocket stream sends it (a `Gap` for `gap`).
+    pub data: String,
+}
+
 #[utoipa::path(
     get,
     path = "/events",
@@ -182,7 +194,7 @@ impl Filter {
         ("Last-Event-ID" = Option<String>, Header, description = "Resume after this event id (sent by EventSource on reconnect)"),
     ),
     responses(
-        (status = 200, description = "The event stream; `gap` events carry a `Gap`", content_type = "text/event-stream", body = String),
+        (status = 200, description = "The event stream: each event's `data` is one stream message's JSON (its `event` the message's `type`); `gap` events carry a `Gap`; comments keep the connection alive", content_type = "text/event-stream", body = ServerSentEvent),
         (status = 400, description = "An unknown message type, a malformed event id, or an unknown query parameter", body = ErrorBody),
         (status = 401, description = "No token, or an unknown or revoked one", body = ErrorBody),
         (status = 429, description = "Too many requests from this token", body = ErrorBody),
