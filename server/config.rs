@@ -278,8 +278,8 @@ pub enum ConfigError {
     EmptyDb { origin: &'static str },
     #[error("invalid sim_speed {value} (from {origin}): expected a number from 0.01 to 1000")]
     SimSpeed { value: f64, origin: &'static str },
-    #[error("invalid {message}")]
-    Record { message: String },
+    #[error("invalid {0}")]
+    Record(#[from] crate::record::InvalidRecordConfig),
     #[error("invalid {key} {value} (from {origin}): expected {expected}")]
     Range {
         key: &'static str,
@@ -314,7 +314,7 @@ impl ConfigFile {
     }
 
     /// Parses TOML text; the error is toml's one-line message (it names the key and line).
-    pub fn parse(text: &str) -> Result<ConfigFile, String> {
+    fn parse(text: &str) -> Result<ConfigFile, String> {
         toml::from_str(text).map_err(|e| e.message().to_string() + &location(text, e.span()))
     }
 }
@@ -387,9 +387,7 @@ impl ServeConfig {
             )
             .0,
         };
-        record
-            .validate()
-            .map_err(|message| ConfigError::Record { message })?;
+        record.validate().map_err(ConfigError::Record)?;
         let (lease_timeout_s, lease_origin) = pick(
             args.lease_timeout_s,
             file.lease_timeout_s,

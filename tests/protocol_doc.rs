@@ -101,3 +101,128 @@ fn every_message_type_is_documented() {
         );
     }
 }
+
+/// Every `$ref` in `v`.
+fn refs(v: &Value, out: &mut BTreeSet<String>) {
+    match v {
+        Value::Object(m) => {
+            for (k, x) in m {
+                if k == "$ref"
+                    && let Some(r) = x.as_str()
+                {
+                    out.insert(r.to_string());
+                }
+                refs(x, out);
+            }
+        }
+        Value::Array(a) => a.iter().for_each(|x| refs(x, out)),
+        _ => {}
+    }
+}
+
+/// The OpenAPI document describes a job's params and results with the protocol's types (not
+/// as open objects): a submission's `params` and a job's `params` and `result` are an `anyOf`
+/// of the kinds' types, every reference resolves, and each type's properties are exactly the
+/// fields the server writes.
+#[test]
+fn the_openapi_document_types_job_params_and_results() {
+    use tubedock::protocol::job::{
+        CalibrateParams, CalibrationResult, DockReport, JointsResult, MoveParams,
+        PARAMS_AND_RESULTS, SiteParams, Stats,
+    };
+    let doc = serde_json::to_value(tubedock::api::openapi::document()).unwrap();
+    let schemas = &doc["components"]["schemas"];
+    let names = |v: &Value| -> BTreeSet<String> {
+        v["anyOf"]
+            .as_array()
+            .unwrap_or_else(|| panic!("not an anyOf: {v}"))
+            .iter()
+            .filter_map(|x| x["$ref"].as_str())
+            .map(|r| r.trim_start_matches("#/components/schemas/").to_string())
+            .collect()
+    };
+    let params: BTreeSet<String> = ["MoveParams", "SiteParams", "CalibrateParams", "NoParams"]
+        .map(String::from)
+        .into();
+    let results: BTreeSet<String> = ["JointsResult", "DockReport", "CalibrationResult"]
+        .map(String::from)
+        .into();
+    assert_eq!(names(&schemas["Submit"]["properties"]["params"]), params);
+    assert_eq!(names(&schemas["JobRow"]["properties"]["params"]), params);
+    assert_eq!(names(&schemas["JobRow"]["properties"]["result"]), results);
+    assert_eq!(
+        schemas["JobRow"]["properties"]["state"]["$ref"],
+        "#/components/schemas/JobState"
+    );
+    for name in PARAMS_AND_RESULTS {
+        assert!(schemas[name].is_object(), "{name} is not in the document");
+    }
+    let mut found = BTreeSet::new();
+    refs(&doc, &mut found);
+    for r in &found {
+        let name = r.trim_start_matches("#/components/schemas/");
+        assert!(schemas[name].is_object(), "{r} does not resolve");
+    }
+    // Each type's documented properties are the fields it serialises (all of them set).
+    let check = |name: &str, value: Value| {
+        let documented: BTreeSet<&str> = schemas[name]["properties"]
+            .as_object()
+            .unwrap_or_else(|| panic!("{name} has no properties"))
+            .keys()
+            .map(String::as_str)
+            .collect();
+        let written: BTreeSet<&str> = value
+            .as_object()
+            .unwrap()
+            .keys()
+            .map(String::as_str)
+            .collect();
+        assert_eq!(documented, written, "{name}");
+    };
+    check(
+        "MoveParams",
+        serde_json::to_value(MoveParams {
+            joints_deg: Some(vec![0.0; 6]),
+            joints_rad: Some(vec![0.0; 6]),
+        })
+        .unwrap(),
+    );
+    check(
+        "SiteParams",
+        serde_json::to_value(SiteParams {
+            site: Some(vec![[1, 2]; 4]),
+        })
+        .unwrap(),
+    );
+    check(
+        "CalibrateParams",
+        serde_json::to_value(CalibrateParams::default()).unwrap(),
+    );
+    check(
+        "JointsResult",
+        serde_json::to_value(JointsResult {
+            joints_rad: [0.0; 6],
+        })
+        .unwrap(),
+    );
+    check("Stats", serde_json::to_value(Stats::default()).unwrap());
+    check(
+        "DockReport",
+        serde_json::to_value(DockReport {
+            joints_rad: [0.0; 6],
+            plate: (0.0, 0.0, 0.0),
+            model_version: 1,
+            stats: Stats::default(),
+        })
+        .unwrap(),
+    );
+    check(
+        "CalibrationResult",
+        serde_json::to_value(CalibrationResult {
+            calibration_id: 1,
+            params: Value::Null,
+            residuals: Value::Null,
+        })
+        .unwrap(),
+    );
+}

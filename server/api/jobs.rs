@@ -48,7 +48,7 @@ pub struct Submit {
     /// The kind's parameters; for `move` exactly one of `joints_deg` or `joints_rad` (6 values
     /// inside the joint limits). Omitted or null: the kind's defaults.
     #[serde(default)]
-    #[schema(value_type = Option<Object>, example = json!({"joints_deg": [10, -30, 60, 0, 60, 0]}))]
+    #[schema(schema_with = crate::protocol::job::params_schema)]
     pub params: Option<Value>,
 }
 
@@ -152,7 +152,9 @@ async fn submit(
     // An object only: serde would read a struct from an array too, and the stored job's
     // `params` is documented as an object.
     let checked = if params.is_object() {
-        crate::docking::jobs::validate(&state.runtime, &req.kind, &params).map(|_| ())
+        crate::docking::jobs::validate(&state.runtime, &req.kind, &params)
+            .map(|_| ())
+            .map_err(|e| e.to_string())
     } else {
         Err(format!(
             "params: must be an object (got {})",
@@ -315,8 +317,8 @@ async fn submit(
 #[serde(deny_unknown_fields)]
 #[into_params(parameter_in = Query)]
 struct ListQuery {
-    /// Only jobs in this state (`queued`, `running`, `waiting_for_operator`, `succeeded`,
-    /// `failed`, `cancelled`, `interrupted`).
+    /// Only jobs in this state.
+    #[param(value_type = Option<JobState>)]
     state: Option<String>,
     /// Only jobs of this kind.
     kind: Option<String>,
@@ -330,16 +332,6 @@ struct ListQuery {
     #[param(minimum = 1, maximum = 500)]
     limit: Option<usize>,
 }
-
-const STATES: &[&str] = &[
-    "queued",
-    "running",
-    "waiting_for_operator",
-    "succeeded",
-    "failed",
-    "cancelled",
-    "interrupted",
-];
 
 /// Lists jobs, newest first, with filters and cursor pagination.
 #[utoipa::path(
@@ -362,12 +354,13 @@ async fn list(
 ) -> Result<Json<JobList>, ApiError> {
     let Query(q) = q?;
     if let Some(s) = &q.state
-        && !STATES.contains(&s.as_str())
+        && s.parse::<JobState>().is_err()
     {
+        let known: Vec<&str> = JobState::ALL.iter().map(|s| s.as_str()).collect();
         return Err(ApiError::new(
             StatusCode::UNPROCESSABLE_ENTITY,
             "invalid_field",
-            format!("state: unknown state {s:?} (known: {})", STATES.join(", ")),
+            format!("state: unknown state {s:?} (known: {})", known.join(", ")),
         ));
     }
     let limit = q.limit.unwrap_or(50);

@@ -52,7 +52,20 @@ for an operator to accept them), operator (motion under the control lease, e-sto
 admin. Errors are `{\"error\":{\"code\",\"message\"}}`."
     ),
     modifiers(&BearerAuth),
-    components(schemas(ErrorBody, ErrorDetail)),
+    // A job's params and results are described by kind (`protocol::job::params_schema`,
+    // `result_schema`), which refer to these by name.
+    components(schemas(
+        ErrorBody,
+        ErrorDetail,
+        crate::protocol::job::MoveParams,
+        crate::protocol::job::SiteParams,
+        crate::protocol::job::CalibrateParams,
+        crate::protocol::job::NoParams,
+        crate::protocol::job::DockReport,
+        crate::protocol::job::Stats,
+        crate::protocol::job::JointsResult,
+        crate::protocol::job::CalibrationResult,
+    )),
     tags(
         (name = "system", description = "Health and this description"),
         (name = "jobs", description = "Submitting and following jobs; e-stop"),

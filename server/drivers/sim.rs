@@ -65,14 +65,17 @@ pub struct SimCell {
 
 impl SimCell {
     /// A cell with the arm at `start` joints.
-    pub fn new(world: TrueWorld, start: Joints, clock: SimClock) -> Result<Arc<SimCell>, String> {
+    pub fn new(
+        world: TrueWorld,
+        start: Joints,
+        clock: SimClock,
+    ) -> Result<Arc<SimCell>, crate::sim::render::RenderError> {
         let renderer = CameraRenderer::new(
             world.holes.clone(),
             world.face,
             world.lighting,
             crate::sim::render::Materials::default(),
-        )
-        .map_err(|e| e.to_string())?;
+        )?;
         let initial = JointState {
             t_s: 0.0,
             joints: start,

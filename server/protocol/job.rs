@@ -179,3 +179,138 @@ mod tests {
         assert_eq!((bare.progress, bare.prompt), (None, None));
     }
 }
+
+// ---- A job's parameters and results, by kind: the runner reads the first and writes the
+// second; the OpenAPI document describes `POST /jobs`'s `params` and a job's `params` and
+// `result` with these types (`params_schema`, `result_schema`).
+
+/// `move`'s params: exactly one of `joints_deg` or `joints_rad`, 6 values inside the joint
+/// limits.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct MoveParams {
+    /// Joint targets, degrees.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joints_deg: Option<Vec<f64>>,
+    /// Joint targets, radians.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub joints_rad: Option<Vec<f64>>,
+}
+
+/// `autodock`'s and `dock`'s params (omitted or null: the scenario's docking site).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SiteParams {
+    /// Four holes `[row, col]`, peg 1..4, that the plate's pegs fit.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub site: Option<Vec<[u16; 2]>>,
+}
+
+/// `calibrate`'s params (omitted or null: the defaults).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CalibrateParams {
+    /// Answer the calibration's prompts with "accept" (default false: the lease holder does).
+    #[serde(default)]
+    pub auto_accept: bool,
+}
+
+/// `undock`'s params: none (omitted, null or `{}`).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct NoParams {}
+
+/// Counters of one procedure run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Stats {
+    /// Range-triad readings taken.
+    pub readings: usize,
+    /// Images taken.
+    pub images: usize,
+    /// Guarded moves executed.
+    pub moves: usize,
+    /// Arm motion time of the executed trajectories, s.
+    pub motion_s: f64,
+    /// The engine's own time (everything but the cell's calls), ms.
+    pub compute_ms: f64,
+}
+
+/// `autodock`'s and `dock`'s result.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct DockReport {
+    /// Joints at full depth, rad.
+    #[schema(value_type = Vec<f64>, min_items = 6, max_items = 6)]
+    pub joints_rad: [f64; 6],
+    /// The plate pose used, tubesheet plane: `[x m, y m, yaw rad]`.
+    #[schema(value_type = Vec<f64>, min_items = 3, max_items = 3)]
+    pub plate: (f64, f64, f64),
+    /// The model version the docking ended on.
+    pub model_version: u64,
+    pub stats: Stats,
+}
+
+/// `move`'s and `undock`'s result: where the arm ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JointsResult {
+    /// The joints the arm reported at the end, rad.
+    #[schema(value_type = Vec<f64>, min_items = 6, max_items = 6)]
+    pub joints_rad: [f64; 6],
+}
+
+/// `calibrate`'s result: the calibration stored and made active.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct CalibrationResult {
+    /// The stored calibration (`GET /api/v1/calibrations`).
+    pub calibration_id: i64,
+    /// `intrinsics` (Tsai's camera model) and `flange_from_camera` (the hand–eye transform).
+    #[schema(value_type = Object)]
+    pub params: Value,
+    /// Per view (`views`: joints, points found, RMS px, object error) and the hand–eye fit's
+    /// χ²/dof and RMS rotation and translation.
+    #[schema(value_type = Object)]
+    pub residuals: Value,
+}
+
+/// The schemas `params_schema` and `result_schema` refer to, for the OpenAPI document's
+/// components.
+pub const PARAMS_AND_RESULTS: &[&str] = &[
+    "MoveParams",
+    "SiteParams",
+    "CalibrateParams",
+    "NoParams",
+    "DockReport",
+    "Stats",
+    "JointsResult",
+    "CalibrationResult",
+];
+
+fn any_of(names: &[&str], description: &str) -> utoipa::openapi::RefOr<utoipa::openapi::Schema> {
+    use utoipa::openapi::schema::{AnyOfBuilder, ObjectBuilder, Type};
+    let mut b = AnyOfBuilder::new().description(Some(description));
+    for name in names {
+        b = b.item(utoipa::openapi::Ref::from_schema_name(*name));
+    }
+    b.item(ObjectBuilder::new().schema_type(Type::Null)).into()
+}
+
+/// A job's params, by kind: `MoveParams` (`move`), `SiteParams` (`autodock`, `dock`),
+/// `CalibrateParams` (`calibrate`), `NoParams` (`undock`), or null for the kind's defaults.
+pub fn params_schema() -> utoipa::openapi::RefOr<utoipa::openapi::Schema> {
+    any_of(
+        &["MoveParams", "SiteParams", "CalibrateParams", "NoParams"],
+        "The kind's parameters: MoveParams for move (exactly one of joints_deg or joints_rad), \
+         SiteParams for autodock and dock, CalibrateParams for calibrate, NoParams for undock; \
+         omitted or null for the kind's defaults",
+    )
+}
+
+/// A job's result, by kind: `JointsResult` (`move`, `undock`), `DockReport` (`autodock`,
+/// `dock`), `CalibrationResult` (`calibrate`); null until it succeeds.
+pub fn result_schema() -> utoipa::openapi::RefOr<utoipa::openapi::Schema> {
+    any_of(
+        &["JointsResult", "DockReport", "CalibrationResult"],
+        "On success, by kind: JointsResult for move and undock, DockReport for autodock and \
+         dock, CalibrationResult for calibrate; null otherwise",
+    )
+}

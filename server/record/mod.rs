@@ -70,29 +70,38 @@ impl Default for RecordConfig {
     }
 }
 
+/// A recording setting out of range: the configuration key and what it must be.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{key}: {problem}")]
+pub struct InvalidRecordConfig {
+    pub key: &'static str,
+    pub problem: String,
+}
+
 impl RecordConfig {
     /// Checks the values; the error names the configuration key.
-    pub fn validate(&self) -> Result<(), String> {
+    pub fn validate(&self) -> Result<(), InvalidRecordConfig> {
+        let invalid = |key, problem: String| Err(InvalidRecordConfig { key, problem });
         if self.max_file_bytes < 64 << 10 {
-            return Err(format!(
-                "record_max_file_bytes: must be at least 65536 (got {})",
-                self.max_file_bytes
-            ));
+            return invalid(
+                "record_max_file_bytes",
+                format!("must be at least 65536 (got {})", self.max_file_bytes),
+            );
         }
         if self.max_file_s == 0 {
-            return Err("record_max_file_s: must be at least 1".into());
+            return invalid("record_max_file_s", "must be at least 1".into());
         }
         if !(1024..=(32 << 20)).contains(&self.chunk_bytes) {
-            return Err(format!(
-                "record_chunk_bytes: must be 1024 to 33554432 (got {})",
-                self.chunk_bytes
-            ));
+            return invalid(
+                "record_chunk_bytes",
+                format!("must be 1024 to 33554432 (got {})", self.chunk_bytes),
+            );
         }
         if !(10..=60_000).contains(&self.chunk_ms) {
-            return Err(format!(
-                "record_chunk_ms: must be 10 to 60000 (got {})",
-                self.chunk_ms
-            ));
+            return invalid(
+                "record_chunk_ms",
+                format!("must be 10 to 60000 (got {})", self.chunk_ms),
+            );
         }
         Ok(())
     }

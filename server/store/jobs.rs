@@ -17,12 +17,12 @@ pub struct JobRow {
     pub kind: String,
     pub state: JobState,
     /// The parameters as submitted.
-    #[schema(value_type = Object)]
+    #[schema(schema_with = crate::protocol::job::params_schema)]
     pub params: serde_json::Value,
     /// Why it did not succeed.
     pub reason: Option<String>,
     /// A summary on success.
-    #[schema(value_type = Option<Object>)]
+    #[schema(schema_with = crate::protocol::job::result_schema)]
     pub result: Option<serde_json::Value>,
     /// The token name that submitted it.
     pub submitted_by: String,

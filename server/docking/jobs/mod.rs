@@ -23,4 +23,4 @@ pub mod runtime;
 pub mod spec;
 
 pub use runtime::{CancelRefusal, Cancelled, HeldBack, JobControl, JobStop, Withdrawal};
-pub use spec::{JobSpec, KINDS, validate};
+pub use spec::{JobSpec, KINDS, SpecError, validate};

@@ -16,6 +16,7 @@ use crate::docking::procedure::{
     CalibrationReport, CameraCalibration, Failure, MoveRefusal, Procedure, Stop,
 };
 use crate::engine::kinematics::Joints;
+use crate::protocol::job::{CalibrationResult, JointsResult};
 use crate::protocol::{self, JobEvent};
 use crate::store::{Store, calibrations, jobs};
 
@@ -178,7 +179,7 @@ impl Runtime {
         let refused = |reason: String| Some((kind.clone(), "failed", Some(reason), None));
         let spec = match validate(self, &job.kind, &job.params) {
             Ok(s) => s,
-            Err(reason) => return refused(reason),
+            Err(e) => return refused(e.to_string()),
         };
         if let Some(who) = self.estopped_by() {
             return refused(format!(
@@ -265,7 +266,9 @@ impl Runtime {
                         JobSpec::Dock { site } => p
                             .dock(site)
                             .map(|r| serde_json::to_value(&r).unwrap_or(Value::Null)),
-                        JobSpec::Undock => p.undock().map(|q| json!({"joints_rad": q})),
+                        JobSpec::Undock => p.undock().map(|joints_rad| {
+                            serde_json::to_value(JointsResult { joints_rad }).unwrap_or(Value::Null)
+                        }),
                         JobSpec::Calibrate { .. } => {
                             let r = p.calibrate();
                             drop(p);
@@ -370,7 +373,12 @@ impl Runtime {
         let mut camera = r.camera.clone();
         camera.id = Some(id);
         self.set_camera(camera);
-        Ok(json!({"calibration_id": id, "params": params, "residuals": residuals}))
+        let result = CalibrationResult {
+            calibration_id: id,
+            params,
+            residuals,
+        };
+        Ok(serde_json::to_value(result).unwrap_or(Value::Null))
     }
 
     /// Runs `f` on a blocking thread (the procedures are synchronous) with the job's
@@ -449,7 +457,9 @@ impl Runtime {
         cancel: &AtomicBool,
     ) -> Result<Value, (&'static str, String)> {
         let failure = match moved {
-            Ok(joints) => return Ok(json!({"joints_rad": joints})),
+            Ok(joints_rad) => {
+                return Ok(serde_json::to_value(JointsResult { joints_rad }).unwrap_or(Value::Null));
+            }
             Err(f) => f,
         };
         match (failure, motion_end) {

@@ -1,7 +1,7 @@
-//! Job-spec validation: a submission's kind and params checked into a [`JobSpec`] before
-//! anything is queued, every refusal naming the field.
+//! Job-spec validation: a submission's kind and params (the wire's types,
+//! [`crate::protocol::job`]) checked into a [`JobSpec`] before anything is queued, every
+//! refusal a [`SpecError`] naming the field.
 
-use serde::Deserialize;
 use serde_json::Value;
 
 use crate::docking::Runtime;
@@ -9,9 +9,59 @@ use crate::engine::geometry::HoleId;
 use crate::engine::geometry::frames::rot_z;
 use crate::engine::geometry::poses::plate_for_site;
 use crate::engine::kinematics::Joints;
+use crate::protocol::job::{CalibrateParams, MoveParams, NoParams, SiteParams};
 
 /// The kinds this runner knows.
 pub const KINDS: &[&str] = &["move", "autodock", "dock", "undock", "calibrate"];
+
+/// Why a submission is refused; each names the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum SpecError {
+    #[error("kind: unknown job kind {kind:?} (known: {known})", known = KINDS.join(", "))]
+    UnknownKind { kind: String },
+    /// The params do not read as the kind's (serde names the field), or miss what it needs.
+    #[error("params: {0}")]
+    Params(String),
+    #[error("{field}: needs 6 values, got {got}")]
+    JointCount { field: &'static str, got: usize },
+    #[error("{field}[{index}] ({joint}) is not a number")]
+    NotANumber {
+        field: &'static str,
+        index: usize,
+        joint: String,
+    },
+    #[error(
+        "{field}[{index}]: {joint} = {value} is past its limits {lower_deg:.1}..{upper_deg:.1} deg"
+    )]
+    PastLimits {
+        field: &'static str,
+        index: usize,
+        joint: String,
+        value: f64,
+        lower_deg: f64,
+        upper_deg: f64,
+    },
+    #[error("params.site: needs 4 holes [row, col], got {0}")]
+    SiteCount(usize),
+    #[error("params.site[{index}]: {hole} is not on the sheet")]
+    OffSheet { index: usize, hole: HoleId },
+    /// A hole on the grid that the nominal model has no centre for.
+    #[error("params.site: a hole is not on the sheet")]
+    NotOnTheModel,
+    #[error(
+        "params.site: the holes do not match the pegs' pattern (peg {peg} misses {hole} by {miss_mm:.1} mm)"
+    )]
+    NotThePegsPattern {
+        peg: usize,
+        hole: HoleId,
+        miss_mm: f64,
+    },
+}
+
+/// The params read as `T`, or serde's error naming the field.
+fn read<T: serde::de::DeserializeOwned>(params: &Value) -> Result<T, SpecError> {
+    serde_json::from_value(params.clone()).map_err(|e| SpecError::Params(e.to_string()))
+}
 
 /// A validated job.
 #[derive(Debug, Clone, PartialEq)]
@@ -23,41 +73,20 @@ pub enum JobSpec {
     Calibrate { auto_accept: bool },
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct SiteParams {
-    /// Four holes `[row, col]`, peg 1..4.
-    site: Option<Vec<[u16; 2]>>,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct CalibrateParams {
-    #[serde(default)]
-    auto_accept: bool,
-}
-
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct NoParams {}
-
 /// A docking site from the params, or the scenario's default: four holes on the sheet whose
 /// nominal centres the plate's pegs fit within 1 mm.
-fn site_from(runtime: &Runtime, params: &Value) -> Result<[HoleId; 4], String> {
+fn site_from(runtime: &Runtime, params: &Value) -> Result<[HoleId; 4], SpecError> {
     let p: SiteParams = if params.is_null() {
         SiteParams { site: None }
     } else {
-        serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?
+        read(params)?
     };
     let s = &runtime.cell.scenario;
     let Some(v) = p.site else {
         return Ok(s.docking.site);
     };
     if v.len() != 4 {
-        return Err(format!(
-            "params.site: needs 4 holes [row, col], got {}",
-            v.len()
-        ));
+        return Err(SpecError::SiteCount(v.len()));
     }
     let site = [
         HoleId::new(v[0][0], v[0][1]),
@@ -67,71 +96,71 @@ fn site_from(runtime: &Runtime, params: &Value) -> Result<[HoleId; 4], String> {
     ];
     for (i, h) in site.iter().enumerate() {
         if !s.grid.contains(*h) {
-            return Err(format!("params.site[{i}]: {h} is not on the sheet"));
+            return Err(SpecError::OffSheet { index: i, hole: *h });
         }
     }
     let nominal = s.nominal_model();
     let ee = &s.end_effector;
-    let (x, y, yaw) =
-        plate_for_site(&nominal, ee, &site).ok_or("params.site: a hole is not on the sheet")?;
+    let (x, y, yaw) = plate_for_site(&nominal, ee, &site).ok_or(SpecError::NotOnTheModel)?;
     for (i, h) in site.iter().enumerate() {
         let peg = ee.pegs[i];
         let r = rot_z(yaw) * nalgebra::Vector3::new(peg.x, peg.y, 0.0);
         let c = nominal
             .hole_center_in_tubesheet(*h)
-            .ok_or("params.site: hole")?;
+            .ok_or(SpecError::NotOnTheModel)?;
         let miss = ((x + r.x - c.x).powi(2) + (y + r.y - c.y).powi(2)).sqrt();
         if miss > 1e-3 {
-            return Err(format!(
-                "params.site: the holes do not match the pegs' pattern (peg {} misses {h} by {:.1} mm)",
-                i + 1,
-                miss * 1e3
-            ));
+            return Err(SpecError::NotThePegsPattern {
+                peg: i + 1,
+                hole: *h,
+                miss_mm: miss * 1e3,
+            });
         }
     }
     Ok(site)
 }
 
-#[derive(Debug, Deserialize)]
-#[serde(deny_unknown_fields)]
-struct MoveParams {
-    joints_deg: Option<Vec<f64>>,
-    joints_rad: Option<Vec<f64>>,
-}
-
 /// Checks a submission: the kind is known and its params are complete and in range. The error
 /// names the field.
-pub fn validate(runtime: &Runtime, kind: &str, params: &Value) -> Result<JobSpec, String> {
+pub fn validate(runtime: &Runtime, kind: &str, params: &Value) -> Result<JobSpec, SpecError> {
     match kind {
         "move" => {
-            let p: MoveParams =
-                serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?;
+            let p: MoveParams = read(params)?;
             let (values, field, to_rad) = match (&p.joints_deg, &p.joints_rad) {
                 (Some(v), None) => (v, "params.joints_deg", true),
                 (None, Some(v)) => (v, "params.joints_rad", false),
                 _ => {
-                    return Err(
-                        "params: give exactly one of joints_deg or joints_rad (6 values)".into(),
-                    );
+                    return Err(SpecError::Params(
+                        "give exactly one of joints_deg or joints_rad (6 values)".into(),
+                    ));
                 }
             };
             if values.len() != 6 {
-                return Err(format!("{field}: needs 6 values, got {}", values.len()));
+                return Err(SpecError::JointCount {
+                    field,
+                    got: values.len(),
+                });
             }
             let mut q = [0.0; 6];
             for (j, joint) in runtime.cell.arm.joints().iter().enumerate() {
                 let v = values[j];
                 if !v.is_finite() {
-                    return Err(format!("{field}[{j}] ({}) is not a number", joint.name));
+                    return Err(SpecError::NotANumber {
+                        field,
+                        index: j,
+                        joint: joint.name.clone(),
+                    });
                 }
                 q[j] = if to_rad { v.to_radians() } else { v };
                 if q[j] < joint.lower_rad || q[j] > joint.upper_rad {
-                    return Err(format!(
-                        "{field}[{j}]: {} = {v} is past its limits {:.1}..{:.1} deg",
-                        joint.name,
-                        joint.lower_rad.to_degrees(),
-                        joint.upper_rad.to_degrees()
-                    ));
+                    return Err(SpecError::PastLimits {
+                        field,
+                        index: j,
+                        joint: joint.name.clone(),
+                        value: v,
+                        lower_deg: joint.lower_rad.to_degrees(),
+                        upper_deg: joint.upper_rad.to_degrees(),
+                    });
                 }
             }
             Ok(JobSpec::Move { joints_rad: q })
@@ -144,8 +173,7 @@ pub fn validate(runtime: &Runtime, kind: &str, params: &Value) -> Result<JobSpec
         }),
         "undock" => {
             if !params.is_null() {
-                serde_json::from_value::<NoParams>(params.clone())
-                    .map_err(|e| format!("params: {e}"))?;
+                read::<NoParams>(params)?;
             }
             Ok(JobSpec::Undock)
         }
@@ -153,15 +181,14 @@ pub fn validate(runtime: &Runtime, kind: &str, params: &Value) -> Result<JobSpec
             let p: CalibrateParams = if params.is_null() {
                 CalibrateParams { auto_accept: false }
             } else {
-                serde_json::from_value(params.clone()).map_err(|e| format!("params: {e}"))?
+                read(params)?
             };
             Ok(JobSpec::Calibrate {
                 auto_accept: p.auto_accept,
             })
         }
-        other => Err(format!(
-            "kind: unknown job kind {other:?} (known: {})",
-            KINDS.join(", ")
-        )),
+        other => Err(SpecError::UnknownKind {
+            kind: other.to_string(),
+        }),
     }
 }

@@ -25,10 +25,9 @@
 //! Frames and units: base frame, metres, radians, except where a name says mm or px.
 
 use nalgebra::{Isometry3, Point3};
-use serde::Serialize;
 use serde_json::{Value, json};
 
-use super::{CellIo, Failure, Procedure, Stats};
+use super::{CellIo, Failure, Procedure};
 use crate::docking::ranging::{RangeConfig, RangePhase, Request};
 use crate::engine::geometry::poses::{flange_for_camera_under, flange_for_plate, plate_for_site};
 use crate::engine::geometry::tubesheet::ModelChange;
@@ -54,16 +53,8 @@ type InsertionPoses = ((f64, f64, f64), Isometry3<f64>, Isometry3<f64>);
 /// fraction aborts the procedure: the camera's scale (its calibration, or the plane) is wrong.
 pub const MAX_RADIUS_ERROR: f64 = 0.04;
 
-/// A docking's result.
-#[derive(Debug, Clone, Serialize)]
-pub struct DockReport {
-    /// Joints at full depth.
-    pub joints_rad: Joints,
-    /// The plate pose used, tubesheet plane (x m, y m, yaw rad).
-    pub plate: (f64, f64, f64),
-    pub model_version: u64,
-    pub stats: Stats,
-}
+/// A docking's result (the wire's type: it is the job's result).
+pub use crate::protocol::job::DockReport;
 
 impl<I: CellIo> Procedure<'_, I> {
     /// Range sensing: the local plane at the site into the model.

@@ -22,7 +22,6 @@ use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
 use nalgebra::Isometry3;
-use serde::Serialize;
 use serde_json::{Value, json};
 
 use crate::engine::collision::{
@@ -93,17 +92,8 @@ impl From<Stop> for Failure {
     }
 }
 
-/// Counters of one procedure run.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Stats {
-    pub readings: usize,
-    pub images: usize,
-    pub moves: usize,
-    /// Arm motion time of the executed trajectories, s.
-    pub motion_s: f64,
-    /// The engine's own time (everything but the cell's calls), ms.
-    pub compute_ms: f64,
-}
+/// Counters of one procedure run (the wire's type: a job's result carries them).
+pub use crate::protocol::job::Stats;
 
 /// The collision scene of a model version, built when a version is first checked against and
 /// kept until the next one: the cell's procedures (and so its jobs) share one
