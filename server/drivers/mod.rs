@@ -1,10 +1,11 @@
 //! Hardware drivers: the traits the docking procedures talk to, and their implementations —
-//! the simulator ([`sim`]) now, serial devices later. Nothing above this module knows which
-//! it talks to.
+//! the simulator ([`sim`]) now, serial devices later (their wire, framing and messages, is
+//! [`serial`]). Nothing above this module knows which it talks to.
 //!
 //! Units: joints in radians, ranges in metres, time in seconds of the hardware's clock (for the
 //! simulator, simulated time).
 
+pub mod serial;
 pub mod sim;
 
 use std::future::Future;
