@@ -5,6 +5,7 @@
 //! ([`synth`]). It stays separate from the model the engine sees; the drivers in
 //! `crate::drivers::sim` put it behind the hardware traits.
 
+pub mod emulator;
 #[cfg(test)]
 mod ranging_tests;
 pub mod render;

@@ -9,6 +9,7 @@
 //! wrong; nothing here panics on what a device sends.
 
 use super::frame::Frame;
+use crate::engine::planning::trajectory::{TimedTrajectory, TrajectoryError};
 
 /// Joint values of the six-axis arm.
 pub type Joints = [f64; 6];
@@ -85,6 +86,38 @@ pub struct Segment {
     pub arrival_s: f64,
     pub accel_s: f64,
     pub joints: Joints,
+}
+
+/// A trajectory as `MOVE_BEGIN`'s start joints and the segments `MOVE_SEGMENTS` carries.
+pub fn segments_of(trajectory: &TimedTrajectory) -> (Joints, Vec<Segment>) {
+    let segments = trajectory.waypoints[1..]
+        .iter()
+        .zip(&trajectory.times_s[1..])
+        .zip(trajectory.accel_s())
+        .map(|((joints, arrival_s), accel_s)| Segment {
+            arrival_s: *arrival_s,
+            accel_s: *accel_s,
+            joints: *joints,
+        })
+        .collect();
+    (trajectory.waypoints[0], segments)
+}
+
+/// The trajectory a controller rebuilds from a motion's start and segments: the sender's own,
+/// sample for sample ([`TimedTrajectory::from_parts`] checks it).
+pub fn trajectory_of(
+    start: Joints,
+    segments: &[Segment],
+) -> Result<TimedTrajectory, TrajectoryError> {
+    let mut waypoints = vec![start];
+    let mut times_s = vec![0.0];
+    let mut accel_s = Vec::with_capacity(segments.len());
+    for s in segments {
+        waypoints.push(s.joints);
+        times_s.push(s.arrival_s);
+        accel_s.push(s.accel_s);
+    }
+    TimedTrajectory::from_parts(waypoints, times_s, accel_s)
 }
 
 /// A device's identity.
@@ -974,6 +1007,31 @@ mod tests {
             let f = wire(c.frame(3));
             assert_eq!(TriadCommand::decode(f.kind, &f.params).unwrap(), c);
         }
+    }
+
+    #[test]
+    fn a_trajectory_crosses_as_segments_and_comes_back_the_same() {
+        let path = [
+            [0.0; 6],
+            [0.3, -0.2, 0.1, 0.0, 0.4, -1.0],
+            [0.3, 0.1, 0.1, 0.2, 0.4, -1.0],
+        ];
+        let t = TimedTrajectory::new(&path, &[1.0; 6], &[2.0; 6]).unwrap();
+        let (start, segments) = segments_of(&t);
+        let frame = ArmCommand::MoveSegments {
+            motion: 1,
+            first: 0,
+            segments,
+        }
+        .frame(0)
+        .unwrap();
+        let f = wire(frame);
+        let ArmCommand::MoveSegments { segments, .. } =
+            ArmCommand::decode(f.kind, &f.params).unwrap()
+        else {
+            panic!("not MOVE_SEGMENTS");
+        };
+        assert_eq!(trajectory_of(start, &segments).unwrap(), t);
     }
 
     #[test]

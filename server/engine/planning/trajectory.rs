@@ -26,6 +26,12 @@ pub enum TrajectoryError {
         which: &'static str,
         value: f64,
     },
+    /// Parts that no timing could have produced ([`TimedTrajectory::from_parts`]).
+    #[error("segment {segment}: {problem}")]
+    Parts {
+        segment: usize,
+        problem: &'static str,
+    },
 }
 
 /// A timed joint trajectory.
@@ -57,6 +63,22 @@ fn profile(t: f64, total: f64, ta: f64) -> f64 {
     }
 }
 
+/// Every joint value of `path` is finite.
+fn finite(path: &[Joints]) -> Result<(), TrajectoryError> {
+    for (index, q) in path.iter().enumerate() {
+        for (joint, &value) in q.iter().enumerate() {
+            if !value.is_finite() {
+                return Err(TrajectoryError::NonFinite {
+                    index,
+                    joint,
+                    value,
+                });
+            }
+        }
+    }
+    Ok(())
+}
+
 impl TimedTrajectory {
     /// Times a path with the given limits (rad/s, rad/s²).
     pub fn new(
@@ -67,17 +89,7 @@ impl TimedTrajectory {
         if path.is_empty() {
             return Err(TrajectoryError::Empty);
         }
-        for (index, q) in path.iter().enumerate() {
-            for (joint, &value) in q.iter().enumerate() {
-                if !value.is_finite() {
-                    return Err(TrajectoryError::NonFinite {
-                        index,
-                        joint,
-                        value,
-                    });
-                }
-            }
-        }
+        finite(path)?;
         for j in 0..6 {
             for (which, value) in [("speed", max_speed[j]), ("acceleration", max_accel[j])] {
                 if !(value.is_finite() && value > 0.0) {
@@ -119,6 +131,59 @@ impl TimedTrajectory {
             times_s,
             accel_s,
         })
+    }
+
+    /// A trajectory from its parts, as another party holds them (a controller that received it
+    /// over the wire): one waypoint more than segments, arrival times from 0 that never
+    /// decrease, and each segment's acceleration phase within `(0, duration / 2]` (to 1e-9
+    /// relative; any for a segment that does not move), everything finite. Sampling it gives what the sender's
+    /// trajectory gives.
+    pub fn from_parts(
+        waypoints: Vec<Joints>,
+        times_s: Vec<f64>,
+        accel_s: Vec<f64>,
+    ) -> Result<TimedTrajectory, TrajectoryError> {
+        if waypoints.is_empty() {
+            return Err(TrajectoryError::Empty);
+        }
+        finite(&waypoints)?;
+        let bad = |segment, problem| Err(TrajectoryError::Parts { segment, problem });
+        if times_s.len() != waypoints.len() || accel_s.len() + 1 != waypoints.len() {
+            return bad(
+                0,
+                "one arrival time per waypoint and one acceleration phase per segment",
+            );
+        }
+        if times_s[0] != 0.0 {
+            return bad(0, "the first arrival time must be 0");
+        }
+        for (segment, &ta) in accel_s.iter().enumerate() {
+            let total = times_s[segment + 1] - times_s[segment];
+            if !(total.is_finite() && ta.is_finite()) || total < 0.0 {
+                return bad(segment, "arrival times must be finite and never decrease");
+            }
+            let still = waypoints[segment] == waypoints[segment + 1];
+            if total == 0.0 && !still {
+                return bad(segment, "a segment that moves needs time");
+            }
+            // Half the segment, with room for the rounding of times summed from durations.
+            if total > 0.0 && !(ta > 0.0 && ta <= total / 2.0 * (1.0 + 1e-9)) {
+                return bad(
+                    segment,
+                    "the acceleration phase must be positive and at most half the segment",
+                );
+            }
+        }
+        Ok(TimedTrajectory {
+            waypoints,
+            times_s,
+            accel_s,
+        })
+    }
+
+    /// Each segment's acceleration phase, s (one per segment).
+    pub fn accel_s(&self) -> &[f64] {
+        &self.accel_s
     }
 
     /// Total duration, s.
@@ -175,6 +240,52 @@ impl TimedTrajectory {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_trajectory_rebuilt_from_its_parts_is_the_same() {
+        let path = [
+            [0.0; 6],
+            [1.0, -0.5, 0.2, 0.0, 0.0, 3.0],
+            [1.0, -0.5, 0.2, 0.0, 0.0, 3.0],
+            [0.01, 0.0, 0.0, 0.0, 0.0, 3.0],
+        ];
+        let v = [1.0, 1.0, 1.0, 2.0, 2.0, 2.0];
+        let a = [2.0, 2.0, 2.0, 4.0, 4.0, 4.0];
+        let tr = TimedTrajectory::new(&path, &v, &a).unwrap();
+        let back = TimedTrajectory::from_parts(
+            tr.waypoints.clone(),
+            tr.times_s.clone(),
+            tr.accel_s().to_vec(),
+        )
+        .unwrap();
+        assert_eq!(back, tr);
+        let parts = |times: Vec<f64>, accel: Vec<f64>| {
+            TimedTrajectory::from_parts(path.to_vec(), times, accel)
+        };
+        let (times, accel) = (tr.times_s.clone(), tr.accel_s().to_vec());
+        assert!(
+            parts(times[1..].to_vec(), accel.clone()).is_err(),
+            "lengths"
+        );
+        let mut late = times.clone();
+        late[0] = 0.5;
+        assert!(parts(late, accel.clone()).is_err(), "first time");
+        let mut backwards = times.clone();
+        backwards[2] = backwards[1] - 0.1;
+        assert!(parts(backwards, accel.clone()).is_err(), "decreasing");
+        let mut flat = accel.clone();
+        flat[0] = 0.0;
+        assert!(parts(times.clone(), flat).is_err(), "no acceleration phase");
+        let mut long = accel.clone();
+        long[0] = times[1];
+        assert!(parts(times.clone(), long).is_err(), "phase over half");
+        let mut instant = times.clone();
+        instant[1] = 0.0;
+        assert!(parts(instant, accel.clone()).is_err(), "a move in no time");
+        let mut nan = accel;
+        nan[2] = f64::NAN;
+        assert!(parts(times, nan).is_err(), "not finite");
+    }
 
     #[test]
     fn respects_limits_and_endpoints() {
