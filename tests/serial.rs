@@ -1,7 +1,9 @@
 //! The serial wire on real pseudo-terminals (issue 17's first part): frames of every byte value
 //! cross a pty exactly, in both directions, through a port opened by its path the way a driver
 //! opens a device, and the decoder resynchronises on the far side after garbage on the line.
-//! The drivers and emulators that will talk over this are not built yet.
+//! Then the arm's driver (`SerialArm`) against the emulated controller (`sim::emulator`) on a
+//! pty, the simulator's arm behind it: a motion as in process, an e-stop, the watchdog when the
+//! host goes, a pulled cable. The triad, the camera and reconnection are not built yet.
 
 use std::time::Duration;
 
@@ -137,5 +139,195 @@ async fn a_port_opened_by_its_path_carries_commands_and_replies() {
     assert_eq!(
         ArmMessage::decode(frames[0].kind, &frames[0].params).unwrap(),
         reply
+    );
+}
+
+// ---- The arm driver against the emulated controller, over a pty.
+
+use std::sync::Arc;
+
+use tubedock::drivers::serial::arm::{Link, SerialArm};
+use tubedock::drivers::serial::messages::{Identity, PROTOCOL_VERSION};
+use tubedock::drivers::sim::{SimCell, SimClock};
+use tubedock::drivers::{Arm, MotionOutcome};
+use tubedock::engine::planning::trajectory::TimedTrajectory;
+use tubedock::sim::emulator::arm::ControllerConfig;
+use tubedock::sim::emulator::shell::serve_arm;
+use tubedock::sim::world::TrueWorld;
+
+/// A simulated cell (seed 4) at `speed` × real time, its arm at home.
+fn cell(speed: f64) -> (Arc<SimCell>, tubedock::setup::Cell) {
+    let c = tubedock::setup::load_cell(None).unwrap();
+    let w = TrueWorld::draw(c.scenario.clone(), &c.truth, &c.arm, 4, None).unwrap();
+    let home = c.scenario.arm.home_rad;
+    (
+        SimCell::new(w, home, SimClock::RealTime { speed }).unwrap(),
+        c,
+    )
+}
+
+/// The emulated controller on the master of a fresh pty, driving `sim`'s arm; the driver
+/// connected to the slave by its path.
+async fn emulated(sim: &Arc<SimCell>) -> (SerialArm, tokio::task::JoinHandle<std::io::Result<()>>) {
+    let (device, slave) = SerialStream::pair().unwrap();
+    let path = slave.name().unwrap();
+    drop(slave);
+    let arm = sim.hardware().arm;
+    let config = ControllerConfig {
+        identity: Identity {
+            vendor: "tubedock".into(),
+            model: "emulated arm".into(),
+            firmware: env!("CARGO_PKG_VERSION").into(),
+            protocol: PROTOCOL_VERSION,
+        },
+        limits: arm.limits(),
+        watchdog_s: 0.1,
+    };
+    let emulator = tokio::spawn(serve_arm(device, arm, config));
+    let port = tokio_serial::new(&path, 1_000_000)
+        .open_native_async()
+        .unwrap();
+    let driver = SerialArm::connect(port).await.unwrap();
+    (driver, emulator)
+}
+
+/// From home, joint 1 a radian on, at the driver's limits: about 1.3 s of motion.
+fn one_radian(
+    c: &tubedock::setup::Cell,
+    driver: &SerialArm,
+) -> ([f64; 6], [f64; 6], TimedTrajectory) {
+    let home = c.scenario.arm.home_rad;
+    let mut goal = home;
+    goal[0] += 1.0;
+    let (v, a) = driver.limits();
+    (
+        home,
+        goal,
+        TimedTrajectory::new(&[home, goal], &v, &a).unwrap(),
+    )
+}
+
+#[tokio::test]
+async fn the_arm_follows_a_trajectory_over_the_wire_as_it_does_in_process() {
+    let (sim, c) = cell(20.0);
+    let (driver, _emulator) = emulated(&sim).await;
+    assert_eq!(driver.identity().model, "emulated arm");
+    assert_eq!(driver.limits(), sim.limits());
+    let home = c.scenario.arm.home_rad;
+    let mut goal = home;
+    goal[0] += 0.4;
+    goal[2] -= 0.2;
+    let (v, a) = driver.limits();
+    let t = TimedTrajectory::new(&[home, goal], &v, &a).unwrap();
+    let started = std::time::Instant::now();
+    let outcome = driver.follow(t.clone()).await.unwrap();
+    assert_eq!(outcome, MotionOutcome::Completed { joints: goal });
+    // The simulated arm followed the very trajectory: it is where the in-process driver ends.
+    assert_eq!(sim.hardware().arm.state().joints, t.sample(t.duration_s()));
+    assert!(driver.state().t_s > 0.0, "STATUS reached the driver");
+    let mut trips: Vec<f64> = Vec::new();
+    for _ in 0..50 {
+        trips.push(driver.round_trip().await.unwrap().as_secs_f64() * 1e3);
+    }
+    trips.sort_by(f64::total_cmp);
+    eprintln!(
+        "command round trip over the pty: median {:.2} ms, max {:.2} ms (50 heartbeats)",
+        trips[25], trips[49]
+    );
+    eprintln!(
+        "a {:.2} s motion (simulated, at 20x) over the pty took {:.0} ms",
+        t.duration_s(),
+        started.elapsed().as_secs_f64() * 1e3
+    );
+}
+
+#[tokio::test]
+async fn an_estop_from_the_driver_stops_the_motion_and_latches() {
+    let (sim, c) = cell(1.0);
+    let (driver, _emulator) = emulated(&sim).await;
+    let driver = Arc::new(driver);
+    let (home, goal, t) = one_radian(&c, &driver);
+    let d = driver.clone();
+    let stopper = tokio::spawn(async move {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        let at = std::time::Instant::now();
+        d.stop();
+        at
+    });
+    let outcome = driver.follow(t.clone()).await.unwrap();
+    let pressed = stopper.await.unwrap();
+    let MotionOutcome::Stopped { joints, .. } = outcome else {
+        panic!("not stopped: {outcome:?}");
+    };
+    assert!(joints[0] > home[0] && joints[0] < goal[0], "{joints:?}");
+    eprintln!(
+        "e-stop to MOTION_DONE on the driver: {:.0} ms",
+        pressed.elapsed().as_secs_f64() * 1e3
+    );
+    // Latched: a motion is refused until reset.
+    let (v, a) = driver.limits();
+    let back = TimedTrajectory::new(&[joints, home], &v, &a).unwrap();
+    let refused = driver.follow(back.clone()).await.unwrap_err().to_string();
+    assert!(refused.contains("Latched"), "{refused}");
+    driver.reset_stop();
+    let outcome = driver.follow(back).await.unwrap();
+    assert_eq!(outcome, MotionOutcome::Completed { joints: home });
+}
+
+#[tokio::test]
+async fn the_controller_stops_the_arm_when_the_host_falls_silent() {
+    let (sim, c) = cell(1.0);
+    let (driver, _emulator) = emulated(&sim).await;
+    let (_, _, t) = one_radian(&c, &driver);
+    let arm = sim.hardware().arm;
+    let mut states = arm.subscribe();
+    let driver = Arc::new(driver);
+    let d = driver.clone();
+    let motion = tokio::spawn(async move { d.follow(t).await });
+    // Moving: then the host dies (its task ends, its heartbeats stop, its end of the line
+    // closes).
+    while !arm.state().moving {
+        states.changed().await.unwrap();
+    }
+    tokio::time::sleep(Duration::from_millis(200)).await;
+    let silent = std::time::Instant::now();
+    motion.abort();
+    drop(driver);
+    // The arm stops by itself within the watchdog (100 ms) and a control step or two.
+    while arm.state().moving {
+        tokio::time::timeout(Duration::from_secs(2), states.changed())
+            .await
+            .expect("the arm never stopped")
+            .unwrap();
+    }
+    let stopped_ms = silent.elapsed().as_secs_f64() * 1e3;
+    eprintln!("host silent to arm stopped: {stopped_ms:.0} ms");
+    // The watchdog, three 50 Hz control steps, and room for a loaded machine.
+    assert!(
+        stopped_ms < 100.0 + 3.0 * 20.0 + 100.0,
+        "{stopped_ms:.0} ms"
+    );
+}
+
+#[tokio::test]
+async fn a_pulled_cable_fails_the_motion_and_marks_the_link_down() {
+    let (sim, c) = cell(1.0);
+    let (driver, emulator) = emulated(&sim).await;
+    let (_, _, t) = one_radian(&c, &driver);
+    let pull = tokio::spawn(async move {
+        tokio::time::sleep(Duration::from_millis(300)).await;
+        // The device end goes away: its task ends and the pty's master closes.
+        emulator.abort();
+    });
+    let err = driver.follow(t).await.unwrap_err();
+    pull.await.unwrap();
+    assert!(
+        matches!(err, tubedock::drivers::DriverError::Io(_)),
+        "{err}"
+    );
+    assert!(
+        matches!(driver.link(), Link::Down(_)),
+        "{:?}",
+        driver.link()
     );
 }
