@@ -331,3 +331,60 @@ async fn a_pulled_cable_fails_the_motion_and_marks_the_link_down() {
         driver.link()
     );
 }
+
+/// A device that never answers the first IDENTIFY: the driver asks again with a new sequence
+/// number and connects.
+#[tokio::test]
+async fn a_lost_answer_to_a_query_is_asked_again() {
+    use tubedock::drivers::serial::messages::kind;
+    let (host, mut device) = tokio::io::duplex(1 << 16);
+    let seen = tokio::spawn(async move {
+        let mut d = Decoder::new();
+        let mut buf = [0u8; 1024];
+        let mut identifies = Vec::new();
+        loop {
+            let n = device.read(&mut buf).await.unwrap();
+            if n == 0 {
+                return identifies;
+            }
+            d.push(&buf[..n]);
+            while let Some(Ok(f)) = d.next_frame() {
+                let answer = match f.kind {
+                    kind::IDENTIFY => {
+                        identifies.push(f.seq);
+                        if identifies.len() == 1 {
+                            continue;
+                        }
+                        ArmMessage::Identity(Identity {
+                            vendor: "test".into(),
+                            model: "forgetful".into(),
+                            firmware: "0".into(),
+                            protocol: PROTOCOL_VERSION,
+                        })
+                    }
+                    kind::READ_LIMITS => ArmMessage::Limits {
+                        speed: [1.0; 6],
+                        accel: [2.0; 6],
+                    },
+                    kind::READ_STATE => ArmMessage::State(ArmState {
+                        t_s: 0.0,
+                        joints: [0.0; 6],
+                        moving: false,
+                        latched: false,
+                    }),
+                    other => ArmMessage::Ack { of: other },
+                };
+                device
+                    .write_all(&encode(&answer.frame(f.seq)).unwrap())
+                    .await
+                    .unwrap();
+            }
+        }
+    });
+    let driver = SerialArm::connect(host).await.unwrap();
+    assert_eq!(driver.identity().model, "forgetful");
+    drop(driver);
+    let identifies = seen.await.unwrap();
+    assert_eq!(identifies.len(), 2, "{identifies:?}");
+    assert_ne!(identifies[0], identifies[1], "a new sequence number");
+}

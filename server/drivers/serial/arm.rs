@@ -28,6 +28,10 @@ pub const HEARTBEAT: Duration = Duration::from_millis(25);
 /// How long a command waits for its answer.
 pub const REPLY_TIMEOUT: Duration = Duration::from_millis(50);
 
+/// How many times a command whose repeat is harmless (the queries, the heartbeat,
+/// `MOVE_START`) is sent again, with a new sequence number, when its answer does not come.
+pub const RETRIES: usize = 2;
+
 /// The line's state, as `/health` will show it.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Link {
@@ -186,8 +190,27 @@ impl SerialArm {
         Ok(sent.elapsed())
     }
 
-    /// Sends a command and waits for its answer ([`REPLY_TIMEOUT`]).
+    /// Sends a command and waits for its answer ([`REPLY_TIMEOUT`]); one whose repeat is
+    /// harmless is sent again ([`RETRIES`]) when the answer does not come.
     async fn ask(&self, command: ArmCommand) -> Result<ArmMessage, DriverError> {
+        let retries = match command {
+            ArmCommand::Identify
+            | ArmCommand::Heartbeat
+            | ArmCommand::ReadState
+            | ArmCommand::ReadLimits
+            | ArmCommand::MoveStart { .. } => RETRIES,
+            _ => 0,
+        };
+        let mut tries = 0;
+        loop {
+            match self.ask_once(&command).await {
+                Err(DriverError::Timeout { .. }) if tries < retries => tries += 1,
+                answer => return answer,
+            }
+        }
+    }
+
+    async fn ask_once(&self, command: &ArmCommand) -> Result<ArmMessage, DriverError> {
         let seq = self.shared.seq.fetch_add(1, Ordering::Relaxed);
         let frame = command
             .frame(seq)
