@@ -417,20 +417,36 @@ fn no_import_circle_between_files() {
 
 #[test]
 fn no_hand_built_wire_message_outside_protocol() {
-    let mut found = Vec::new();
-    for s in sources() {
-        if s.file.starts_with("protocol") {
-            continue;
+    // Every Rust file of the server (test modules included) and of tests/: a `json!` object
+    // whose `type` is one of the stream's tags (a JSON Schema's `"type": "object"` is not a
+    // message). Tests build their messages from the typed events too.
+    let mut paths: Vec<PathBuf> = files()
+        .into_iter()
+        .filter(|f| !f.starts_with("protocol"))
+        .map(|f| root().join(f))
+        .collect();
+    let tests = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests");
+    let mut dirs = vec![tests];
+    while let Some(dir) = dirs.pop() {
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.is_dir() {
+                dirs.push(path);
+            } else if path.extension().is_some_and(|e| e == "rs") {
+                paths.push(path);
+            }
         }
-        // A `json!` object whose `type` is one of the stream's tags (a JSON Schema's
-        // `"type": "object"` is not a message).
-        let squeezed: String = s.raw_before_tests.split_whitespace().collect();
+    }
+    let mut found = Vec::new();
+    for path in paths {
+        let raw = std::fs::read_to_string(&path).unwrap();
+        let squeezed: String = raw.split_whitespace().collect();
         let tags = tubedock::protocol::Event::KINDS
             .iter()
             .chain(["auth"].iter());
         for tag in tags {
             if squeezed.contains(&format!("json!({{\"type\":\"{tag}\"")) {
-                found.push(format!("{} ({tag})", s.file.display()));
+                found.push(format!("{} ({tag})", path.display()));
             }
         }
     }

@@ -206,9 +206,11 @@ async fn scene_urdf_and_stream_need_a_token() {
     // With the token: a snapshot first.
     let (mut ws, _) = tokio_tungstenite::connect_async(&url).await.unwrap();
     ws.send(Message::Text(
-        serde_json::json!({"type": "auth", "token": token})
-            .to_string()
-            .into(),
+        serde_json::to_string(&tubedock::protocol::ClientMessage::Auth {
+            token: token.to_string(),
+        })
+        .unwrap()
+        .into(),
     ))
     .await
     .unwrap();

@@ -122,9 +122,19 @@ async fn a_run_is_read_back_message_for_message() {
     });
     let token = server.initial_admin_token.clone().unwrap();
     // The hub does not carry camera frames yet: publish two, as the camera task will.
-    let frame = json!({"type": "camera_frame", "png_base64": "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAAAAAA6fptVAAAACklEQVR4nGNgAAAAAgABSK+kcQAAAABJRU5ErkJggg==",
-                       "width": 1, "height": 1, "circles": [{"x": 0.0, "y": 0.0, "r": 1.0, "status": "open"}]});
-    let typed: tubedock::protocol::Event = serde_json::from_value(frame.clone()).unwrap();
+    let typed = tubedock::protocol::Event::CameraFrame(tubedock::protocol::CameraFrame {
+        png_base64: "iVBORw0KGgoAAAANSUhEUgAAAAEAAAABCAAAAAA6fptVAAAACklEQVR4nGNgAAAAAgABSK+kcQAAAABJRU5ErkJggg=="
+            .into(),
+        width: 1,
+        height: 1,
+        circles: vec![tubedock::protocol::Circle {
+            x: 0.0,
+            y: 0.0,
+            r: 1.0,
+            status: "open".into(),
+        }],
+    });
+    let frame = typed.value();
     server.hub.publish(typed.clone());
     // A calibration, then a whole autodock.
     let job = submit_and_wait(
@@ -1161,7 +1171,11 @@ async fn a_live_server_replays_a_recording_in_a_session_that_moves_nothing() {
     .await
     .unwrap();
     ws.send(Message::Text(
-        json!({"type": "auth", "token": token}).to_string().into(),
+        serde_json::to_string(&tubedock::protocol::ClientMessage::Auth {
+            token: token.to_string(),
+        })
+        .unwrap()
+        .into(),
     ))
     .await
     .unwrap();

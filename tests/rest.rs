@@ -108,9 +108,11 @@ async fn ws_signed_in(
         .await
         .unwrap();
     ws.send(Message::Text(
-        serde_json::json!({"type": "auth", "token": token})
-            .to_string()
-            .into(),
+        serde_json::to_string(&tubedock::protocol::ClientMessage::Auth {
+            token: token.to_string(),
+        })
+        .unwrap()
+        .into(),
     ))
     .await
     .unwrap();

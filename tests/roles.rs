@@ -565,7 +565,10 @@ async fn stream_answer(addr: SocketAddr, token: Option<&str>) -> String {
         .await
         .unwrap();
     let hello = match token {
-        Some(t) => serde_json::json!({"type": "auth", "token": t}),
+        Some(t) => serde_json::to_value(tubedock::protocol::ClientMessage::Auth {
+            token: t.to_string(),
+        })
+        .unwrap(),
         None => serde_json::json!({"type": "hello"}),
     };
     ws.send(Message::Text(hello.to_string().into()))

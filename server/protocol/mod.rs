@@ -252,6 +252,12 @@ impl Event {
         })
     }
 
+    /// The message as a JSON value (for a reader that walks it by key, or a test that bends
+    /// it).
+    pub fn value(&self) -> Value {
+        serde_json::to_value(self).unwrap_or(Value::Null)
+    }
+
     /// A stream error for one client.
     pub fn error(code: &str, message: impl Into<String>) -> Event {
         Event::Error(StreamError {

@@ -385,12 +385,31 @@ mod tests {
         Frames::new(cell.arm.clone(), &cell.scenario.end_effector)
     }
 
+    /// The mock-up's nominal model as the server sends it.
+    fn model_update() -> Value {
+        let cell = crate::setup::load_cell(None).unwrap();
+        let model = cell.scenario.nominal_model();
+        let home = cell.scenario.arm.home_rad;
+        let scene =
+            crate::protocol::scene::Scene::of(&cell.scenario, &cell.arm, &model, &home, None);
+        crate::protocol::Event::ModelUpdate(crate::protocol::ModelUpdate {
+            version: model.version,
+            scene_tubesheet: scene.tubesheet,
+        })
+        .value()
+    }
+
     #[test]
     fn a_joint_states_link_chain_composes_to_forward_kinematics() {
         let f = frames();
         let q = [0.1, -0.5, 1.0, 0.2, 0.9, -0.3];
         let out = f.derive(
-            &serde_json::json!({"type": "joint_state", "t_s": 1.0, "joints_rad": q, "moving": true}),
+            &crate::protocol::Event::JointState(crate::protocol::JointState {
+                t_s: 1.0,
+                joints_rad: q.to_vec(),
+                moving: true,
+            })
+            .value(),
             5_000_000_123,
         );
         assert_eq!(out.len(), f.per_joint_state());
@@ -420,11 +439,20 @@ mod tests {
     #[test]
     fn malformed_joint_states_derive_nothing() {
         let f = frames();
-        for bad in [
-            serde_json::json!({"type": "joint_state", "joints_rad": [0.0, 1.0]}),
-            serde_json::json!({"type": "joint_state", "joints_rad": [0, 0, 0, 0, 0, "x"]}),
-            serde_json::json!({"type": "joint_state"}),
-        ] {
+        // A joint state the server sends, bent: too few joints, a joint not a number, none.
+        let good = crate::protocol::Event::JointState(crate::protocol::JointState {
+            t_s: 1.0,
+            joints_rad: vec![0.0; 6],
+            moving: true,
+        })
+        .value();
+        let mut short = good.clone();
+        short["joints_rad"] = serde_json::json!([0.0, 1.0]);
+        let mut text = good.clone();
+        text["joints_rad"][5] = serde_json::json!("x");
+        let mut none = good;
+        none.as_object_mut().unwrap().remove("joints_rad");
+        for bad in [short, text, none] {
             assert!(f.derive(&bad, 1).is_empty(), "{bad}");
         }
     }
@@ -433,7 +461,13 @@ mod tests {
     fn a_camera_frame_becomes_a_compressed_png_image() {
         let f = frames();
         let out = f.derive(
-            &serde_json::json!({"type": "camera_frame", "png_base64": "iVBORw0KGgo=", "width": 1, "height": 1}),
+            &crate::protocol::Event::CameraFrame(crate::protocol::CameraFrame {
+                png_base64: "iVBORw0KGgo=".into(),
+                width: 1,
+                height: 1,
+                circles: vec![],
+            })
+            .value(),
             7,
         );
         assert_eq!(out[0].0, Derived::Image);
@@ -446,28 +480,31 @@ mod tests {
     #[test]
     fn a_model_update_moves_the_tubesheet_frame_and_a_zero_quaternion_is_refused() {
         let f = frames();
-        let good = serde_json::json!({"type": "model_update", "scene_tubesheet": {
-            "base_from_tubesheet": {"translation": [1.0, 2.0, 3.0], "rotation_xyzw": [0.0, 0.0, 0.0, 2.0]}}});
+        // The mock-up's model_update, its tubesheet placed (an unnormalised quaternion).
+        let mut good = model_update();
+        good["scene_tubesheet"]["base_from_tubesheet"] = serde_json::json!(
+            {"translation": [1.0, 2.0, 3.0], "rotation_xyzw": [0.0, 0.0, 0.0, 2.0]});
         let out = f.derive(&good, 1);
         let (_, child, pose) = parse_transform(&out[0].1).unwrap();
         assert_eq!(child, "tubesheet");
         assert_relative_eq!(pose.translation.vector.z, 3.0);
         assert_relative_eq!(pose.rotation.w, 1.0);
-        let zero = serde_json::json!({"type": "model_update", "scene_tubesheet": {
-            "base_from_tubesheet": {"translation": [1.0, 2.0, 3.0], "rotation_xyzw": [0.0, 0.0, 0.0, 0.0]}}});
-        assert!(f.derive(&zero, 1).is_empty());
+        let mut zero = good;
+        zero["scene_tubesheet"]["base_from_tubesheet"]["rotation_xyzw"] =
+            serde_json::json!([0.0, 0.0, 0.0, 0.0]);
+        // The face and holes are still drawn; the frame is not moved.
+        let out = f.derive(&zero, 1);
+        assert!(
+            out.iter().all(|(d, _)| *d != Derived::Transform),
+            "a zero quaternion moved the tubesheet frame"
+        );
     }
 
     #[test]
     fn a_model_update_draws_the_tubesheet_face_and_every_hole_as_a_scene() {
         // The mock-up's scene, as the server sends it in every model_update.
-        let cell = crate::setup::load_cell(None).unwrap();
-        let model = cell.scenario.nominal_model();
-        let home = cell.scenario.arm.home_rad;
-        let scene =
-            crate::protocol::scene::Scene::of(&cell.scenario, &cell.arm, &model, &home, None);
-        let ts = serde_json::to_value(&scene.tubesheet).unwrap();
-        let message = serde_json::json!({"type": "model_update", "scene_tubesheet": ts});
+        let message = model_update();
+        let ts = &message["scene_tubesheet"];
         let f = frames();
         let out = f.derive(&message, 1_500_000_000_000_000_007);
         let scenes: Vec<&Vec<u8>> = out

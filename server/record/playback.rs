@@ -568,7 +568,12 @@ pub(crate) mod tests {
         let info = RunInfo::simulated("builtin:mockup");
         let mut f = McapFile::create(&path, &info, 1, 0).unwrap();
         for i in 0..10u64 {
-            let v = json!({"type": "joint_state", "t_s": i, "joints_rad": [0.1 * i as f64, 0, 0, 0, 0, 0], "moving": true});
+            let v = crate::protocol::Event::JointState(crate::protocol::JointState {
+                t_s: i as f64,
+                joints_rad: vec![0.1 * i as f64, 0.0, 0.0, 0.0, 0.0, 0.0],
+                moving: true,
+            })
+            .value();
             f.write(
                 &hub_channel("joint_state"),
                 T0_NS + i * 20_000_000,
@@ -576,12 +581,21 @@ pub(crate) mod tests {
             )
             .unwrap();
         }
-        for (k, (state, message)) in [("running", "m".to_string()), ("succeeded", "x".repeat(300))]
-            .into_iter()
-            .enumerate()
+        for (k, (state, message)) in [
+            (crate::protocol::JobState::Running, "m".to_string()),
+            (crate::protocol::JobState::Succeeded, "x".repeat(300)),
+        ]
+        .into_iter()
+        .enumerate()
         {
-            let v = json!({"type": "job_event", "job_id": 3, "kind": "move", "state": state,
-                           "phase": "moving", "message": message});
+            let v = crate::protocol::Event::JobEvent(crate::protocol::JobEvent::step(
+                (3, "move"),
+                state,
+                "moving",
+                &message,
+                json!({}),
+            ))
+            .value();
             f.write(
                 &hub_channel("job_event"),
                 T0_NS + 50_000_000 + k as u64 * 100_000_000,

@@ -534,12 +534,21 @@ mod tests {
             } else {
                 20_000_000
             };
-            let v = serde_json::json!({"type": "joint_state", "t_s": i, "joints_rad": [i, 0, 0, 0, 0, 0], "moving": true});
+            let v = crate::protocol::Event::JointState(crate::protocol::JointState {
+                t_s: i as f64,
+                joints_rad: vec![i as f64, 0.0, 0.0, 0.0, 0.0, 0.0],
+                moving: true,
+            })
+            .value();
             f.write(&hub_channel("joint_state"), t_ns, v.to_string().as_bytes())
                 .unwrap();
             all.push((t_ns, v));
             if i == 1000 {
-                let e = serde_json::json!({"type": "estop", "latched": true, "by": "x"});
+                let e = crate::protocol::Event::Estop(crate::protocol::Estop {
+                    latched: true,
+                    by: "x".into(),
+                })
+                .value();
                 let te = t_ns - 10_000_000_000;
                 f.write(&hub_channel("estop"), te, e.to_string().as_bytes())
                     .unwrap();

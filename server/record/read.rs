@@ -651,8 +651,12 @@ mod tests {
         for _ in 0..chunks {
             for _ in 0..per_chunk {
                 n += 1;
-                let m = serde_json::json!({"type": "joint_state", "t_s": n as f64 * 0.02,
-                                           "joints_rad": [0.0, 0.1, 0.2, 0.3, 0.4, n as f64], "moving": true});
+                let m = crate::protocol::Event::JointState(crate::protocol::JointState {
+                    t_s: n as f64 * 0.02,
+                    joints_rad: vec![0.0, 0.1, 0.2, 0.3, 0.4, n as f64],
+                    moving: true,
+                })
+                .value();
                 f.write(
                     &spec,
                     1_000_000_000 + n * 20_000_000,

@@ -133,6 +133,18 @@ mod tests {
     use crate::record::schemas::hub_channel;
     use crate::record::writer::{McapFile, RunInfo};
 
+    /// A running job's event, as the runner publishes it.
+    fn running_event(id: i64) -> serde_json::Value {
+        crate::protocol::Event::JobEvent(crate::protocol::JobEvent::step(
+            (id, "move"),
+            crate::protocol::JobState::Running,
+            "start",
+            "move started",
+            serde_json::json!({}),
+        ))
+        .value()
+    }
+
     #[test]
     fn open_rows_are_recovered_whatever_their_file_looks_like() {
         let dir = tempfile::tempdir().unwrap();
@@ -144,12 +156,12 @@ mod tests {
         let info = RunInfo::simulated("builtin:mockup");
         let mut f = McapFile::create(&rec.join("a.mcap"), &info, 1, 0).unwrap();
         for (id, t) in [(4, 5_000_000_000u64), (9, 6_000_000_000)] {
-            let e = serde_json::json!({"type": "job_event", "job_id": id, "state": "running"});
+            let e = running_event(id);
             f.write(&hub_channel("job_event"), t, e.to_string().as_bytes())
                 .unwrap();
         }
         f.flush_chunk().unwrap();
-        let e = serde_json::json!({"type": "job_event", "job_id": 11, "state": "running"});
+        let e = running_event(11);
         f.write(
             &hub_channel("job_event"),
             7_000_000_000,

@@ -470,7 +470,11 @@ async fn a_second_viewer_cannot_control_anothers_replay() {
     .await
     .unwrap();
     ws.send(Message::Text(
-        json!({"type": "auth", "token": bob}).to_string().into(),
+        serde_json::to_string(&tubedock::protocol::ClientMessage::Auth {
+            token: bob.to_string(),
+        })
+        .unwrap()
+        .into(),
     ))
     .await
     .unwrap();

@@ -415,7 +415,10 @@ async fn send_auth<S>(ws: &mut tokio_tungstenite::WebSocketStream<S>, token: &st
 where
     S: tokio::io::AsyncRead + tokio::io::AsyncWrite + Unpin,
 {
-    let auth = serde_json::json!({"type": "auth", "token": token}).to_string();
+    let auth = serde_json::to_string(&tubedock::protocol::ClientMessage::Auth {
+        token: token.to_string(),
+    })
+    .unwrap();
     ws.send(Message::Text(auth.into())).await.unwrap();
     let first = tokio::time::timeout(Duration::from_secs(10), ws.next())
         .await
