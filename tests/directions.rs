@@ -177,9 +177,6 @@ struct Source {
     code: String,
     /// The same without its tests (what the file needs to build, not to be tested).
     code_without_tests: String,
-    /// The raw text up to its first `#[cfg(test)]` (tests of a file sit at its end), for the
-    /// wire-message rule, which reads strings.
-    raw_before_tests: String,
 }
 
 fn sources() -> Vec<Source> {
@@ -194,7 +191,6 @@ fn sources() -> Vec<Source> {
             let test_file = file.file_name().is_some_and(|n| n == "tests.rs");
             let code = code_only(&raw);
             Source {
-                raw_before_tests: if test_file { String::new() } else { cut(&raw) },
                 code_without_tests: if test_file { String::new() } else { cut(&code) },
                 code,
                 file,
