@@ -13,10 +13,11 @@ use std::pin::Pin;
 use std::sync::Arc;
 
 use serde::Serialize;
-use tokio::sync::watch;
+use tokio::sync::{broadcast, watch};
 
 use crate::engine::kinematics::Joints;
 use crate::engine::planning::trajectory::TimedTrajectory;
+pub use crate::protocol::{DeviceStatus, Devices, LinkState};
 
 /// A boxed future, so the traits stay object-safe.
 pub type BoxFuture<'a, T> = Pin<Box<dyn Future<Output = T> + Send + 'a>>;
@@ -75,6 +76,8 @@ pub trait Arm: Send + Sync {
     fn reset_stop(&self);
     /// Speed and acceleration limits per joint (rad/s, rad/s²) that `follow` accepts.
     fn limits(&self) -> (Joints, Joints);
+    /// The link to the controller.
+    fn status(&self) -> DeviceStatus;
 }
 
 /// One reading of the three range sensors: metres, `None` = no echo.
@@ -87,6 +90,8 @@ pub struct TriadRaw {
 /// The triad of range sensors.
 pub trait RangeTriad: Send + Sync {
     fn read(&self) -> BoxFuture<'_, Result<TriadRaw, DriverError>>;
+    /// The link to the sensor box.
+    fn status(&self) -> DeviceStatus;
 }
 
 /// An 8-bit grayscale image, row-major; pixel (0,0) top-left.
@@ -101,6 +106,17 @@ pub struct GrayImage {
 /// The camera on the plate.
 pub trait Camera: Send + Sync {
     fn capture(&self) -> BoxFuture<'_, Result<GrayImage, DriverError>>;
+    /// The link to the camera.
+    fn status(&self) -> DeviceStatus;
+}
+
+/// A device that failed on its own (its line lost, a fault it reported), as a driver tells
+/// the runtime, which stops the cell for it (e-stop latched, audited).
+#[derive(Debug, Clone, PartialEq)]
+pub struct DeviceFault {
+    /// `arm`, `triad` or `camera`.
+    pub device: &'static str,
+    pub reason: String,
 }
 
 /// The hardware a server or trial runs with.
@@ -110,4 +126,29 @@ pub struct Hardware {
     pub arm: Arc<dyn Arm>,
     pub triad: Arc<dyn RangeTriad>,
     pub camera: Arc<dyn Camera>,
+    /// Faults the drivers report (none from the simulator).
+    pub faults: broadcast::Sender<DeviceFault>,
+}
+
+impl Hardware {
+    /// Each device's link state.
+    pub fn devices(&self) -> Devices {
+        Devices {
+            arm: self.arm.status(),
+            triad: self.triad.status(),
+            camera: self.camera.status(),
+        }
+    }
+}
+
+impl DeviceStatus {
+    /// A link that is up, nothing counted.
+    pub fn up(last_frame_age_ms: Option<u64>) -> DeviceStatus {
+        DeviceStatus {
+            link: LinkState::Up,
+            why: None,
+            last_frame_age_ms,
+            errors: Default::default(),
+        }
+    }
 }

@@ -13,7 +13,7 @@ use rand_chacha::ChaCha8Rng;
 use tokio::sync::watch;
 
 use super::{
-    Arm, BoxFuture, Camera, DriverError, GrayImage, Hardware, JointState, MotionOutcome,
+    Arm, BoxFuture, Camera, DeviceStatus, DriverError, GrayImage, Hardware, JointState, MotionOutcome,
     RangeTriad, TriadRaw,
 };
 use crate::engine::kinematics::Joints;
@@ -61,6 +61,10 @@ pub struct SimCell {
     pub rate_hz: f64,
     /// Every triad reading with its truth, for judging (never read by the engine).
     pub triad_log: Mutex<Vec<SimTriadReading>>,
+    /// When each device (arm, triad, camera) last reported, ms after `started` plus one
+    /// (0: never), for [`crate::drivers::DeviceStatus`].
+    seen: [AtomicU64; 3],
+    started: std::time::Instant,
 }
 
 impl SimCell {
@@ -100,6 +104,8 @@ impl SimCell {
             rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed ^ 0x5349_4d41_524d)),
             rate_hz: 50.0,
             triad_log: Mutex::new(Vec::new()),
+            seen: [AtomicU64::new(1), AtomicU64::new(0), AtomicU64::new(0)],
+            started: std::time::Instant::now(),
         }))
     }
 
@@ -110,7 +116,20 @@ impl SimCell {
             arm: Arc::new(SimArm(self.clone())),
             triad: Arc::new(SimTriad(self.clone())),
             camera: Arc::new(SimCamera(self.clone())),
+            faults: tokio::sync::broadcast::channel(16).0,
         }
+    }
+
+    fn saw(&self, device: usize) {
+        let ms = self.started.elapsed().as_millis() as u64 + 1;
+        self.seen[device].store(ms, Ordering::Relaxed);
+    }
+
+    /// A simulated device's link: always up; its age is since it last reported.
+    fn status(&self, device: usize) -> DeviceStatus {
+        let seen = self.seen[device].load(Ordering::Relaxed);
+        let now = self.started.elapsed().as_millis() as u64 + 1;
+        DeviceStatus::up((seen > 0).then(|| now.saturating_sub(seen)))
     }
 
     /// Simulated time now, s.
@@ -270,6 +289,7 @@ impl Arm for SimArm {
                     s.t_s
                 };
                 let moving = k < steps && !stopped;
+                cell.saw(0);
                 cell.states_tx.send_replace(JointState {
                     t_s: now,
                     joints: q,
@@ -299,6 +319,12 @@ impl Arm for SimArm {
     fn limits(&self) -> (Joints, Joints) {
         self.0.limits()
     }
+
+    fn status(&self) -> DeviceStatus {
+        // The simulated arm reports whenever it is asked: its state is always fresh.
+        self.0.saw(0);
+        self.0.status(0)
+    }
 }
 
 impl RangeTriad for SimTriad {
@@ -315,8 +341,13 @@ impl RangeTriad for SimTriad {
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .push(reading);
+            cell.saw(1);
             Ok(TriadRaw { t_s, ranges_m })
         })
+    }
+
+    fn status(&self) -> DeviceStatus {
+        self.0.status(1)
     }
 }
 
@@ -331,6 +362,7 @@ impl Camera for SimCamera {
                 .capture(&cell.renderer, &cell.target, &physical, cell.next_seed())
                 .map_err(|e| DriverError::Io(format!("simulated camera: {e}")))?;
             let t_s = cell.advance(CAMERA_CAPTURE_S);
+            cell.saw(2);
             Ok(GrayImage {
                 t_s,
                 width: frame.width,
@@ -338,5 +370,9 @@ impl Camera for SimCamera {
                 pixels: frame.pixels,
             })
         })
+    }
+
+    fn status(&self) -> DeviceStatus {
+        self.0.status(2)
     }
 }

@@ -32,6 +32,39 @@ pub struct JointState {
     pub moving: bool,
 }
 
+/// A device's link, as `GET /api/v1/health` reports it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum LinkState {
+    Up,
+    Down,
+}
+
+/// One device's link state and error counters (`health.devices.arm`, ...).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct DeviceStatus {
+    pub link: LinkState,
+    /// Why the link is down (absent while it is up).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub why: Option<String>,
+    /// Milliseconds since the device last sent a frame (a camera: an image); absent before
+    /// the first.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub last_frame_age_ms: Option<u64>,
+    /// What went wrong since the server started, counted by kind: `crc` (frames whose CRC
+    /// failed), `garbage` (bytes outside frames), `timeouts`, `unmatched` (answers to no
+    /// command waiting), `faults` (the device's own), `disconnects`, `http`, `decode`.
+    pub errors: std::collections::BTreeMap<String, u64>,
+}
+
+/// The cell's devices (`health.devices`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]
+pub struct Devices {
+    pub arm: DeviceStatus,
+    pub triad: DeviceStatus,
+    pub camera: DeviceStatus,
+}
+
 /// `trajectory`: a planned path before it runs, with the collision check's verdict;
 /// `joints_rad` and `times_s` have one entry per waypoint (times rising from 0).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, ToSchema)]

@@ -401,4 +401,13 @@ impl Arm for SerialArm {
     fn limits(&self) -> (Joints, Joints) {
         self.limits
     }
+
+    fn status(&self) -> crate::drivers::DeviceStatus {
+        let mut s = crate::drivers::DeviceStatus::up(None);
+        if let Link::Down(why) = self.link() {
+            s.link = crate::drivers::LinkState::Down;
+            s.why = Some(why);
+        }
+        s
+    }
 }
