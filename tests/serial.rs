@@ -146,7 +146,7 @@ async fn a_port_opened_by_its_path_carries_commands_and_replies() {
 
 use std::sync::Arc;
 
-use tubedock::drivers::serial::arm::{Link, SerialArm};
+use tubedock::drivers::serial::arm::SerialArm;
 use tubedock::drivers::serial::messages::{Identity, PROTOCOL_VERSION};
 use tubedock::drivers::sim::{SimCell, SimClock};
 use tubedock::drivers::{Arm, MotionOutcome};
@@ -211,7 +211,7 @@ fn one_radian(
 async fn the_arm_follows_a_trajectory_over_the_wire_as_it_does_in_process() {
     let (sim, c) = cell(20.0);
     let (driver, _emulator) = emulated(&sim).await;
-    assert_eq!(driver.identity().model, "emulated arm");
+    assert_eq!(driver.identity().unwrap().model, "emulated arm");
     assert_eq!(driver.limits(), sim.limits());
     let home = c.scenario.arm.home_rad;
     let mut goal = home;
@@ -325,11 +325,9 @@ async fn a_pulled_cable_fails_the_motion_and_marks_the_link_down() {
         matches!(err, tubedock::drivers::DriverError::Io(_)),
         "{err}"
     );
-    assert!(
-        matches!(driver.link(), Link::Down(_)),
-        "{:?}",
-        driver.link()
-    );
+    let why = driver.link_down().expect("the link is down");
+    assert!(why.contains("EOF") || why.contains("failed"), "{why}");
+    assert!(err.to_string().contains(&why), "the motion fails with the line's reason: {err}");
 }
 
 /// A device that never answers the first IDENTIFY: the driver asks again with a new sequence
@@ -382,7 +380,7 @@ async fn a_lost_answer_to_a_query_is_asked_again() {
         }
     });
     let driver = SerialArm::connect(host).await.unwrap();
-    assert_eq!(driver.identity().model, "forgetful");
+    assert_eq!(driver.identity().unwrap().model, "forgetful");
     drop(driver);
     let identifies = seen.await.unwrap();
     assert_eq!(identifies.len(), 2, "{identifies:?}");

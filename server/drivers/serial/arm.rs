@@ -1,25 +1,28 @@
-//! The arm over a serial line (`docs/protocols/arm.md`), behind the [`Arm`] trait: one task
-//! owns the port; commands are numbered and matched to their replies; a heartbeat goes out
-//! every [`HEARTBEAT`]; the e-stop has a path of its own that the task serves before anything
-//! queued, so it never waits behind a motion's segments.
+//! The arm over a serial line (`docs/protocols/arm.md`), behind the [`Arm`] trait, on a
+//! [`Line`] (one task owns the port; commands numbered and matched to their answers; a
+//! heartbeat every [`HEARTBEAT`]; the e-stop sent before anything queued, so it never waits
+//! behind a motion's segments).
 //!
-//! When the line fails (EOF, an I/O error) every command waiting and the motion running fail
-//! with that reason, and the driver reports the link down ([`SerialArm::link`]). Reconnection
-//! is not built yet (issue 17).
+//! A failed line (EOF, an I/O error, silence, a corrupt or out-of-order frame) and a `FAULT` or
+//! `LIMIT` from the controller fail the motion running with that reason at once and are
+//! reported on the hardware's fault channel, for the runtime to latch its e-stop. A line opened
+//! from a path reconnects by itself; a motion never resumes.
 
 use std::collections::HashMap;
-use std::sync::atomic::{AtomicU8, AtomicU16, Ordering};
-use std::sync::{Arc, Mutex};
+use std::sync::atomic::{AtomicU16, Ordering};
+use std::sync::{Arc, Mutex, Weak};
 use std::time::Duration;
 
-use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
-use tokio::sync::{mpsc, oneshot, watch};
+use tokio::sync::{broadcast, oneshot, watch};
 
-use super::frame::{Decoder, Frame, encode};
+use super::frame::{Frame, id};
+use super::line::{Line, LineConfig, LineEvent, Opener, Port};
 use super::messages::{
     ArmCommand, ArmMessage, Ending, Identity, Joints, MAX_SEGMENTS_PER_FRAME, segments_of,
 };
-use crate::drivers::{Arm, BoxFuture, DriverError, JointState, MotionOutcome};
+use crate::drivers::{
+    Arm, BoxFuture, DeviceFault, DeviceStatus, DriverError, JointState, MotionOutcome,
+};
 use crate::engine::planning::trajectory::TimedTrajectory;
 
 /// How often the host tells the controller it is alive (its watchdog is 100 ms).
@@ -28,159 +31,208 @@ pub const HEARTBEAT: Duration = Duration::from_millis(25);
 /// How long a command waits for its answer.
 pub const REPLY_TIMEOUT: Duration = Duration::from_millis(50);
 
-/// How many times a command whose repeat is harmless (the queries, the heartbeat,
-/// `MOVE_START`) is sent again, with a new sequence number, when its answer does not come.
+/// How many times a command whose repeat is harmless (the queries, `MOVE_START`) is sent
+/// again, with a new sequence number, when its answer does not come.
 pub const RETRIES: usize = 2;
 
-/// The line's state, as `/health` will show it.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub enum Link {
-    Up,
-    /// Down, and why.
-    Down(String),
+/// Nothing from the controller for this long (it answers every heartbeat): it is gone.
+pub const SILENCE: Duration = Duration::from_millis(250);
+
+/// The arm's line.
+pub fn line_config() -> LineConfig {
+    LineConfig {
+        device: "arm",
+        id: id::ARM,
+        heartbeat: HEARTBEAT,
+        reply_timeout: REPLY_TIMEOUT,
+        silence: SILENCE,
+        reconnect_every: Duration::from_millis(500),
+    }
 }
 
-type Waiters<K> = Mutex<HashMap<K, oneshot::Sender<Result<ArmMessage, DriverError>>>>;
+type Waiter = oneshot::Sender<Result<ArmMessage, DriverError>>;
 
-struct Shared {
-    /// Frames to send, in order.
-    tx: mpsc::UnboundedSender<Frame>,
-    /// E-stops, served before `tx`.
-    urgent: mpsc::UnboundedSender<()>,
+/// What the line's listener and the driver share.
+struct Inner {
     states: watch::Sender<JointState>,
-    replies: Waiters<u8>,
-    motions: Waiters<u16>,
-    seq: AtomicU8,
-    motion: AtomicU16,
-    link: watch::Sender<Link>,
+    motions: Mutex<HashMap<u16, Waiter>>,
+    limits: Mutex<(Joints, Joints)>,
+    identity: Mutex<Option<Identity>>,
+    faults: broadcast::Sender<DeviceFault>,
+    line: Mutex<Weak<Line>>,
 }
 
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
 
-impl Shared {
-    /// Fails every waiter with `reason`: the line is gone.
-    fn fail_all(&self, reason: &str) {
-        let err = || DriverError::Io(reason.to_string());
-        for (_, w) in lock(&self.replies).drain() {
-            let _ = w.send(Err(err()));
-        }
+impl Inner {
+    /// Fails the motion running (if any) and tells the runtime.
+    fn fault(&self, error: DriverError) {
         for (_, w) in lock(&self.motions).drain() {
-            let _ = w.send(Err(err()));
+            let _ = w.send(Err(error.clone()));
         }
-        self.link.send_replace(Link::Down(reason.to_string()));
+        let _ = self.faults.send(DeviceFault {
+            device: "arm",
+            reason: error.to_string(),
+        });
     }
 
-    fn dispatch(&self, f: Frame) {
+    fn heard(self: &Arc<Self>, event: LineEvent) {
+        match event {
+            LineEvent::Failed(reason) => self.fault(DriverError::Io(reason)),
+            LineEvent::Up(identity) => {
+                *lock(&self.identity) = Some(identity);
+                // A controller found again may not be the one that was there: its limits and
+                // state are read anew.
+                let inner = self.clone();
+                tokio::spawn(async move {
+                    if let Err(e) = inner.refresh().await {
+                        tracing::warn!(error = %e, "the arm answered IDENTIFY but not its limits or state");
+                    }
+                });
+            }
+            LineEvent::Frame(f) => self.unsolicited(f),
+        }
+    }
+
+    async fn refresh(&self) -> Result<(), DriverError> {
+        let line = lock(&self.line).upgrade().ok_or_else(|| DriverError::Io("the arm's driver is gone".into()))?;
+        match ask(&line, ArmCommand::ReadLimits).await? {
+            ArmMessage::Limits { speed, accel } => *lock(&self.limits) = (speed, accel),
+            other => return Err(unexpected("READ_LIMITS", &other)),
+        }
+        match ask(&line, ArmCommand::ReadState).await? {
+            ArmMessage::State(s) => {
+                self.states.send_replace(JointState {
+                    t_s: s.t_s,
+                    joints: s.joints,
+                    moving: s.moving,
+                });
+                Ok(())
+            }
+            other => Err(unexpected("READ_STATE", &other)),
+        }
+    }
+
+    fn unsolicited(&self, f: Frame) {
         let m = match ArmMessage::decode(f.kind, &f.params) {
             Ok(m) => m,
             Err(e) => {
-                tracing::warn!(error = %e, "the arm sent a frame that does not read");
-                return;
+                return self.fault(DriverError::Protocol(format!(
+                    "the arm sent a message that does not read: {e}"
+                )));
             }
         };
-        match &m {
-            ArmMessage::Status(s) | ArmMessage::State(s) => {
+        match m {
+            ArmMessage::Status(s) => {
                 self.states.send_replace(JointState {
                     t_s: s.t_s,
                     joints: s.joints,
                     moving: s.moving,
                 });
             }
-            _ => {}
-        }
-        match m {
-            ArmMessage::Status(_) => {}
-            ArmMessage::MotionDone { motion, .. } => {
-                if let Some(w) = lock(&self.motions).remove(&motion) {
+            ArmMessage::MotionDone { motion, .. } => match lock(&self.motions).remove(&motion) {
+                Some(w) => {
                     let _ = w.send(Ok(m));
                 }
-            }
-            ArmMessage::Fault { .. } | ArmMessage::Limit { .. } => {
-                tracing::error!(message = ?m, "the arm reports a fault");
-            }
-            reply => {
-                if let Some(w) = lock(&self.replies).remove(&f.seq) {
-                    let _ = w.send(Ok(reply));
-                }
-            }
+                None => tracing::warn!(motion, "the arm ended a motion no one waits for"),
+            },
+            ArmMessage::Fault { code, message } => self.fault(DriverError::Refused(format!(
+                "the arm controller reports fault {code}: {message}"
+            ))),
+            ArmMessage::Limit { joint } => self.fault(DriverError::Refused(format!(
+                "the arm controller reports joint {} on its limit switch",
+                joint as usize + 1
+            ))),
+            other => self.fault(DriverError::Protocol(format!(
+                "the arm sent {other:?} as an unsolicited message"
+            ))),
         }
     }
+}
+
+/// Sends a command and waits for its answer; one whose repeat is harmless is sent again
+/// ([`RETRIES`]) when the answer does not come.
+async fn ask(line: &Line, command: ArmCommand) -> Result<ArmMessage, DriverError> {
+    let retries = match command {
+        ArmCommand::Identify
+        | ArmCommand::Heartbeat
+        | ArmCommand::ReadState
+        | ArmCommand::ReadLimits
+        | ArmCommand::MoveStart { .. } => RETRIES,
+        _ => 0,
+    };
+    let frame = command
+        .frame(0)
+        .map_err(|e| DriverError::Protocol(e.to_string()))?;
+    let answer = line.ask(frame, REPLY_TIMEOUT, retries).await?;
+    ArmMessage::decode(answer.kind, &answer.params)
+        .map_err(|e| DriverError::Protocol(format!("the arm's answer does not read: {e}")))
 }
 
 /// The arm controller on a serial line.
 pub struct SerialArm {
-    shared: Arc<Shared>,
-    limits: (Joints, Joints),
-    identity: Identity,
-    task: tokio::task::JoinHandle<()>,
+    inner: Arc<Inner>,
+    line: Arc<Line>,
+    motion: AtomicU16,
 }
 
 impl Drop for SerialArm {
     fn drop(&mut self) {
-        self.task.abort();
+        self.line.close();
     }
 }
 
 impl SerialArm {
-    /// Takes the line, asks the controller who it is, its limits and its state.
-    pub async fn connect<P>(port: P) -> Result<SerialArm, DriverError>
-    where
-        P: AsyncRead + AsyncWrite + Unpin + Send + 'static,
-    {
-        let (tx, rx) = mpsc::unbounded_channel();
-        let (urgent, urgent_rx) = mpsc::unbounded_channel();
+    /// Starts the driver on a line and returns at once: the link comes up when the controller
+    /// answers (see [`SerialArm::status`]); until then every motion is refused with why.
+    pub fn open(opener: Opener, faults: broadcast::Sender<DeviceFault>) -> SerialArm {
         let (states, _) = watch::channel(JointState {
             t_s: 0.0,
             joints: [0.0; 6],
             moving: false,
         });
-        let shared = Arc::new(Shared {
-            tx,
-            urgent,
+        let inner = Arc::new(Inner {
             states,
-            replies: Mutex::new(HashMap::new()),
             motions: Mutex::new(HashMap::new()),
-            seq: AtomicU8::new(0),
-            motion: AtomicU16::new(1),
-            link: watch::channel(Link::Up).0,
+            limits: Mutex::new(([0.0; 6], [0.0; 6])),
+            identity: Mutex::new(None),
+            faults,
+            line: Mutex::new(Weak::new()),
         });
-        let task = tokio::spawn(run(port, shared.clone(), rx, urgent_rx));
-        let mut arm = SerialArm {
-            shared,
-            limits: ([0.0; 6], [0.0; 6]),
-            identity: Identity {
-                vendor: String::new(),
-                model: String::new(),
-                firmware: String::new(),
-                protocol: 0,
-            },
-            task,
-        };
-        match arm.ask(ArmCommand::Identify).await? {
-            ArmMessage::Identity(i) => arm.identity = i,
-            other => return Err(unexpected("IDENTIFY", &other)),
+        let listener = inner.clone();
+        let line = Line::start(opener, line_config(), Arc::new(move |e| listener.heard(e)));
+        *lock(&inner.line) = Arc::downgrade(&line);
+        SerialArm {
+            inner,
+            line,
+            motion: AtomicU16::new(1),
         }
-        match arm.ask(ArmCommand::ReadLimits).await? {
-            ArmMessage::Limits { speed, accel } => arm.limits = (speed, accel),
-            other => return Err(unexpected("READ_LIMITS", &other)),
-        }
-        match arm.ask(ArmCommand::ReadState).await? {
-            ArmMessage::State(_) => {}
-            other => return Err(unexpected("READ_STATE", &other)),
-        }
+    }
+
+    /// Takes an open line and waits until the controller has said who it is, its limits and
+    /// its state (tests, and emulators in process).
+    pub async fn connect<P: Port + 'static>(port: P) -> Result<SerialArm, DriverError> {
+        let arm = SerialArm::open(Opener::Once(Box::new(port)), broadcast::channel(16).0);
+        arm.wait_ready(Duration::from_secs(2)).await?;
         Ok(arm)
     }
 
-    /// Who the controller says it is.
-    pub fn identity(&self) -> &Identity {
-        &self.identity
+    /// Waits until the link is up and the limits and state are read.
+    pub async fn wait_ready(&self, limit: Duration) -> Result<(), DriverError> {
+        self.line.wait_up(limit).await?;
+        self.inner.refresh().await
     }
 
-    /// The line's state.
-    pub fn link(&self) -> Link {
-        self.shared.link.borrow().clone()
+    /// Who the controller said it is when the link last came up.
+    pub fn identity(&self) -> Option<Identity> {
+        lock(&self.inner.identity).clone()
+    }
+
+    /// Why the link is down, `None` while it is up.
+    pub fn link_down(&self) -> Option<String> {
+        self.line.down_reason()
     }
 
     /// One `HEARTBEAT` and its `ACK`: the command round trip on this line.
@@ -190,53 +242,9 @@ impl SerialArm {
         Ok(sent.elapsed())
     }
 
-    /// Sends a command and waits for its answer ([`REPLY_TIMEOUT`]); one whose repeat is
-    /// harmless is sent again ([`RETRIES`]) when the answer does not come.
-    async fn ask(&self, command: ArmCommand) -> Result<ArmMessage, DriverError> {
-        let retries = match command {
-            ArmCommand::Identify
-            | ArmCommand::Heartbeat
-            | ArmCommand::ReadState
-            | ArmCommand::ReadLimits
-            | ArmCommand::MoveStart { .. } => RETRIES,
-            _ => 0,
-        };
-        let mut tries = 0;
-        loop {
-            match self.ask_once(&command).await {
-                Err(DriverError::Timeout { .. }) if tries < retries => tries += 1,
-                answer => return answer,
-            }
-        }
-    }
-
-    async fn ask_once(&self, command: &ArmCommand) -> Result<ArmMessage, DriverError> {
-        let seq = self.shared.seq.fetch_add(1, Ordering::Relaxed);
-        let frame = command
-            .frame(seq)
-            .map_err(|e| DriverError::Protocol(e.to_string()))?;
-        let (w, answer) = oneshot::channel();
-        lock(&self.shared.replies).insert(seq, w);
-        if let Link::Down(why) = self.link() {
-            lock(&self.shared.replies).remove(&seq);
-            return Err(DriverError::Io(why));
-        }
-        let _ = self.shared.tx.send(frame);
-        match tokio::time::timeout(REPLY_TIMEOUT, answer).await {
-            Ok(Ok(r)) => r,
-            Ok(Err(_)) => Err(DriverError::Io("the line's task ended".into())),
-            Err(_) => {
-                lock(&self.shared.replies).remove(&seq);
-                Err(DriverError::Timeout {
-                    seconds: REPLY_TIMEOUT.as_secs_f64(),
-                })
-            }
-        }
-    }
-
     /// Sends a command that answers `ACK`; a `NAK` is the controller's refusal.
     async fn command(&self, command: ArmCommand, what: &str) -> Result<(), DriverError> {
-        match self.ask(command).await? {
+        match ask(&self.line, command).await? {
             ArmMessage::Ack { .. } => Ok(()),
             ArmMessage::Nak {
                 refusal, message, ..
@@ -248,10 +256,13 @@ impl SerialArm {
     }
 
     async fn run_motion(&self, t: TimedTrajectory) -> Result<MotionOutcome, DriverError> {
-        let motion = self.shared.motion.fetch_add(1, Ordering::Relaxed);
+        if let Some(why) = self.line.down_reason() {
+            return Err(DriverError::Io(why));
+        }
+        let motion = self.motion.fetch_add(1, Ordering::Relaxed);
         let (start, segments) = segments_of(&t);
         let (w, done) = oneshot::channel();
-        lock(&self.shared.motions).insert(motion, w);
+        lock(&self.inner.motions).insert(motion, w);
         let sent = async {
             self.command(
                 ArmCommand::MoveBegin {
@@ -277,7 +288,7 @@ impl SerialArm {
                 .await
         };
         if let Err(e) = sent.await {
-            lock(&self.shared.motions).remove(&motion);
+            lock(&self.inner.motions).remove(&motion);
             return Err(e);
         }
         // A controller that stays on the line but never ends the motion: twice its duration
@@ -286,7 +297,7 @@ impl SerialArm {
         let done = match tokio::time::timeout(limit, done).await {
             Ok(done) => done.map_err(|_| DriverError::Io("the line's task ended".into()))??,
             Err(_) => {
-                lock(&self.shared.motions).remove(&motion);
+                lock(&self.inner.motions).remove(&motion);
                 self.stop();
                 return Err(DriverError::Timeout {
                     seconds: limit.as_secs_f64(),
@@ -317,66 +328,13 @@ fn unexpected(what: &str, got: &ArmMessage) -> DriverError {
     DriverError::Protocol(format!("{what} answered with {got:?}"))
 }
 
-/// The line's task: the e-stop first, then frames in order, the heartbeat, and what arrives.
-async fn run<P: AsyncRead + AsyncWrite + Unpin>(
-    mut port: P,
-    shared: Arc<Shared>,
-    mut rx: mpsc::UnboundedReceiver<Frame>,
-    mut urgent: mpsc::UnboundedReceiver<()>,
-) {
-    let mut decoder = Decoder::new();
-    let mut buf = vec![0u8; 4096];
-    let mut heartbeat = tokio::time::interval(HEARTBEAT);
-    heartbeat.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-    let failed = loop {
-        let out: Option<Frame> = tokio::select! {
-            biased;
-            Some(()) = urgent.recv() => {
-                ArmCommand::Estop.frame(shared.seq.fetch_add(1, Ordering::Relaxed)).ok()
-            }
-            Some(f) = rx.recv() => Some(f),
-            // Every frame takes its number from one counter, so that an answer to a heartbeat
-            // is never taken for a command's.
-            _ = heartbeat.tick() => {
-                ArmCommand::Heartbeat.frame(shared.seq.fetch_add(1, Ordering::Relaxed)).ok()
-            }
-            read = port.read(&mut buf) => match read {
-                Ok(0) => break "the arm's line closed (EOF)".to_string(),
-                Ok(n) => {
-                    decoder.push(&buf[..n]);
-                    while let Some(r) = decoder.next_frame() {
-                        if let Ok(f) = r {
-                            shared.dispatch(f);
-                        }
-                    }
-                    None
-                }
-                Err(e) => break format!("the arm's line failed: {e}"),
-            },
-        };
-        if let Some(f) = out {
-            let bytes = match encode(&f) {
-                Ok(b) => b,
-                Err(e) => {
-                    tracing::error!(error = %e, "a frame for the arm does not encode");
-                    continue;
-                }
-            };
-            if let Err(e) = port.write_all(&bytes).await {
-                break format!("the arm's line failed: {e}");
-            }
-        }
-    };
-    shared.fail_all(&failed);
-}
-
 impl Arm for SerialArm {
     fn state(&self) -> JointState {
-        *self.shared.states.borrow()
+        *self.inner.states.borrow()
     }
 
     fn subscribe(&self) -> watch::Receiver<JointState> {
-        self.shared.states.subscribe()
+        self.inner.states.subscribe()
     }
 
     fn follow(
@@ -387,27 +345,24 @@ impl Arm for SerialArm {
     }
 
     fn stop(&self) {
-        let _ = self.shared.urgent.send(());
+        if let Ok(f) = ArmCommand::Estop.frame(0) {
+            self.line.send_urgent(f);
+        }
     }
 
     fn reset_stop(&self) {
-        // The trait's reset does not wait: the command goes out in order, its answer unread.
-        let seq = self.shared.seq.fetch_add(1, Ordering::Relaxed);
-        if let Ok(f) = ArmCommand::ResetStop.frame(seq) {
-            let _ = self.shared.tx.send(f);
+        // The trait's reset does not wait: the command goes out in order; its answer is still
+        // checked by the line.
+        if let Ok(f) = ArmCommand::ResetStop.frame(0) {
+            self.line.send(f);
         }
     }
 
     fn limits(&self) -> (Joints, Joints) {
-        self.limits
+        *lock(&self.inner.limits)
     }
 
-    fn status(&self) -> crate::drivers::DeviceStatus {
-        let mut s = crate::drivers::DeviceStatus::up(None);
-        if let Link::Down(why) = self.link() {
-            s.link = crate::drivers::LinkState::Down;
-            s.why = Some(why);
-        }
-        s
+    fn status(&self) -> DeviceStatus {
+        self.line.status()
     }
 }

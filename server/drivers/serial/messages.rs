@@ -284,6 +284,63 @@ pub enum TriadMessage {
     },
 }
 
+/// The replies both devices send alike: `ACK`, `NAK`, `IDENTITY` and the unsolicited `FAULT`.
+#[derive(Debug, Clone, PartialEq)]
+enum Common {
+    Ack { of: u8 },
+    Nak { of: u8, refusal: Refusal, message: String },
+    Identity(Identity),
+    Fault { code: u8, message: String },
+}
+
+/// Reads a common reply; `None` when `kind` is none of them.
+fn decode_common(kind: u8, params: &[u8]) -> Option<Result<Common, WireError>> {
+    let read = |kind: u8| -> Result<Common, WireError> {
+        Ok(match kind {
+            kind::ACK => {
+                let mut r = Reader::new("ACK", params, "1");
+                let m = Common::Ack { of: r.u8()? };
+                r.end(m)?
+            }
+            kind::NAK => {
+                let mut r = Reader::new("NAK", params, "3 + message");
+                let m = Common::Nak {
+                    of: r.u8()?,
+                    refusal: r.refusal()?,
+                    message: r.str("message")?,
+                };
+                r.end(m)?
+            }
+            kind::IDENTITY => {
+                let mut r = Reader::new("IDENTITY", params, "4 + strings");
+                let m = Common::Identity(r.identity()?);
+                r.end(m)?
+            }
+            _ => {
+                let mut r = Reader::new("FAULT", params, "2 + message");
+                let m = Common::Fault {
+                    code: r.u8()?,
+                    message: r.str("message")?,
+                };
+                r.end(m)?
+            }
+        })
+    };
+    matches!(kind, kind::ACK | kind::NAK | kind::IDENTITY | kind::FAULT).then(|| read(kind))
+}
+
+/// Reads an `IDENTITY` (either device's): what a line asks first.
+pub fn decode_identity(kind: u8, params: &[u8]) -> Result<Identity, WireError> {
+    match decode_common(kind, params) {
+        Some(Ok(Common::Identity(i))) => Ok(i),
+        Some(Err(e)) => Err(e),
+        _ => Err(WireError::UnknownKind {
+            kind,
+            from: "a device asked IDENTIFY",
+        }),
+    }
+}
+
 // ---- Writing.
 
 #[derive(Default)]
@@ -317,6 +374,18 @@ impl Writer {
         self.u8(end as u8);
         self.0.extend_from_slice(&s.as_bytes()[..end]);
         self
+    }
+    fn common(&mut self, c: &Common) -> &mut Self {
+        match c {
+            Common::Ack { of } => self.u8(*of),
+            Common::Nak {
+                of,
+                refusal,
+                message,
+            } => self.u8(*of).u8(*refusal as u8).str(message),
+            Common::Identity(i) => self.identity(i),
+            Common::Fault { code, message } => self.u8(*code).str(message),
+        }
     }
     fn identity(&mut self, i: &Identity) -> &mut Self {
         self.str(&i.vendor)
@@ -587,23 +656,35 @@ impl ArmMessage {
         }
     }
 
-    /// The frame of this message from the arm (the emulator's side).
-    pub fn frame(&self, seq: u8) -> Frame {
-        let mut w = Writer::default();
-        match self {
-            ArmMessage::Ack { of } => {
-                w.u8(*of);
-            }
+    fn common(&self) -> Option<Common> {
+        Some(match self.clone() {
+            ArmMessage::Ack { of } => Common::Ack { of },
             ArmMessage::Nak {
                 of,
                 refusal,
                 message,
-            } => {
-                w.u8(*of).u8(*refusal as u8).str(message);
-            }
-            ArmMessage::Identity(i) => {
-                w.identity(i);
-            }
+            } => Common::Nak {
+                of,
+                refusal,
+                message,
+            },
+            ArmMessage::Identity(i) => Common::Identity(i),
+            ArmMessage::Fault { code, message } => Common::Fault { code, message },
+            _ => return None,
+        })
+    }
+
+    /// The frame of this message from the arm (the emulator's side).
+    pub fn frame(&self, seq: u8) -> Frame {
+        let mut w = Writer::default();
+        if let Some(c) = self.common() {
+            w.common(&c);
+        }
+        match self {
+            ArmMessage::Ack { .. }
+            | ArmMessage::Nak { .. }
+            | ArmMessage::Identity(_)
+            | ArmMessage::Fault { .. } => {}
             ArmMessage::State(s) | ArmMessage::Status(s) => {
                 w.arm_state(s);
             }
@@ -617,9 +698,6 @@ impl ArmMessage {
                 joints,
             } => {
                 w.u16(*motion).u8(*ending as u8).f64(*t_s).joints(joints);
-            }
-            ArmMessage::Fault { code, message } => {
-                w.u8(*code).str(message);
             }
             ArmMessage::Limit { joint } => {
                 w.u8(*joint);
@@ -635,26 +713,23 @@ impl ArmMessage {
 
     /// Reads a message from the arm (the driver's side).
     pub fn decode(kind: u8, params: &[u8]) -> Result<ArmMessage, WireError> {
+        if let Some(c) = decode_common(kind, params) {
+            return Ok(match c? {
+                Common::Ack { of } => ArmMessage::Ack { of },
+                Common::Nak {
+                    of,
+                    refusal,
+                    message,
+                } => ArmMessage::Nak {
+                    of,
+                    refusal,
+                    message,
+                },
+                Common::Identity(i) => ArmMessage::Identity(i),
+                Common::Fault { code, message } => ArmMessage::Fault { code, message },
+            });
+        }
         Ok(match kind {
-            kind::ACK => {
-                let mut r = Reader::new("ACK", params, "1");
-                let m = ArmMessage::Ack { of: r.u8()? };
-                r.end(m)?
-            }
-            kind::NAK => {
-                let mut r = Reader::new("NAK", params, "3 + message");
-                let m = ArmMessage::Nak {
-                    of: r.u8()?,
-                    refusal: r.refusal()?,
-                    message: r.str("message")?,
-                };
-                r.end(m)?
-            }
-            kind::IDENTITY => {
-                let mut r = Reader::new("IDENTITY", params, "4 + strings");
-                let m = ArmMessage::Identity(r.identity()?);
-                r.end(m)?
-            }
             kind::STATE | kind::STATUS => {
                 let what = if kind == kind::STATE {
                     "STATE"
@@ -700,14 +775,6 @@ impl ArmMessage {
                     ending,
                     t_s: r.f64("t_s")?,
                     joints: r.joints("joints")?,
-                };
-                r.end(m)?
-            }
-            kind::FAULT => {
-                let mut r = Reader::new("FAULT", params, "2 + message");
-                let m = ArmMessage::Fault {
-                    code: r.u8()?,
-                    message: r.str("message")?,
                 };
                 r.end(m)?
             }
@@ -758,6 +825,24 @@ impl TriadCommand {
 }
 
 impl TriadMessage {
+    fn common(&self) -> Option<Common> {
+        Some(match self.clone() {
+            TriadMessage::Ack { of } => Common::Ack { of },
+            TriadMessage::Nak {
+                of,
+                refusal,
+                message,
+            } => Common::Nak {
+                of,
+                refusal,
+                message,
+            },
+            TriadMessage::Identity(i) => Common::Identity(i),
+            TriadMessage::Fault { code, message } => Common::Fault { code, message },
+            _ => return None,
+        })
+    }
+
     pub fn kind(&self) -> u8 {
         match self {
             TriadMessage::Ack { .. } => kind::ACK,
@@ -770,20 +855,14 @@ impl TriadMessage {
 
     pub fn frame(&self, seq: u8) -> Frame {
         let mut w = Writer::default();
+        if let Some(c) = self.common() {
+            w.common(&c);
+        }
         match self {
-            TriadMessage::Ack { of } => {
-                w.u8(*of);
-            }
-            TriadMessage::Nak {
-                of,
-                refusal,
-                message,
-            } => {
-                w.u8(*of).u8(*refusal as u8).str(message);
-            }
-            TriadMessage::Identity(i) => {
-                w.identity(i);
-            }
+            TriadMessage::Ack { .. }
+            | TriadMessage::Nak { .. }
+            | TriadMessage::Identity(_)
+            | TriadMessage::Fault { .. } => {}
             TriadMessage::Ranges { t_s, echoes } => {
                 w.f64(*t_s);
                 for e in echoes {
@@ -793,9 +872,6 @@ impl TriadMessage {
                         Echo::SensorFault => w.u8(2).f64(0.0),
                     };
                 }
-            }
-            TriadMessage::Fault { code, message } => {
-                w.u8(*code).str(message);
             }
         }
         Frame {
@@ -807,26 +883,23 @@ impl TriadMessage {
     }
 
     pub fn decode(kind: u8, params: &[u8]) -> Result<TriadMessage, WireError> {
+        if let Some(c) = decode_common(kind, params) {
+            return Ok(match c? {
+                Common::Ack { of } => TriadMessage::Ack { of },
+                Common::Nak {
+                    of,
+                    refusal,
+                    message,
+                } => TriadMessage::Nak {
+                    of,
+                    refusal,
+                    message,
+                },
+                Common::Identity(i) => TriadMessage::Identity(i),
+                Common::Fault { code, message } => TriadMessage::Fault { code, message },
+            });
+        }
         Ok(match kind {
-            kind::ACK => {
-                let mut r = Reader::new("ACK", params, "1");
-                let m = TriadMessage::Ack { of: r.u8()? };
-                r.end(m)?
-            }
-            kind::NAK => {
-                let mut r = Reader::new("NAK", params, "3 + message");
-                let m = TriadMessage::Nak {
-                    of: r.u8()?,
-                    refusal: r.refusal()?,
-                    message: r.str("message")?,
-                };
-                r.end(m)?
-            }
-            kind::IDENTITY => {
-                let mut r = Reader::new("IDENTITY", params, "4 + strings");
-                let m = TriadMessage::Identity(r.identity()?);
-                r.end(m)?
-            }
             kind::RANGES => {
                 let mut r = Reader::new("RANGES", params, "35");
                 let t_s = r.f64("t_s")?;
@@ -848,14 +921,6 @@ impl TriadMessage {
                     };
                 }
                 r.end(TriadMessage::Ranges { t_s, echoes })?
-            }
-            kind::FAULT => {
-                let mut r = Reader::new("FAULT", params, "2 + message");
-                let m = TriadMessage::Fault {
-                    code: r.u8()?,
-                    message: r.str("message")?,
-                };
-                r.end(m)?
             }
             other => {
                 return Err(WireError::UnknownKind {

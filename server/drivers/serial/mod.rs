@@ -5,5 +5,6 @@
 //! the triad's and the camera's drivers are not built yet (issue 17).
 
 pub mod arm;
+pub mod line;
 pub mod frame;
 pub mod messages;
