@@ -5,6 +5,7 @@
 //! Units: joints in radians, ranges in metres, time in seconds of the hardware's clock (for the
 //! simulator, simulated time).
 
+pub mod http_camera;
 pub mod serial;
 pub mod sim;
 
