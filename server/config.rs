@@ -150,6 +150,23 @@ pub struct ServeArgs {
     /// Seconds a message is kept for SSE clients that resume [default: 600].
     #[arg(long, env = "TUBEDOCK_RETENTION_S", value_name = "S")]
     pub retention_s: Option<f64>,
+    // The hardware ([hardware] in the file; docs/protocols/).
+    /// `sim` (the simulator in process) or `serial` (the drivers: arm and triad on serial
+    /// lines, the camera at its snapshot URL) [default: sim].
+    #[arg(long, env = "TUBEDOCK_HARDWARE", value_name = "sim|serial")]
+    pub hardware: Option<String>,
+    /// The arm controller's serial device (serial hardware).
+    #[arg(long, env = "TUBEDOCK_ARM_PORT", value_name = "PATH")]
+    pub arm_port: Option<PathBuf>,
+    /// The range-sensor box's serial device (serial hardware).
+    #[arg(long, env = "TUBEDOCK_TRIAD_PORT", value_name = "PATH")]
+    pub triad_port: Option<PathBuf>,
+    /// Both serial lines' speed [default: the arm 1000000, the triad 115200].
+    #[arg(long, env = "TUBEDOCK_BAUD", value_name = "N")]
+    pub baud: Option<u32>,
+    /// The camera's snapshot URL, http://HOST:PORT/PATH (serial hardware).
+    #[arg(long, env = "TUBEDOCK_CAMERA_URL", value_name = "URL")]
+    pub camera_url: Option<String>,
 }
 
 /// The configuration file's contents. Every key is optional; unknown keys are errors.
@@ -193,6 +210,50 @@ pub struct ConfigFile {
     /// `[[webhook]]` tables, one per webhook (`push::webhooks`).
     #[serde(default, rename = "webhook")]
     pub webhooks: Vec<crate::push::webhooks::WebhookTable>,
+    /// The `[hardware]` table.
+    #[serde(default)]
+    pub hardware: HardwareTable,
+}
+
+/// `[hardware]`: which hardware, and where the serial devices are.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HardwareTable {
+    /// `sim` or `serial`.
+    pub kind: Option<String>,
+    pub arm_port: Option<PathBuf>,
+    pub triad_port: Option<PathBuf>,
+    pub baud: Option<u32>,
+    pub camera_url: Option<String>,
+    /// Seconds a camera snapshot may take [default: 5].
+    pub camera_timeout_s: Option<f64>,
+}
+
+/// The arm controller's line speed unless `baud` says otherwise (`docs/protocols/framing.md`).
+pub const DEFAULT_ARM_BAUD: u32 = 1_000_000;
+/// The range-sensor box's.
+pub const DEFAULT_TRIAD_BAUD: u32 = 115_200;
+/// How long a camera snapshot may take, s.
+pub const DEFAULT_CAMERA_TIMEOUT_S: f64 = 5.0;
+
+/// The hardware a server runs with.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub enum HardwareConfig {
+    /// The simulator, in process.
+    #[default]
+    Sim,
+    Serial(SerialHardware),
+}
+
+/// Where the serial drivers find their devices.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SerialHardware {
+    pub arm_port: PathBuf,
+    pub triad_port: PathBuf,
+    pub arm_baud: u32,
+    pub triad_baud: u32,
+    pub camera_url: String,
+    pub camera_timeout: std::time::Duration,
 }
 
 /// The resolved configuration the server runs with.
@@ -232,6 +293,8 @@ pub struct ServeConfig {
     pub retention: crate::hub::Retention,
     /// Where the hub's messages are POSTed (`[[webhook]]` tables of the file).
     pub webhooks: Vec<crate::push::webhooks::WebhookConfig>,
+    /// The simulator or the serial drivers.
+    pub hardware: HardwareConfig,
 }
 
 impl Default for ServeConfig {
@@ -258,6 +321,7 @@ impl Default for ServeConfig {
             stream: crate::api::stream::StreamConfig::default(),
             retention: crate::hub::Retention::default(),
             webhooks: Vec::new(),
+            hardware: HardwareConfig::Sim,
         }
     }
 }
@@ -298,6 +362,18 @@ pub enum ConfigError {
     PongBeforePing { pong_s: f64, ping_s: f64 },
     #[error("invalid {0}")]
     Webhook(#[from] crate::push::webhooks::WebhookError),
+    #[error("invalid hardware {value:?} (from {origin}): expected sim or serial")]
+    HardwareKind { value: String, origin: &'static str },
+    #[error(
+        "serial hardware needs {key} (--{flag}, TUBEDOCK_{env}, or {key} in [hardware])"
+    )]
+    HardwareMissing {
+        key: &'static str,
+        flag: &'static str,
+        env: &'static str,
+    },
+    #[error("invalid baud {value} (from {origin}): expected a line speed from 1200 to 4000000")]
+    Baud { value: u32, origin: &'static str },
 }
 
 impl ConfigFile {
@@ -588,6 +664,7 @@ impl ServeConfig {
             .enumerate()
             .map(|(i, table)| table.resolve(i + 1))
             .collect::<Result<Vec<_>, _>>()?;
+        let hardware = resolve_hardware(args, &file.hardware)?;
         Ok(ServeConfig {
             addr,
             db,
@@ -613,8 +690,62 @@ impl ServeConfig {
             stream,
             retention,
             webhooks,
+            hardware,
         })
     }
+}
+
+/// `--hardware` and the serial devices' keys, flag or environment over `[hardware]`.
+fn resolve_hardware(args: &ServeArgs, file: &HardwareTable) -> Result<HardwareConfig, ConfigError> {
+    let (kind, origin) = pick(args.hardware.clone(), file.kind.clone(), "sim".to_string());
+    match kind.as_str() {
+        "sim" => return Ok(HardwareConfig::Sim),
+        "serial" => {}
+        _ => return Err(ConfigError::HardwareKind { value: kind, origin }),
+    }
+    let missing = |key, flag, env| ConfigError::HardwareMissing { key, flag, env };
+    let arm_port = args
+        .arm_port
+        .clone()
+        .or(file.arm_port.clone())
+        .ok_or_else(|| missing("arm_port", "arm-port", "ARM_PORT"))?;
+    let triad_port = args
+        .triad_port
+        .clone()
+        .or(file.triad_port.clone())
+        .ok_or_else(|| missing("triad_port", "triad-port", "TRIAD_PORT"))?;
+    let camera_url = args
+        .camera_url
+        .clone()
+        .or(file.camera_url.clone())
+        .ok_or_else(|| missing("camera_url", "camera-url", "CAMERA_URL"))?;
+    let baud = match (args.baud, file.baud) {
+        (Some(b), _) => Some((b, "flag or environment")),
+        (None, Some(b)) => Some((b, "configuration file")),
+        (None, None) => None,
+    };
+    if let Some((value, origin)) = baud
+        && !(1200..=4_000_000).contains(&value)
+    {
+        return Err(ConfigError::Baud { value, origin });
+    }
+    let camera_timeout_s = file.camera_timeout_s.unwrap_or(DEFAULT_CAMERA_TIMEOUT_S);
+    if !(0.1..=600.0).contains(&camera_timeout_s) {
+        return Err(ConfigError::Range {
+            key: "camera_timeout_s",
+            value: camera_timeout_s,
+            origin: "configuration file",
+            expected: "seconds from 0.1 to 600",
+        });
+    }
+    Ok(HardwareConfig::Serial(SerialHardware {
+        arm_port,
+        triad_port,
+        arm_baud: baud.map_or(DEFAULT_ARM_BAUD, |b| b.0),
+        triad_baud: baud.map_or(DEFAULT_TRIAD_BAUD, |b| b.0),
+        camera_url,
+        camera_timeout: std::time::Duration::from_secs_f64(camera_timeout_s),
+    }))
 }
 
 fn pick<T>(cli_or_env: Option<T>, file: Option<T>, default: T) -> (T, &'static str) {
@@ -628,6 +759,49 @@ fn pick<T>(cli_or_env: Option<T>, file: Option<T>, default: T) -> (T, &'static s
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn serial_hardware_reads_from_flags_and_the_hardware_table() {
+        let file = ConfigFile::parse(
+            "[hardware]\nkind = \"serial\"\narm_port = \"/dev/ttyUSB0\"\ntriad_port = \"/dev/ttyUSB1\"\ncamera_url = \"http://10.0.0.5/snap.jpg\"\n",
+        )
+        .unwrap();
+        let args = ServeArgs {
+            arm_port: Some("/dev/serial/by-id/arm".into()),
+            ..ServeArgs::default()
+        };
+        let HardwareConfig::Serial(h) = resolve_hardware(&args, &file.hardware).unwrap() else {
+            panic!("serial")
+        };
+        assert_eq!(h.arm_port, PathBuf::from("/dev/serial/by-id/arm"), "the flag wins");
+        assert_eq!(h.triad_port, PathBuf::from("/dev/ttyUSB1"));
+        assert_eq!((h.arm_baud, h.triad_baud), (DEFAULT_ARM_BAUD, DEFAULT_TRIAD_BAUD));
+        let no_camera = ServeArgs {
+            hardware: Some("serial".into()),
+            arm_port: Some("a".into()),
+            triad_port: Some("t".into()),
+            ..ServeArgs::default()
+        };
+        let e = resolve_hardware(&no_camera, &HardwareTable::default()).unwrap_err();
+        assert!(e.to_string().contains("camera_url"), "{e}");
+        let odd = ServeArgs {
+            hardware: Some("ethercat".into()),
+            ..ServeArgs::default()
+        };
+        let e = resolve_hardware(&odd, &HardwareTable::default()).unwrap_err();
+        assert!(e.to_string().contains("expected sim or serial"), "{e}");
+        let slow = ServeArgs {
+            baud: Some(9),
+            ..no_camera.clone()
+        };
+        let table = HardwareTable {
+            camera_url: Some("http://c/".into()),
+            ..HardwareTable::default()
+        };
+        let e = resolve_hardware(&slow, &table).unwrap_err();
+        assert!(e.to_string().contains("invalid baud 9"), "{e}");
+        assert!(ConfigFile::parse("[hardware]\nport = 1\n").is_err(), "unknown keys refused");
+    }
 
     #[test]
     fn defaults_apply_without_flags_or_file() {

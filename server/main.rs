@@ -58,6 +58,10 @@ enum Command {
     /// MCAP recordings: check and summarise a file.
     #[command(subcommand)]
     Recording(cli::recording::RecordingCommand),
+    /// Emulate a cell's devices on their wire (`docs/protocols/`): the arm controller and the
+    /// range-sensor box on pseudo-terminals, the camera at an HTTP snapshot URL, all on the
+    /// simulator's true world; prints where they are as one JSON line.
+    Emulate(cli::emulate::EmulateArgs),
     /// Benchmarks (release builds): they print their measured figures.
     #[command(subcommand)]
     Bench(cli::compute::BenchCommand),
@@ -114,6 +118,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Audit(cmd) => cli::audit::run(cmd),
         Command::Recording(cmd) => cli::recording::run(cmd),
         Command::Replay(args) => cli::recording::replay(args),
+        Command::Emulate(args) => cli::emulate::run(args),
     }
 }
 

@@ -23,7 +23,7 @@ use tokio::net::TcpListener;
 use tokio::sync::oneshot;
 
 use crate::api::{self, AppState};
-use crate::config::ServeConfig;
+use crate::config::{HardwareConfig, ServeConfig};
 use crate::docking::Runtime;
 use crate::drivers::sim::{SimCell, SimClock};
 use crate::engine::kinematics::Joints;
@@ -31,7 +31,7 @@ use crate::hub::Hub;
 use crate::record::playback::{CellBuilder, Control, Playback, RecordedCell, SPEED_RANGE};
 use crate::record::player::FileIndex;
 use crate::record::sessions::{IDLE_TIMEOUT, MAX_SESSIONS, ReplaySessions};
-use crate::setup::load_cell;
+use crate::setup::{Cell, load_cell};
 use crate::sim::world::TrueWorld;
 use crate::store::audit::{self, Actor, AuditEntry};
 use crate::store::jobs;
@@ -451,10 +451,12 @@ async fn start_live(
     );
     let reconciler = runtime.journal.spawn_reconciler(store.clone());
     let runner = runtime.spawn_job_runner(store.clone());
+    let faults =
+        crate::docking::devices::spawn_fault_watcher(runtime.clone(), audit_queue.clone());
     background.recorder = Some((recorder_stop, recorder));
     background
         .tasks
-        .extend([publisher, free_space, reconciler, runner]);
+        .extend([publisher, free_space, reconciler, runner, faults]);
     Ok((audit_queue, initial_admin_token))
 }
 
@@ -510,6 +512,8 @@ pub struct CellSpec {
     pub retention: crate::hub::Retention,
     /// How long the control lease outlives its holder's connection.
     pub lease_timeout: std::time::Duration,
+    /// The simulator or the serial drivers.
+    pub hardware: HardwareConfig,
 }
 
 impl CellSpec {
@@ -522,6 +526,7 @@ impl CellSpec {
             sim_speed: config.sim_speed,
             retention: config.retention,
             lease_timeout: std::time::Duration::from_secs_f64(config.lease_timeout_s),
+            hardware: config.hardware.clone(),
         }
     }
 
@@ -538,13 +543,15 @@ impl CellSpec {
             lease_timeout: std::time::Duration::from_secs_f64(
                 crate::config::DEFAULT_LEASE_TIMEOUT_S,
             ),
+            // A replay is the simulator's, whatever the recording ran on.
+            hardware: HardwareConfig::Sim,
         }
     }
 }
 
-/// Loads the scenario and starts the simulated cell (the only hardware for now): the one cell
-/// builder, for live servers and replays alike.
-pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
+/// Loads the scenario and draws its true world from the seed, the simulator running at
+/// `sim_speed`: what `serve` runs in process, and what `emulate` serves on the wire.
+pub fn sim_cell(spec: &CellSpec) -> anyhow::Result<(Cell, Arc<SimCell>)> {
     let cell = load_cell(spec.scenario.as_deref())?;
     let world = TrueWorld::draw(
         cell.scenario.clone(),
@@ -562,15 +569,54 @@ pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
         },
     )
     .map_err(|e| anyhow::anyhow!("cannot start the simulator: {e}"))?;
-    let truth = Some(sim.world.overlay());
+    Ok((cell, sim))
+}
+
+/// Loads the scenario and starts the cell on its hardware (the simulator, or the serial
+/// drivers): the one cell builder, for live servers and replays alike. Serial drivers start
+/// at once and connect by themselves (`GET /health` shows their links).
+pub fn start_cell(spec: &CellSpec) -> anyhow::Result<Arc<Runtime>> {
     let hub = Hub::with_retention(spec.retention);
-    Ok(Runtime::new(
-        cell,
-        sim.hardware(),
-        hub,
-        truth,
-        spec.lease_timeout,
-    ))
+    match &spec.hardware {
+        HardwareConfig::Sim => {
+            let (cell, sim) = sim_cell(spec)?;
+            let truth = Some(sim.world.overlay());
+            Ok(Runtime::new(
+                cell,
+                sim.hardware(),
+                hub,
+                truth,
+                spec.lease_timeout,
+            ))
+        }
+        HardwareConfig::Serial(serial) => {
+            let cell = load_cell(spec.scenario.as_deref())?;
+            let faults = tokio::sync::broadcast::channel(64).0;
+            let opener = |path: &Path, baud| crate::drivers::serial::line::Opener::Path {
+                path: path.to_path_buf(),
+                baud,
+            };
+            let camera = crate::drivers::http_camera::HttpCamera::new(
+                &serial.camera_url,
+                serial.camera_timeout,
+            )
+            .map_err(|e| anyhow::anyhow!("camera_url: {e}"))?;
+            let hardware = crate::drivers::Hardware {
+                kind: "serial",
+                arm: Arc::new(crate::drivers::serial::arm::SerialArm::open(
+                    opener(&serial.arm_port, serial.arm_baud),
+                    faults.clone(),
+                )),
+                triad: Arc::new(crate::drivers::serial::triad::SerialTriad::open(
+                    opener(&serial.triad_port, serial.triad_baud),
+                    faults.clone(),
+                )),
+                camera: Arc::new(camera),
+                faults,
+            };
+            Ok(Runtime::new(cell, hardware, hub, None, spec.lease_timeout))
+        }
+    }
 }
 
 /// The builder of replay cells (for the pinned session of `tubedock replay` and the replay
@@ -686,7 +732,8 @@ pub async fn replay(
     })
 }
 
-async fn termination_signal() -> &'static str {
+/// Waits for SIGINT or SIGTERM; names the one that came.
+pub async fn termination_signal() -> &'static str {
     #[cfg(unix)]
     {
         use tokio::signal::unix::{SignalKind, signal};

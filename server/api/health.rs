@@ -14,7 +14,8 @@ use crate::docking::health::Reason;
 
 #[derive(Debug, Serialize, ToSchema)]
 pub struct Health {
-    /// `ok`, or `degraded` when the database does not answer or any reason is listed.
+    /// `ok`, or `degraded` when the database does not answer, any reason is listed, or a
+    /// device's link is down.
     pub status: &'static str,
     /// Why it is degraded (empty when `ok`): `recording` (the recorder cannot write and
     /// retries), `database` (job writes kept in memory until the database takes them), `disk`
@@ -29,6 +30,9 @@ pub struct Health {
     pub db: String,
     /// `sim` or `serial`.
     pub hardware: &'static str,
+    /// Each device's link: `up` or `down` (and why), the age of its last frame, and what
+    /// went wrong with it, counted.
+    pub devices: crate::protocol::Devices,
     /// Seconds since the server started.
     pub uptime_s: f64,
 }
@@ -60,8 +64,12 @@ async fn health(State(state): State<AppState>) -> Json<Health> {
     };
     let health = &state.runtime.health;
     let reasons = health.reasons();
+    let devices = state.runtime.hardware.devices();
+    let devices_up = [&devices.arm, &devices.triad, &devices.camera]
+        .iter()
+        .all(|d| d.link == crate::protocol::LinkState::Up);
     Json(Health {
-        status: if db == "ok" && reasons.is_empty() {
+        status: if db == "ok" && reasons.is_empty() && devices_up {
             "ok"
         } else {
             "degraded"
@@ -71,6 +79,7 @@ async fn health(State(state): State<AppState>) -> Json<Health> {
         version: env!("CARGO_PKG_VERSION"),
         db,
         hardware: state.hardware,
+        devices,
         uptime_s: state.started.elapsed().as_secs_f64(),
     })
 }

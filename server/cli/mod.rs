@@ -2,6 +2,7 @@
 
 pub mod audit;
 pub mod compute;
+pub mod emulate;
 pub mod recording;
 pub mod scenario;
 pub mod token;

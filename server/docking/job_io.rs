@@ -140,7 +140,10 @@ impl CellIo for JobIo {
                 }))
             }
             Err(e) => {
-                let stop = Stop::Device(format!("the arm refused the motion: {e}"));
+                let stop = Stop::Device(match &e {
+                    DriverError::Refused(_) => format!("the arm refused the motion: {e}"),
+                    _ => format!("the arm's motion failed: {e}"),
+                });
                 self.motion_end = Some(MotionEnd::Refused(e));
                 Err(stop)
             }

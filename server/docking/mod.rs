@@ -5,6 +5,7 @@
 //! Degraded operation: [`health`] (named reasons, the motion policy, the free-space watcher)
 //! and [`journal`] (job writes the database refused, kept in order and reconciled).
 
+pub mod devices;
 pub mod health;
 pub mod job_io;
 pub mod jobs;

@@ -353,6 +353,7 @@ async fn supervise(
 /// A frame sent and not yet answered.
 struct Pending {
     seq: u8,
+    kind: u8,
     /// Order of sending on this line.
     order: u64,
     deadline: Instant,
@@ -415,6 +416,7 @@ async fn serve(
             sent_count += 1;
             pending.push_back(Pending {
                 seq: o.frame.seq,
+                kind: o.frame.kind,
                 order: sent_count,
                 deadline: Instant::now() + o.timeout,
                 answer: o.answer,
@@ -528,7 +530,11 @@ async fn serve(
                                 line.count("out_of_order", 1);
                                 break 'line format!("the {device} answered seq {} after a command sent later", f.seq);
                             }
-                            answered_up_to = p.order;
+                            // The e-stop is answered ahead of what was queued before it (it
+                            // overtakes them by design): its answer says nothing of order.
+                            if p.kind != kind::ESTOP {
+                                answered_up_to = p.order;
+                            }
                             if let Some(a) = p.answer {
                                 let _ = a.send(Ok(f));
                             }

@@ -173,6 +173,8 @@ pub enum Refusal {
     NoSuchMotion = 5,
     /// The kind is not one this device knows.
     UnknownCommand = 6,
+    /// The range-sensor box could not fire its sensors.
+    Sensor = 7,
 }
 
 /// A command from the host to the arm controller.
@@ -503,6 +505,7 @@ impl<'a> Reader<'a> {
             4 => Refusal::Busy,
             5 => Refusal::NoSuchMotion,
             6 => Refusal::UnknownCommand,
+            7 => Refusal::Sensor,
             _ => {
                 return Err(WireError::UnknownCode {
                     what: self.what,

@@ -8,3 +8,4 @@ pub mod arm;
 pub mod line;
 pub mod frame;
 pub mod messages;
+pub mod triad;

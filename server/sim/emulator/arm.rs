@@ -143,6 +143,21 @@ impl ArmController {
         out
     }
 
+    /// A fault in the controller (a drive, an encoder): the arm is stopped, the stop latched,
+    /// and `FAULT` sent; the motion running ends with `MOTION_DONE` ending `fault`.
+    pub fn fault(&mut self, code: u8, message: &str) -> Output {
+        self.latched = Some(Ending::Fault);
+        self.building = None;
+        let frame = self.unsolicited(ArmMessage::Fault {
+            code,
+            message: message.to_string(),
+        });
+        Output {
+            frames: vec![frame],
+            actions: vec![Action::Estop],
+        }
+    }
+
     /// The shell's motion ended (`completed`: it reached its end), at `t_s` and `joints`: the
     /// `MOTION_DONE` to send, its ending worded from why it stopped.
     pub fn motion_ended(

@@ -38,13 +38,24 @@ pub fn router(camera: Arc<dyn Camera>) -> Router {
 }
 
 async fn snapshot(State(camera): State<Arc<dyn Camera>>) -> Response {
-    let image = match camera.capture().await {
-        Ok(image) => image,
-        Err(e) => return (StatusCode::SERVICE_UNAVAILABLE, e.to_string()).into_response(),
-    };
-    let png = match encode_png(&image) {
-        Ok(png) => png,
-        Err(e) => return (StatusCode::INTERNAL_SERVER_ERROR, e).into_response(),
+    // Rendering and encoding take a core for a while: off the async workers, so that nothing
+    // else the process serves waits for them.
+    let handle = tokio::runtime::Handle::current();
+    let taken = tokio::task::spawn_blocking(move || {
+        let image = handle
+            .block_on(camera.capture())
+            .map_err(|e| (StatusCode::SERVICE_UNAVAILABLE, e.to_string()))?;
+        let png = encode_png(&image).map_err(|e| (StatusCode::INTERNAL_SERVER_ERROR, e))?;
+        Ok::<_, (StatusCode, String)>((image, png))
+    })
+    .await;
+    let (image, png) = match taken {
+        Ok(Ok(taken)) => taken,
+        Ok(Err(refusal)) => return refusal.into_response(),
+        Err(e) => {
+            let why = format!("the capture failed: {e}");
+            return (StatusCode::INTERNAL_SERVER_ERROR, why).into_response();
+        }
     };
     Response::builder()
         .header(header::CONTENT_TYPE, "image/png")

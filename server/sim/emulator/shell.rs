@@ -10,6 +10,7 @@ use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 
 use super::arm::{Action, ArmController, ControllerConfig, Output};
+use super::faults::{FaultPlan, Injector};
 use crate::drivers::serial::frame::{Decoder, Frame, encode};
 use crate::drivers::serial::messages::ArmState;
 use crate::drivers::{Arm, DriverError, MotionOutcome};
@@ -44,14 +45,19 @@ fn arm_state(arm: &dyn Arm) -> ArmState {
     }
 }
 
-async fn send<P: AsyncWrite + Unpin>(port: &mut P, frames: &[Frame]) -> std::io::Result<()> {
+/// Writes a device's frames, through its fault injector.
+pub(super) async fn send<P: AsyncWrite + Unpin>(
+    port: &mut P,
+    frames: &[Frame],
+    faults: &mut Injector,
+) -> std::io::Result<()> {
     let mut bytes = Vec::new();
     for f in frames {
-        // The controller's own frames are small: one that does not encode is a bug, dropped
-        // with a log rather than a panic.
+        // A device's own frames are small: one that does not encode is a bug, dropped with a
+        // log rather than a panic.
         match encode(f) {
-            Ok(b) => bytes.extend(b),
-            Err(e) => tracing::error!(error = %e, "the emulated controller made a frame too long"),
+            Ok(b) => bytes.extend(faults.outgoing(b)),
+            Err(e) => tracing::error!(error = %e, "an emulated device made a frame too long"),
         }
     }
     if !bytes.is_empty() {
@@ -62,13 +68,17 @@ async fn send<P: AsyncWrite + Unpin>(port: &mut P, frames: &[Frame]) -> std::io:
 }
 
 /// Serves the controller on `port`, the arm moving as it says, until the line closes (EOF or an
-/// I/O error) and the controller has then done what it does with a silent host: the watchdog
-/// stops the arm and latches, and the motion in progress ends. The watchdog runs on real time.
+/// I/O error, or `faults` drops it) and the controller has then done what it does with a
+/// silent host: the watchdog stops the arm and latches, and the motion in progress ends. The
+/// watchdog runs on real time.
 pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
-    mut port: P,
+    port: P,
     arm: Arc<dyn Arm>,
     config: ControllerConfig,
+    faults: FaultPlan,
 ) -> std::io::Result<()> {
+    let mut port = Some(port);
+    let mut faults = Injector::new(faults);
     let start = tokio::time::Instant::now();
     let now_s = || start.elapsed().as_secs_f64();
     let mut controller = ArmController::new(config);
@@ -80,14 +90,17 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
     let mut buf = vec![0u8; 4096];
     // At rest the arm's state does not change: STATUS then goes out once a second.
     let mut last_status = tokio::time::Instant::now();
-    let mut line_open = true;
     loop {
-        if !line_open && running.is_none() && controller.latched().is_some() {
+        if faults.dropped(now_s()) && port.take().is_some() {
+            tracing::info!("the emulated arm drops its line (fault injected)");
+        }
+        if port.is_none() && running.is_none() && controller.latched().is_some() {
             return Ok(());
         }
+        let stalled = faults.stalled(now_s());
         let mut out = Output::default();
         tokio::select! {
-            read = port.read(&mut buf), if line_open => {
+            read = async { port.as_mut().expect("guarded").read(&mut buf).await }, if port.is_some() && !stalled => {
                 let n = match read {
                     Ok(n) => n,
                     Err(e) => {
@@ -97,9 +110,10 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
                 };
                 if n == 0 {
                     // The host is gone: nothing more is read, the watchdog decides.
-                    line_open = false;
+                    port = None;
                     continue;
                 }
+                faults.heard(now_s());
                 decoder.push(&buf[..n]);
                 let mut frames = Vec::new();
                 while let Some(r) = decoder.next_frame() {
@@ -111,6 +125,11 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
             }
             _ = tick.tick() => {
                 out = controller.tick(now_s());
+                if faults.fault_due(now_s()) {
+                    let fault = controller.fault(1, "drive 3: overcurrent (injected)");
+                    out.frames.extend(fault.frames);
+                    out.actions.extend(fault.actions);
+                }
                 if last_status.elapsed() >= Duration::from_secs(1) {
                     out.frames.push(controller.status(&arm_state(arm.as_ref())));
                 }
@@ -160,9 +179,13 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
         {
             last_status = tokio::time::Instant::now();
         }
-        if line_open && let Err(e) = send(&mut port, &out.frames).await {
+        // A stalled device's frames are lost, as a frozen link loses them.
+        if let Some(p) = port.as_mut()
+            && !stalled
+            && let Err(e) = send(p, &out.frames, &mut faults).await
+        {
             tracing::info!(error = %e, "the emulated arm's line failed");
-            line_open = false;
+            port = None;
         }
     }
 }
