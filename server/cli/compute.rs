@@ -72,6 +72,19 @@ pub struct TrialArgs {
     /// Print one JSON line (the default pretty-prints it).
     #[arg(long)]
     pub json: bool,
+    /// What the cell is played on: `direct` (the trial's own synchronous cell), `sim` (the
+    /// simulator behind the driver traits, as `serve` runs it) or `emulated` (the same behind
+    /// the wire: emulated devices on ptys and HTTP, the serial and camera drivers).
+    #[arg(long, value_enum, default_value = "direct")]
+    pub hardware: Hardware,
+}
+
+/// `trial --hardware`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Hardware {
+    Direct,
+    Sim,
+    Emulated,
 }
 
 /// `trial`: progress on stderr every 5 %, the summary on stdout.
@@ -99,6 +112,11 @@ pub fn trial(args: TrialArgs) -> anyhow::Result<()> {
         args.seed,
         args.bow_deg,
         threads,
+        match args.hardware {
+            Hardware::Direct => eval::driven::TrialHardware::Direct,
+            Hardware::Sim => eval::driven::TrialHardware::Sim,
+            Hardware::Emulated => eval::driven::TrialHardware::Emulated,
+        },
         &progress,
     )
     .map_err(flat)?;

@@ -10,6 +10,7 @@
 //! (`*_ms*`, wall-clock). Each returns a typed [`super::Report`] or a typed error.
 
 pub mod calibration;
+pub mod driven;
 pub mod load;
 pub mod plan;
 pub mod range_sim;

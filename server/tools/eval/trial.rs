@@ -58,6 +58,7 @@ use crate::sim::triad::read_triad;
 use crate::sim::world::{TrueWorld, WorldError, model_status};
 use crate::tools::Report;
 use crate::tools::eval::range_sim::gaussian;
+use crate::tools::eval::driven::{TrialHardware, run_driven};
 use crate::tools::eval::{ArgumentError, check_count_and_bow};
 
 /// Why a trial could not be run or judged (a run that aborts or collides is an outcome, not
@@ -82,13 +83,16 @@ pub enum TrialError {
     ThreadPanicked,
     #[error("run {0} did not finish")]
     Unfinished(usize),
+    /// The drivers or the emulated devices could not be set up.
+    #[error("{0}")]
+    Hardware(String),
 }
 
 /// Tolerance of the truth's continuous check, m.
-const TRUTH_TOLERANCE_M: f64 = 0.1e-3;
+pub(crate) const TRUTH_TOLERANCE_M: f64 = 0.1e-3;
 
 /// A model of the true sheet for the truth's collision check (module docs).
-fn truth_model(world: &TrueWorld) -> Result<TubesheetModel, TrialError> {
+pub(crate) fn truth_model(world: &TrueWorld) -> Result<TubesheetModel, TrialError> {
     let s = &world.scenario;
     let site = s.docking.site;
     let (h, roll, pitch) = world
@@ -329,9 +333,40 @@ fn judge(world: &TrueWorld, physical: &Joints) -> Result<(f64, f64), TrialError>
 
 /// Runs one trial on the world drawn from `seed`.
 pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRun, TrialError> {
-    let s: &Scenario = &cell.scenario;
     let world = TrueWorld::draw(cell.scenario.clone(), &cell.truth, &cell.arm, seed, bow_deg)?;
     let mut io = TrialIo::new(&world, seed)?;
+    run_on(cell, &world, &mut io)
+}
+
+/// A cell a run is played on, and what the judge reads of it.
+pub(crate) trait JudgedIo: CellIo {
+    /// Simulated seconds so far.
+    fn sim_s(&self) -> f64;
+    /// Where the true arm is.
+    fn physical(&self) -> Joints;
+    /// The truth collision that ended the run, if one did.
+    fn take_contact(&mut self) -> Option<String>;
+}
+
+impl JudgedIo for TrialIo<'_> {
+    fn sim_s(&self) -> f64 {
+        self.sim_s
+    }
+    fn physical(&self) -> Joints {
+        self.physical
+    }
+    fn take_contact(&mut self) -> Option<String> {
+        self.contact.take()
+    }
+}
+
+/// One run on `io`: calibrate, then autodock with that calibration, judged on `world`.
+pub(crate) fn run_on<I: JudgedIo>(
+    cell: &Cell,
+    world: &TrueWorld,
+    io: &mut I,
+) -> Result<TrialRun, TrialError> {
+    let s: &Scenario = &cell.scenario;
     let mut run = TrialRun::default();
     let outcome = (|| -> Result<_, Failure> {
         let camera = {
@@ -340,7 +375,7 @@ pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRu
                 &cell.arm,
                 s.nominal_model(),
                 CameraCalibration::nominal(s),
-                &mut io,
+                &mut *io,
             );
             let report = p.calibrate()?;
             run.calibration_compute_ms = report.stats.compute_ms;
@@ -350,21 +385,21 @@ pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRu
                 Some((report.camera.flange_from_camera * on_axis - truth * on_axis).norm());
             report.camera
         };
-        let t0 = io.sim_s;
+        let t0 = io.sim_s();
         run.calibration_sim_s = t0;
-        let mut p = Procedure::new(s, &cell.arm, s.nominal_model(), camera, &mut io);
+        let mut p = Procedure::new(s, &cell.arm, s.nominal_model(), camera, &mut *io);
         let r = p.autodock(s.docking.site);
         let stats = p.stats.clone();
         run.readings = stats.readings;
         run.images = stats.images;
         let report = r?;
         run.compute_ms = report.stats.compute_ms;
-        run.sim_cycle_s = io.sim_s - t0;
+        run.sim_cycle_s = io.sim_s() - t0;
         Ok(report)
     })();
     match outcome {
         Ok(_) => {
-            let (entry, deep) = judge(&world, &io.physical)?;
+            let (entry, deep) = judge(world, &io.physical())?;
             run.lateral_err_m = Some(entry);
             run.depth_err_m = Some(deep);
             let grid = &s.grid;
@@ -383,7 +418,7 @@ pub fn run_trial(cell: &Cell, seed: u64, bow_deg: Option<f64>) -> Result<TrialRu
             }
         }
         Err(f) => {
-            if let Some(c) = io.contact.take() {
+            if let Some(c) = io.take_contact() {
                 run.collision = Some(c);
             } else {
                 run.abort = Some(f.reason());
@@ -480,20 +515,37 @@ pub struct TrialReport {
     pub collisions: Vec<CollisionNote>,
     /// The first ten aborts.
     pub abort_examples: Vec<AbortNote>,
+    /// Each run's outcome, in run order (for comparing trials run for run).
+    pub per_run: Vec<RunOutcome>,
     pub threads: usize,
     pub bow_deg: f64,
     pub seed: u64,
+    /// What the cell was played on (`direct`, `sim`, `emulated`).
+    pub hardware: TrialHardware,
+}
+
+/// One run's outcome in the report: what happened and the pegs' errors, mm.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct RunOutcome {
+    /// `docked`, `aborted` or `collision`.
+    pub outcome: &'static str,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub why: Option<String>,
+    pub lateral_err_mm: Option<f64>,
+    pub depth_err_mm: Option<f64>,
 }
 
 impl Report for TrialReport {}
 
 /// The benchmark: `runs` trials from `seed` on `threads` threads; progress on `progress`.
+#[allow(clippy::too_many_arguments)]
 pub fn bench_trial(
     cell: &Cell,
     runs: usize,
     seed: u64,
     bow_deg: Option<f64>,
     threads: usize,
+    hardware: TrialHardware,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<TrialReport, TrialError> {
     check_count_and_bow("runs", runs, bow_deg)?;
@@ -509,11 +561,11 @@ pub fn bench_trial(
                     if i >= runs {
                         break;
                     }
-                    let r = run_trial(
-                        cell,
-                        seed.wrapping_mul(1_000_003).wrapping_add(i as u64),
-                        bow_deg,
-                    );
+                    let run_seed = seed.wrapping_mul(1_000_003).wrapping_add(i as u64);
+                    let r = match hardware {
+                        TrialHardware::Direct => run_trial(cell, run_seed, bow_deg),
+                        driven => run_driven(cell, run_seed, bow_deg, driven),
+                    };
                     if let Ok(mut v) = results.lock() {
                         v[i] = Some(r);
                     }
@@ -537,8 +589,21 @@ pub fn bench_trial(
     let mut cal_s = Vec::new();
     let (mut readings, mut images, mut cycle, mut compute, mut cal_ms) =
         (0.0, 0.0, Vec::new(), Vec::new(), Vec::new());
+    let mut per_run = Vec::with_capacity(runs);
     for (i, r) in results.into_iter().enumerate() {
         let r = r.ok_or(TrialError::Unfinished(i))??;
+        per_run.push(RunOutcome {
+            outcome: if r.docked {
+                "docked"
+            } else if r.collision.is_some() {
+                "collision"
+            } else {
+                "aborted"
+            },
+            why: r.collision.clone().or(r.abort.clone()),
+            lateral_err_mm: r.lateral_err_m.map(|e| e * 1e3),
+            depth_err_mm: r.depth_err_m.map(|e| e * 1e3),
+        });
         readings += r.readings as f64;
         images += r.images as f64;
         cal_ms.push(r.calibration_compute_ms);
@@ -597,9 +662,11 @@ pub fn bench_trial(
         calibration_sim_s_mean: mean(&cal_s),
         collisions,
         abort_examples: examples,
+        per_run,
         threads,
         bow_deg: bow_deg.unwrap_or(cell.truth.bow_deg),
         seed,
+        hardware,
     })
 }
 
