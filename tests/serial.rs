@@ -183,7 +183,7 @@ async fn emulated(sim: &Arc<SimCell>) -> (SerialArm, tokio::task::JoinHandle<std
         limits: arm.limits(),
         watchdog_s: 0.1,
     };
-    let emulator = tokio::spawn(serve_arm(device, arm, config, Default::default()));
+    let emulator = tokio::spawn(serve_arm(device, arm, config, tubedock::sim::emulator::faults::fixed(Default::default())));
     let port = tokio_serial::new(&path, 1_000_000)
         .open_native_async()
         .unwrap();

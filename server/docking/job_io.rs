@@ -33,7 +33,8 @@ pub const PROMPT_TIMEOUT: Duration = Duration::from_secs(30 * 60);
 pub enum MotionEnd {
     /// Stopped part-way (e-stop, cancel or abort), at `joints`, `t_s` on the arm's clock.
     Stopped { joints: Joints, t_s: f64 },
-    /// The arm refused the motion before it began.
+    /// The driver failed the motion: the arm refused it before it began, or the device failed
+    /// during it (its line lost, a fault it reported).
     Refused(DriverError),
 }
 

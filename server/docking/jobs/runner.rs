@@ -507,9 +507,15 @@ impl Runtime {
                     None => ("cancelled", "cancelled before the arm moved".to_string()),
                 })
             }
-            (_, Some(MotionEnd::Refused(e))) => {
-                Err(("failed", format!("the arm refused the move: {e}")))
-            }
+            (_, Some(MotionEnd::Refused(e))) => Err((
+                "failed",
+                match e {
+                    crate::drivers::DriverError::Refused(_) => {
+                        format!("the arm refused the move: {e}")
+                    }
+                    _ => format!("the move failed: {e}"),
+                },
+            )),
             // The e-stop latched while the move was checked: it never reached the arm.
             (Failure::Stopped(Stop::Estop(_)), None) => Err((
                 "failed",

@@ -47,6 +47,7 @@ pub fn line_config() -> LineConfig {
         reply_timeout: REPLY_TIMEOUT,
         silence: SILENCE,
         reconnect_every: Duration::from_millis(500),
+        last_words: Some(crate::drivers::serial::messages::kind::ESTOP),
     }
 }
 
@@ -202,8 +203,10 @@ impl SerialArm {
             line: Mutex::new(Weak::new()),
         });
         let listener = inner.clone();
-        let line = Line::start(opener, line_config(), Arc::new(move |e| listener.heard(e)));
+        let (line, run) = Line::prepare(line_config());
+        // Held before the first event: the listener reads the controller's limits on it.
         *lock(&inner.line) = Arc::downgrade(&line);
+        run(opener, Arc::new(move |e| listener.heard(e)));
         SerialArm {
             inner,
             line,

@@ -48,15 +48,18 @@ impl std::fmt::Display for Opener {
     }
 }
 
-/// Opens a serial device by path (8 data bits, no parity, one stop bit, no flow control).
+/// Opens a serial device by path (8 data bits, no parity, one stop bit, no flow control) and
+/// drops what its buffers hold from before (a device's answers to a host that has gone).
 pub fn open_path(path: &std::path::Path, baud: u32) -> std::io::Result<Box<dyn Port>> {
-    use tokio_serial::SerialPortBuilderExt;
+    use tokio_serial::{SerialPort, SerialPortBuilderExt};
     let port = tokio_serial::new(path.to_string_lossy(), baud)
         .data_bits(tokio_serial::DataBits::Eight)
         .parity(tokio_serial::Parity::None)
         .stop_bits(tokio_serial::StopBits::One)
         .flow_control(tokio_serial::FlowControl::None)
         .open_native_async()
+        .map_err(std::io::Error::other)?;
+    port.clear(tokio_serial::ClearBuffer::All)
         .map_err(std::io::Error::other)?;
     Ok(Box::new(port))
 }
@@ -74,6 +77,9 @@ pub struct LineConfig {
     /// Nothing from the device for this long: it has stopped answering, the line is down.
     pub silence: Duration,
     pub reconnect_every: Duration,
+    /// A frame kind sent, when the line fails, before the port closes, in case the device can
+    /// still hear it: the arm's `ESTOP` (the watchdog is its second line).
+    pub last_words: Option<u8>,
 }
 
 /// What the line tells its device layer.
@@ -87,7 +93,8 @@ pub enum LineEvent {
     Failed(String),
 }
 
-type Listener = Arc<dyn Fn(LineEvent) + Send + Sync>;
+/// Hears a line's events.
+pub type Listener = Arc<dyn Fn(LineEvent) + Send + Sync>;
 type Answer = oneshot::Sender<Result<Frame, DriverError>>;
 
 /// A frame to send; `answer` hears its reply (or why there is none).
@@ -132,6 +139,14 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 impl Line {
     /// Starts the line's task; `listener` hears unsolicited frames and the link's changes.
     pub fn start(opener: Opener, config: LineConfig, listener: Listener) -> Arc<Line> {
+        let (line, run) = Line::prepare(config);
+        run(opener, listener);
+        line
+    }
+
+    /// The line, and what starts its task: for a device layer that must hold the line before
+    /// the first event reaches its listener.
+    pub fn prepare(config: LineConfig) -> (Arc<Line>, impl FnOnce(Opener, Listener)) {
         let (tx, rx) = mpsc::unbounded_channel();
         let (urgent, urgent_rx) = mpsc::unbounded_channel();
         let line = Arc::new(Line {
@@ -146,15 +161,18 @@ impl Line {
             }),
             task: Mutex::new(None),
         });
-        let task = tokio::spawn(supervise(
-            Arc::downgrade(&line),
-            opener,
-            listener,
-            rx,
-            urgent_rx,
-        ));
-        *lock(&line.task) = Some(task);
-        line
+        let held = line.clone();
+        let run = move |opener: Opener, listener: Listener| {
+            let task = tokio::spawn(supervise(
+                Arc::downgrade(&held),
+                opener,
+                listener,
+                rx,
+                urgent_rx,
+            ));
+            *lock(&held.task) = Some(task);
+        };
+        (line, run)
     }
 
     /// Ends the line's task: the port closes, nothing more is sent (the arm's controller then
@@ -539,6 +557,11 @@ async fn serve(
                                 let _ = a.send(Ok(f));
                             }
                         }
+                        // Before the device has said who it is, an answer to no command is
+                        // one to a host that was here before: counted, not a fault.
+                        None if *line.state.borrow() == State::Connecting => {
+                            line.count("unmatched", 1);
+                        }
                         None => {
                             line.count("unmatched", 1);
                             if expired.contains(&f.seq) {
@@ -551,6 +574,17 @@ async fn serve(
             }
         }
     };
+    if let Some(kind) = config.last_words {
+        let frame = Frame {
+            id: config.id,
+            kind,
+            seq: line.next_seq(),
+            params: Vec::new(),
+        };
+        if let Ok(bytes) = encode(&frame) {
+            let _ = tokio::time::timeout(config.reply_timeout, port.write_all(&bytes)).await;
+        }
+    }
     for p in pending {
         if let Some(a) = p.answer {
             let _ = a.send(Err(DriverError::Io(reason.clone())));

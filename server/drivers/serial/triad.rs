@@ -33,6 +33,7 @@ pub fn line_config() -> LineConfig {
         // Four heartbeats unanswered.
         silence: Duration::from_millis(1000),
         reconnect_every: Duration::from_millis(500),
+        last_words: None,
     }
 }
 

@@ -16,7 +16,7 @@ use serde::Serialize;
 use tokio_serial::{SerialPort, SerialStream};
 
 use super::arm::ControllerConfig;
-use super::faults::FaultPlan;
+use super::faults::{FaultPlan, PlanSource};
 use super::shell::serve_arm;
 use super::triad::serve_triad;
 use crate::drivers::sim::SimCell;
@@ -54,6 +54,7 @@ pub struct EmulatedCell {
     /// nothing else the process does, rendering the camera's images among it, delays it).
     devices: Vec<DeviceThread>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
+    faults: tokio::sync::watch::Sender<FaultPlan>,
 }
 
 impl Drop for EmulatedCell {
@@ -182,6 +183,7 @@ impl EmulatedCell {
             },
             devices: Vec::new(),
             tasks: Vec::new(),
+            faults: tokio::sync::watch::channel(options.faults.clone()).0,
         };
         let stable = |name: &str, path: &Path| -> std::io::Result<PathBuf> {
             match &options.link_dir {
@@ -195,7 +197,7 @@ impl EmulatedCell {
                 limits: hardware.arm.limits(),
                 watchdog_s: 0.1,
             };
-            let (arm, faults) = (hardware.arm.clone(), options.faults.clone());
+            let (arm, faults): (_, PlanSource) = (hardware.arm.clone(), cell.faults.subscribe());
             let (path, device) = spawn_device("arm", move |master| {
                 serve_arm(master, arm, config, faults)
             })?;
@@ -203,7 +205,8 @@ impl EmulatedCell {
             cell.announcement.arm = Some(stable("arm", &path)?);
         }
         if options.triad {
-            let (triad, faults) = (hardware.triad.clone(), options.faults.clone());
+            let (triad, faults): (_, PlanSource) =
+                (hardware.triad.clone(), cell.faults.subscribe());
             let who = identity("emulated range-sensor box");
             let (path, device) = spawn_device("triad", move |master| {
                 serve_triad(master, triad, who, faults)
@@ -228,6 +231,11 @@ impl EmulatedCell {
             cell.announcement.camera_url = Some(url);
         }
         Ok(cell)
+    }
+
+    /// Gives every serial device a new fault plan, its times counting from now (tests, demos).
+    pub fn set_faults(&self, plan: FaultPlan) {
+        self.faults.send_replace(plan);
     }
 
     /// Stops every device: the lines close.

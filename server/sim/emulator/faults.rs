@@ -94,23 +94,47 @@ impl std::str::FromStr for FaultPlan {
     }
 }
 
+/// Where a device's plan comes from: fixed at start, or changed while it runs (tests; a new
+/// plan's times count from when it arrives, or from the host's first frame if none came yet).
+pub type PlanSource = tokio::sync::watch::Receiver<FaultPlan>;
+
+/// A plan that never changes.
+pub fn fixed(plan: FaultPlan) -> PlanSource {
+    tokio::sync::watch::channel(plan).1
+}
+
 /// A plan being carried out on one line: times count from the host's first frame.
 #[derive(Debug)]
 pub struct Injector {
     plan: FaultPlan,
+    source: PlanSource,
     rng: ChaCha8Rng,
     first_heard_s: Option<f64>,
     fault_sent: bool,
 }
 
 impl Injector {
-    pub fn new(plan: FaultPlan) -> Injector {
+    pub fn new(mut source: PlanSource) -> Injector {
+        let plan = source.borrow_and_update().clone();
         let rng = ChaCha8Rng::seed_from_u64(plan.seed);
         Injector {
             plan,
+            source,
             rng,
             first_heard_s: None,
             fault_sent: false,
+        }
+    }
+
+    /// Takes a new plan if one came; its times count from `now_s`.
+    pub fn refresh(&mut self, now_s: f64) {
+        if matches!(self.source.has_changed(), Ok(true)) {
+            self.plan = self.source.borrow_and_update().clone();
+            self.rng = ChaCha8Rng::seed_from_u64(self.plan.seed);
+            self.fault_sent = false;
+            if self.first_heard_s.is_some() {
+                self.first_heard_s = Some(now_s);
+            }
         }
     }
 
@@ -200,9 +224,11 @@ mod tests {
 
     #[test]
     fn times_count_from_the_hosts_first_frame() {
-        let mut i = Injector::new("drop-after-s=1,stall-ms=200,stall-at-s=0.5,fault-at-s=2"
-            .parse()
-            .unwrap());
+        let mut i = Injector::new(fixed(
+            "drop-after-s=1,stall-ms=200,stall-at-s=0.5,fault-at-s=2"
+                .parse()
+                .unwrap(),
+        ));
         assert!(!i.dropped(10.0) && !i.stalled(10.0) && !i.fault_due(10.0));
         i.heard(10.0);
         i.heard(10.4);
@@ -217,6 +243,18 @@ mod tests {
     }
 
     #[test]
+    fn a_new_plan_counts_from_when_it_arrives() {
+        let (tx, rx) = tokio::sync::watch::channel(FaultPlan::default());
+        let mut i = Injector::new(rx);
+        i.heard(1.0);
+        assert!(!i.dropped(50.0));
+        tx.send_replace("drop-after-s=2".parse().unwrap());
+        i.refresh(60.0);
+        assert!(!i.dropped(61.0));
+        assert!(i.dropped(62.0));
+    }
+
+    #[test]
     fn corrupted_frames_fail_their_crc_and_garbage_is_skipped() {
         use crate::drivers::serial::frame::{Decoder, Frame, FrameError, encode};
         let frame = Frame {
@@ -225,11 +263,11 @@ mod tests {
             seq: 3,
             params: vec![1, 2, 3, 4, 5, 6, 7, 8],
         };
-        let mut crc = Injector::new("crc-error-rate=1".parse().unwrap());
+        let mut crc = Injector::new(fixed("crc-error-rate=1".parse().unwrap()));
         let mut d = Decoder::new();
         d.push(&crc.outgoing(encode(&frame).unwrap()));
         assert!(matches!(d.next_frame(), Some(Err(FrameError::BadCrc { .. }))));
-        let mut garbage = Injector::new("garbage-rate=1,seed=2".parse().unwrap());
+        let mut garbage = Injector::new(fixed("garbage-rate=1,seed=2".parse().unwrap()));
         let mut d = Decoder::new();
         let bytes = garbage.outgoing(encode(&frame).unwrap());
         assert!(bytes.len() > encode(&frame).unwrap().len());

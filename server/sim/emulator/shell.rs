@@ -10,7 +10,7 @@ use std::time::Duration;
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite, AsyncWriteExt};
 
 use super::arm::{Action, ArmController, ControllerConfig, Output};
-use super::faults::{FaultPlan, Injector};
+use super::faults::{Injector, PlanSource};
 use crate::drivers::serial::frame::{Decoder, Frame, encode};
 use crate::drivers::serial::messages::ArmState;
 use crate::drivers::{Arm, DriverError, MotionOutcome};
@@ -75,7 +75,7 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
     port: P,
     arm: Arc<dyn Arm>,
     config: ControllerConfig,
-    faults: FaultPlan,
+    faults: PlanSource,
 ) -> std::io::Result<()> {
     let mut port = Some(port);
     let mut faults = Injector::new(faults);
@@ -91,6 +91,7 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
     // At rest the arm's state does not change: STATUS then goes out once a second.
     let mut last_status = tokio::time::Instant::now();
     loop {
+        faults.refresh(now_s());
         if faults.dropped(now_s()) && port.take().is_some() {
             tracing::info!("the emulated arm drops its line (fault injected)");
         }
@@ -125,6 +126,9 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
             }
             _ = tick.tick() => {
                 out = controller.tick(now_s());
+                if out.actions.contains(&Action::Estop) {
+                    tracing::warn!("the emulated arm's watchdog fired: the host fell silent");
+                }
                 if faults.fault_due(now_s()) {
                     let fault = controller.fault(1, "drive 3: overcurrent (injected)");
                     out.frames.extend(fault.frames);

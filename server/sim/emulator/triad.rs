@@ -7,7 +7,7 @@ use std::time::Duration;
 
 use tokio::io::{AsyncRead, AsyncReadExt, AsyncWrite};
 
-use super::faults::{FaultPlan, Injector};
+use super::faults::{Injector, PlanSource};
 use super::shell::send;
 use crate::drivers::RangeTriad;
 use crate::drivers::serial::frame::{Decoder, Frame, id};
@@ -90,7 +90,7 @@ pub async fn serve_triad<P: AsyncRead + AsyncWrite + Unpin>(
     port: P,
     triad: Arc<dyn RangeTriad>,
     identity: Identity,
-    faults: FaultPlan,
+    faults: PlanSource,
 ) -> std::io::Result<()> {
     let start = tokio::time::Instant::now();
     let now_s = || start.elapsed().as_secs_f64();
@@ -102,6 +102,7 @@ pub async fn serve_triad<P: AsyncRead + AsyncWrite + Unpin>(
     let mut tick = tokio::time::interval(TICK);
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     loop {
+        faults.refresh(now_s());
         if faults.dropped(now_s()) {
             tracing::info!("the emulated triad drops its line (fault injected)");
             return Ok(());
