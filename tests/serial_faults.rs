@@ -156,15 +156,16 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
         ("reports a fault", "fault-at-s=0", "fault 1"),
         ("cable pulled", "drop-after-s=0", "EOF"),
     ];
-    let mut target = 0.0;
     for (name, plan, says) in cases {
-        // Back and forth between two poses 60° apart: a 1.4 s sweep of joint 1.
-        target = if target == 0.0 { 60.0 } else { 0.0 };
+        // Back and forth between two poses 60° apart, whichever is farther from where the
+        // last fault stopped the arm: a sweep of joint 1 of at least 30°.
+        let here = sim.physical_joints()[0].to_degrees();
+        let target: f64 = if here < 30.0 { 60.0 } else { 0.0 };
         let id = submit_move(addr, &token, target).await;
         moving(&sim).await;
         let injected = Instant::now();
         let stop = watch_stop(&sim, injected);
-        emulator.set_faults(plan.parse::<FaultPlan>().unwrap());
+        emulator.set_arm_faults(plan.parse::<FaultPlan>().unwrap());
         let job = wait_end(addr, &token, id).await;
         let failed_ms = injected.elapsed().as_secs_f64() * 1e3;
         let stop_ms = stop.await.unwrap();
@@ -172,7 +173,9 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
         let reason = job["reason"].as_str().unwrap().to_string();
         assert!(reason.contains(says), "{name}: the reason names the fault: {reason}");
         assert!(stop_ms < STOP_LIMIT_MS, "{name}: the arm stopped {stop_ms:.0} ms after");
-        eprintln!("{name}: arm stopped {stop_ms:.0} ms after the fault; job failed after {failed_ms:.0} ms: {reason}");
+        let short = (sim.physical_joints()[0] - target.to_radians()).abs().to_degrees();
+        assert!(short > 5.0, "{name}: the fault stopped the sweep ({short:.1}° short of it)");
+        eprintln!("{name}: arm stopped {stop_ms:.0} ms after the fault, {short:.0}° short; job failed after {failed_ms:.0} ms: {reason}");
         // Latched, audited, the server serving and the link shown down (or found again).
         let estop = get(addr, &token, "/api/v1/estop").await;
         assert_eq!(estop["latched"], true, "{name}: {estop}");
@@ -189,7 +192,7 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
             drop(emulator);
             emulator = emulate(&sim, &links, false).await;
         } else {
-            emulator.set_faults(FaultPlan::default());
+            emulator.set_arm_faults(FaultPlan::default());
         }
         let found = Instant::now();
         wait_link(addr, &token, "arm", true).await;

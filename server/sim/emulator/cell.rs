@@ -54,7 +54,8 @@ pub struct EmulatedCell {
     /// nothing else the process does, rendering the camera's images among it, delays it).
     devices: Vec<DeviceThread>,
     tasks: Vec<tokio::task::JoinHandle<()>>,
-    faults: tokio::sync::watch::Sender<FaultPlan>,
+    arm_faults: tokio::sync::watch::Sender<FaultPlan>,
+    triad_faults: tokio::sync::watch::Sender<FaultPlan>,
 }
 
 impl Drop for EmulatedCell {
@@ -183,7 +184,8 @@ impl EmulatedCell {
             },
             devices: Vec::new(),
             tasks: Vec::new(),
-            faults: tokio::sync::watch::channel(options.faults.clone()).0,
+            arm_faults: tokio::sync::watch::channel(options.faults.clone()).0,
+            triad_faults: tokio::sync::watch::channel(options.faults.clone()).0,
         };
         let stable = |name: &str, path: &Path| -> std::io::Result<PathBuf> {
             match &options.link_dir {
@@ -197,7 +199,7 @@ impl EmulatedCell {
                 limits: hardware.arm.limits(),
                 watchdog_s: 0.1,
             };
-            let (arm, faults): (_, PlanSource) = (hardware.arm.clone(), cell.faults.subscribe());
+            let (arm, faults): (_, PlanSource) = (hardware.arm.clone(), cell.arm_faults.subscribe());
             let (path, device) = spawn_device("arm", move |master| {
                 serve_arm(master, arm, config, faults)
             })?;
@@ -206,7 +208,7 @@ impl EmulatedCell {
         }
         if options.triad {
             let (triad, faults): (_, PlanSource) =
-                (hardware.triad.clone(), cell.faults.subscribe());
+                (hardware.triad.clone(), cell.triad_faults.subscribe());
             let who = identity("emulated range-sensor box");
             let (path, device) = spawn_device("triad", move |master| {
                 serve_triad(master, triad, who, faults)
@@ -235,7 +237,13 @@ impl EmulatedCell {
 
     /// Gives every serial device a new fault plan, its times counting from now (tests, demos).
     pub fn set_faults(&self, plan: FaultPlan) {
-        self.faults.send_replace(plan);
+        self.arm_faults.send_replace(plan.clone());
+        self.triad_faults.send_replace(plan);
+    }
+
+    /// A new fault plan for the arm controller alone.
+    pub fn set_arm_faults(&self, plan: FaultPlan) {
+        self.arm_faults.send_replace(plan);
     }
 
     /// Stops every device: the lines close.

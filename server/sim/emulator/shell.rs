@@ -163,6 +163,7 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
             }
         }
         for action in out.actions.drain(..) {
+            tracing::debug!(?action, "the emulated arm controller acts");
             match action {
                 Action::Follow { motion, trajectory } => {
                     let follower = arm.clone();
