@@ -386,3 +386,176 @@ async fn a_lost_answer_to_a_query_is_asked_again() {
     assert_eq!(identifies.len(), 2, "{identifies:?}");
     assert_ne!(identifies[0], identifies[1], "a new sequence number");
 }
+
+/// A stub controller on a pty: answers IDENTIFY, READ_LIMITS and READ_STATE, ACKs the rest
+/// after `ack_delay` (a slow controller, so that commands queue behind one another), and logs
+/// every frame with when it was read (its reader never waits on its answers).
+async fn stub(
+    device: SerialStream,
+    ack_delay: Duration,
+    log: Arc<std::sync::Mutex<Vec<(std::time::Instant, u8)>>>,
+) {
+    use tubedock::drivers::serial::messages::kind;
+    let (mut rx, mut tx) = tokio::io::split(device);
+    let (frames, mut to_answer) = tokio::sync::mpsc::unbounded_channel::<Frame>();
+    let answerer = tokio::spawn(async move {
+        while let Some(f) = to_answer.recv().await {
+            let answer = match f.kind {
+                kind::IDENTIFY => ArmMessage::Identity(Identity {
+                    vendor: "test".into(),
+                    model: "slow".into(),
+                    firmware: "0".into(),
+                    protocol: PROTOCOL_VERSION,
+                }),
+                kind::READ_LIMITS => ArmMessage::Limits {
+                    speed: [1.0; 6],
+                    accel: [2.0; 6],
+                },
+                kind::READ_STATE => ArmMessage::State(ArmState {
+                    t_s: 0.0,
+                    joints: [0.0; 6],
+                    moving: false,
+                    latched: false,
+                }),
+                other => {
+                    if other != kind::HEARTBEAT && other != kind::ESTOP {
+                        tokio::time::sleep(ack_delay).await;
+                    }
+                    ArmMessage::Ack { of: other }
+                }
+            };
+            if tx.write_all(&encode(&answer.frame(f.seq)).unwrap()).await.is_err() {
+                return;
+            }
+        }
+    });
+    let mut d = Decoder::new();
+    let mut buf = [0u8; 4096];
+    loop {
+        let n = match rx.read(&mut buf).await {
+            Ok(n) if n > 0 => n,
+            _ => break,
+        };
+        d.push(&buf[..n]);
+        while let Some(Ok(f)) = d.next_frame() {
+            log.lock().unwrap().push((std::time::Instant::now(), f.kind));
+            let _ = frames.send(f);
+        }
+    }
+    answerer.abort();
+}
+
+/// The e-stop overtakes a motion being queued: the driver sends it ahead of the segments
+/// still to go, so the controller reads ESTOP before them (and a controller latches and
+/// refuses their MOVE_START). Measured: stop() to the ESTOP frame read at the device.
+#[tokio::test]
+async fn an_estop_overtakes_a_queued_motion_on_the_wire() {
+    use tubedock::drivers::serial::messages::kind;
+    let (device, slave) = SerialStream::pair().unwrap();
+    let path = slave.name().unwrap();
+    let log = Arc::new(std::sync::Mutex::new(Vec::new()));
+    let device_task = tokio::spawn(stub(device, Duration::from_millis(8), log.clone()));
+    let port = tokio_serial::new(&path, 1_000_000).open_native_async().unwrap();
+    let driver = Arc::new(SerialArm::connect(port).await.unwrap());
+    // 60 segments: MOVE_BEGIN and four MOVE_SEGMENTS frames, each waiting 8 ms for its ACK.
+    let waypoints: Vec<[f64; 6]> = (0..=60).map(|i| [i as f64 * 0.01, 0.0, 0.0, 0.0, 0.0, 0.0]).collect();
+    let t = TimedTrajectory::new(&waypoints, &[1.0; 6], &[2.0; 6]).unwrap();
+    let d = driver.clone();
+    let motion = tokio::spawn(async move { d.follow(t).await });
+    // Once MOVE_BEGIN is at the device, the e-stop.
+    let begun = loop {
+        if log.lock().unwrap().iter().any(|(_, k)| *k == kind::MOVE_BEGIN) {
+            break std::time::Instant::now();
+        }
+        tokio::time::sleep(Duration::from_micros(200)).await;
+    };
+    let pressed = std::time::Instant::now();
+    driver.stop();
+    let ended = tokio::time::timeout(Duration::from_secs(2), motion).await;
+    let refused = ended.expect("the motion ended").unwrap().unwrap_err().to_string();
+    assert!(refused.contains("not started"), "{refused}");
+    let log = log.lock().unwrap().clone();
+    let estop = log.iter().position(|(_, k)| *k == kind::ESTOP).expect("ESTOP reached the device");
+    let on_wire_ms = (log[estop].0 - pressed).as_secs_f64() * 1e3;
+    let segments_after = log[estop..].iter().filter(|(_, k)| *k == kind::MOVE_SEGMENTS).count();
+    let segments_before = log[..estop].iter().filter(|(_, k)| *k == kind::MOVE_SEGMENTS).count();
+    eprintln!(
+        "e-stop: stop() to the ESTOP frame read at the device {on_wire_ms:.2} ms; {segments_before} segment frames before it, {segments_after} after (of 4); MOVE_BEGIN seen {:.1} ms before the press",
+        (pressed - begun).as_secs_f64() * 1e3
+    );
+    assert!(segments_before < 4, "the e-stop went out before the motion was all queued: {log:?}");
+    assert!(
+        !log.iter().any(|(_, k)| *k == kind::MOVE_START),
+        "the motion was never started: {log:?}"
+    );
+    assert!(segments_after <= 1, "at most the frame in flight went after it: {log:?}");
+    assert!(on_wire_ms < 20.0, "{on_wire_ms:.2} ms");
+    drop(driver);
+    device_task.abort();
+    drop(slave);
+}
+
+/// A controller that answers two commands in swapped order: the line fails at once with that
+/// reason (an answer cannot be trusted to be the one it seems), and the link is down.
+#[tokio::test]
+async fn answers_out_of_order_fail_the_line() {
+    use tubedock::drivers::serial::messages::kind;
+    let (host, mut device) = tokio::io::duplex(1 << 16);
+    let device_task = tokio::spawn(async move {
+        let mut d = Decoder::new();
+        let mut buf = [0u8; 1024];
+        let mut held: Option<Frame> = None;
+        loop {
+            let n = match device.read(&mut buf).await {
+                Ok(n) if n > 0 => n,
+                _ => return,
+            };
+            d.push(&buf[..n]);
+            while let Some(Ok(f)) = d.next_frame() {
+                let answer = match f.kind {
+                    kind::IDENTIFY => ArmMessage::Identity(Identity {
+                        vendor: "test".into(),
+                        model: "swapper".into(),
+                        firmware: "0".into(),
+                        protocol: PROTOCOL_VERSION,
+                    }),
+                    kind::READ_LIMITS => ArmMessage::Limits { speed: [1.0; 6], accel: [2.0; 6] },
+                    kind::READ_STATE => ArmMessage::State(ArmState {
+                        t_s: 0.0,
+                        joints: [0.0; 6],
+                        moving: false,
+                        latched: false,
+                    }),
+                    other => ArmMessage::Ack { of: other },
+                };
+                let frame = answer.frame(f.seq);
+                // The first heartbeat's answer is held back and sent after the next one's.
+                if f.kind == kind::HEARTBEAT && held.is_none() {
+                    held = Some(frame);
+                    continue;
+                }
+                let mut bytes = encode(&frame).unwrap();
+                if let Some(h) = held.take_if(|_| f.kind == kind::HEARTBEAT) {
+                    bytes.extend(encode(&h).unwrap());
+                }
+                if device.write_all(&bytes).await.is_err() {
+                    return;
+                }
+            }
+        }
+    });
+    let driver = SerialArm::connect(host).await.unwrap();
+    let mut why = None;
+    for _ in 0..100 {
+        why = driver.link_down();
+        if why.is_some() {
+            break;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    let why = why.expect("the line failed");
+    assert!(why.contains("after a command sent later"), "{why}");
+    assert_eq!(driver.status().errors.get("out_of_order"), Some(&1));
+    drop(driver);
+    let _ = device_task.await;
+}

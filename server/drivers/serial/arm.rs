@@ -177,6 +177,8 @@ pub struct SerialArm {
     inner: Arc<Inner>,
     line: Arc<Line>,
     motion: AtomicU16,
+    /// How many stops were asked (a motion being sent watches it).
+    stops: std::sync::atomic::AtomicU64,
 }
 
 impl Drop for SerialArm {
@@ -211,6 +213,7 @@ impl SerialArm {
             inner,
             line,
             motion: AtomicU16::new(1),
+            stops: std::sync::atomic::AtomicU64::new(0),
         }
     }
 
@@ -266,6 +269,18 @@ impl SerialArm {
         let (start, segments) = segments_of(&t);
         let (w, done) = oneshot::channel();
         lock(&self.inner.motions).insert(motion, w);
+        // A stop while the motion is still being sent ends the sending: nothing more of it
+        // goes out (the controller, latched, would refuse it too).
+        let stops = self.stops.load(Ordering::SeqCst);
+        let not_stopped = |what: &str| {
+            if self.stops.load(Ordering::SeqCst) == stops {
+                Ok(())
+            } else {
+                Err(DriverError::Refused(format!(
+                    "stopped (e-stop) before {what}: the motion was not started"
+                )))
+            }
+        };
         let sent = async {
             self.command(
                 ArmCommand::MoveBegin {
@@ -277,6 +292,7 @@ impl SerialArm {
             )
             .await?;
             for (i, chunk) in segments.chunks(MAX_SEGMENTS_PER_FRAME).enumerate() {
+                not_stopped("MOVE_SEGMENTS")?;
                 self.command(
                     ArmCommand::MoveSegments {
                         motion,
@@ -287,6 +303,7 @@ impl SerialArm {
                 )
                 .await?;
             }
+            not_stopped("MOVE_START")?;
             self.command(ArmCommand::MoveStart { motion }, "MOVE_START")
                 .await
         };
@@ -348,6 +365,7 @@ impl Arm for SerialArm {
     }
 
     fn stop(&self) {
+        self.stops.fetch_add(1, Ordering::SeqCst);
         if let Ok(f) = ArmCommand::Estop.frame(0) {
             self.line.send_urgent(f);
         }
