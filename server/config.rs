@@ -364,9 +364,7 @@ pub enum ConfigError {
     Webhook(#[from] crate::push::webhooks::WebhookError),
     #[error("invalid hardware {value:?} (from {origin}): expected sim or serial")]
     HardwareKind { value: String, origin: &'static str },
-    #[error(
-        "serial hardware needs {key} (--{flag}, TUBEDOCK_{env}, or {key} in [hardware])"
-    )]
+    #[error("serial hardware needs {key} (--{flag}, TUBEDOCK_{env}, or {key} in [hardware])")]
     HardwareMissing {
         key: &'static str,
         flag: &'static str,
@@ -701,7 +699,12 @@ fn resolve_hardware(args: &ServeArgs, file: &HardwareTable) -> Result<HardwareCo
     match kind.as_str() {
         "sim" => return Ok(HardwareConfig::Sim),
         "serial" => {}
-        _ => return Err(ConfigError::HardwareKind { value: kind, origin }),
+        _ => {
+            return Err(ConfigError::HardwareKind {
+                value: kind,
+                origin,
+            });
+        }
     }
     let missing = |key, flag, env| ConfigError::HardwareMissing { key, flag, env };
     let arm_port = args
@@ -773,9 +776,16 @@ mod tests {
         let HardwareConfig::Serial(h) = resolve_hardware(&args, &file.hardware).unwrap() else {
             panic!("serial")
         };
-        assert_eq!(h.arm_port, PathBuf::from("/dev/serial/by-id/arm"), "the flag wins");
+        assert_eq!(
+            h.arm_port,
+            PathBuf::from("/dev/serial/by-id/arm"),
+            "the flag wins"
+        );
         assert_eq!(h.triad_port, PathBuf::from("/dev/ttyUSB1"));
-        assert_eq!((h.arm_baud, h.triad_baud), (DEFAULT_ARM_BAUD, DEFAULT_TRIAD_BAUD));
+        assert_eq!(
+            (h.arm_baud, h.triad_baud),
+            (DEFAULT_ARM_BAUD, DEFAULT_TRIAD_BAUD)
+        );
         let no_camera = ServeArgs {
             hardware: Some("serial".into()),
             arm_port: Some("a".into()),
@@ -800,7 +810,10 @@ mod tests {
         };
         let e = resolve_hardware(&slow, &table).unwrap_err();
         assert!(e.to_string().contains("invalid baud 9"), "{e}");
-        assert!(ConfigFile::parse("[hardware]\nport = 1\n").is_err(), "unknown keys refused");
+        assert!(
+            ConfigFile::parse("[hardware]\nport = 1\n").is_err(),
+            "unknown keys refused"
+        );
     }
 
     #[test]

@@ -451,8 +451,7 @@ async fn start_live(
     );
     let reconciler = runtime.journal.spawn_reconciler(store.clone());
     let runner = runtime.spawn_job_runner(store.clone());
-    let faults =
-        crate::docking::devices::spawn_fault_watcher(runtime.clone(), audit_queue.clone());
+    let faults = crate::docking::devices::spawn_fault_watcher(runtime.clone(), audit_queue.clone());
     background.recorder = Some((recorder_stop, recorder));
     background
         .tasks

@@ -35,7 +35,8 @@ async fn run_job(addr: std::net::SocketAddr, token: &str, body: &str) -> Value {
     // 300 s at most: a hang guard (debug builds render slowly).
     for _ in 0..3000 {
         let job = get(addr, token, &format!("/api/v1/jobs/{id}")).await;
-        if !["queued", "running", "waiting_for_operator"].contains(&job["state"].as_str().unwrap()) {
+        if !["queued", "running", "waiting_for_operator"].contains(&job["state"].as_str().unwrap())
+        {
             return job;
         }
         tokio::time::sleep(Duration::from_millis(100)).await;
@@ -48,7 +49,16 @@ async fn calibrate_and_autodock_succeed_over_the_wire_against_emulate_cell() {
     let dir = tempfile::tempdir().unwrap();
     let links = dir.path().join("dev");
     let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_tubedock"))
-        .args(["emulate", "cell", "--pty", "--seed", "3", "--sim-speed", "50", "--link"])
+        .args([
+            "emulate",
+            "cell",
+            "--pty",
+            "--seed",
+            "3",
+            "--sim-speed",
+            "50",
+            "--link",
+        ])
         .arg(&links)
         .stdout(std::process::Stdio::piped())
         .stderr(std::process::Stdio::null())
@@ -57,11 +67,17 @@ async fn calibrate_and_autodock_succeed_over_the_wire_against_emulate_cell() {
     let stdout = child.stdout.take().unwrap();
     let child = Child(child);
     let mut first = String::new();
-    std::io::BufReader::new(stdout).read_line(&mut first).unwrap();
+    std::io::BufReader::new(stdout)
+        .read_line(&mut first)
+        .unwrap();
     let announced: Value = serde_json::from_str(&first).unwrap_or_else(|e| panic!("{e}: {first}"));
     // The stable names, links to the current ptys.
     for device in ["arm", "triad"] {
-        assert_eq!(announced[device], links.join(device).to_str().unwrap(), "{announced}");
+        assert_eq!(
+            announced[device],
+            links.join(device).to_str().unwrap(),
+            "{announced}"
+        );
         let target = std::fs::read_link(links.join(device)).unwrap();
         assert!(target.starts_with("/dev/pts/"), "{}", target.display());
     }
@@ -93,11 +109,20 @@ async fn calibrate_and_autodock_succeed_over_the_wire_against_emulate_cell() {
     }
     assert_eq!(health["status"], "ok", "{health}");
     assert_eq!(health["hardware"], "serial");
-    let cal = run_job(addr, &token, r#"{"kind":"calibrate","params":{"auto_accept":true}}"#).await;
+    let cal = run_job(
+        addr,
+        &token,
+        r#"{"kind":"calibrate","params":{"auto_accept":true}}"#,
+    )
+    .await;
     assert_eq!(cal["state"], "succeeded", "{cal}");
     let dock = run_job(addr, &token, r#"{"kind":"autodock"}"#).await;
     assert_eq!(dock["state"], "succeeded", "{dock}");
-    assert_eq!(dock["result"]["stats"]["images"].as_u64().map(|n| n > 0), Some(true), "{dock}");
+    assert_eq!(
+        dock["result"]["stats"]["images"].as_u64().map(|n| n > 0),
+        Some(true),
+        "{dock}"
+    );
     // Every byte crossed cleanly.
     let health = get(addr, &token, "/api/v1/health").await;
     for device in ["arm", "triad", "camera"] {
@@ -115,8 +140,14 @@ async fn calibrate_and_autodock_succeed_over_the_wire_against_emulate_cell() {
 fn bad_emulate_options_are_refused_with_one_line() {
     for (args, says) in [
         (&["emulate", "arm"][..], "pass --pty"),
-        (&["emulate", "cell", "--pty", "--fault", "garbage-rate=7"][..], "between 0 and 1"),
-        (&["emulate", "triad", "--pty", "--sim-speed", "0"][..], "--sim-speed"),
+        (
+            &["emulate", "cell", "--pty", "--fault", "garbage-rate=7"][..],
+            "between 0 and 1",
+        ),
+        (
+            &["emulate", "triad", "--pty", "--sim-speed", "0"][..],
+            "--sim-speed",
+        ),
     ] {
         let out = std::process::Command::new(env!("CARGO_BIN_EXE_tubedock"))
             .args(args)

@@ -183,7 +183,12 @@ async fn emulated(sim: &Arc<SimCell>) -> (SerialArm, tokio::task::JoinHandle<std
         limits: arm.limits(),
         watchdog_s: 0.1,
     };
-    let emulator = tokio::spawn(serve_arm(device, arm, config, tubedock::sim::emulator::faults::fixed(Default::default())));
+    let emulator = tokio::spawn(serve_arm(
+        device,
+        arm,
+        config,
+        tubedock::sim::emulator::faults::fixed(Default::default()),
+    ));
     let port = tokio_serial::new(&path, 1_000_000)
         .open_native_async()
         .unwrap();
@@ -327,7 +332,10 @@ async fn a_pulled_cable_fails_the_motion_and_marks_the_link_down() {
     );
     let why = driver.link_down().expect("the link is down");
     assert!(why.contains("EOF") || why.contains("failed"), "{why}");
-    assert!(err.to_string().contains(&why), "the motion fails with the line's reason: {err}");
+    assert!(
+        err.to_string().contains(&why),
+        "the motion fails with the line's reason: {err}"
+    );
 }
 
 /// A device that never answers the first IDENTIFY: the driver asks again with a new sequence
@@ -424,7 +432,11 @@ async fn stub(
                     ArmMessage::Ack { of: other }
                 }
             };
-            if tx.write_all(&encode(&answer.frame(f.seq)).unwrap()).await.is_err() {
+            if tx
+                .write_all(&encode(&answer.frame(f.seq)).unwrap())
+                .await
+                .is_err()
+            {
                 return;
             }
         }
@@ -438,7 +450,9 @@ async fn stub(
         };
         d.push(&buf[..n]);
         while let Some(Ok(f)) = d.next_frame() {
-            log.lock().unwrap().push((std::time::Instant::now(), f.kind));
+            log.lock()
+                .unwrap()
+                .push((std::time::Instant::now(), f.kind));
             let _ = frames.send(f);
         }
     }
@@ -455,16 +469,25 @@ async fn an_estop_overtakes_a_queued_motion_on_the_wire() {
     let path = slave.name().unwrap();
     let log = Arc::new(std::sync::Mutex::new(Vec::new()));
     let device_task = tokio::spawn(stub(device, Duration::from_millis(8), log.clone()));
-    let port = tokio_serial::new(&path, 1_000_000).open_native_async().unwrap();
+    let port = tokio_serial::new(&path, 1_000_000)
+        .open_native_async()
+        .unwrap();
     let driver = Arc::new(SerialArm::connect(port).await.unwrap());
     // 60 segments: MOVE_BEGIN and four MOVE_SEGMENTS frames, each waiting 8 ms for its ACK.
-    let waypoints: Vec<[f64; 6]> = (0..=60).map(|i| [i as f64 * 0.01, 0.0, 0.0, 0.0, 0.0, 0.0]).collect();
+    let waypoints: Vec<[f64; 6]> = (0..=60)
+        .map(|i| [i as f64 * 0.01, 0.0, 0.0, 0.0, 0.0, 0.0])
+        .collect();
     let t = TimedTrajectory::new(&waypoints, &[1.0; 6], &[2.0; 6]).unwrap();
     let d = driver.clone();
     let motion = tokio::spawn(async move { d.follow(t).await });
     // Once MOVE_BEGIN is at the device, the e-stop.
     let begun = loop {
-        if log.lock().unwrap().iter().any(|(_, k)| *k == kind::MOVE_BEGIN) {
+        if log
+            .lock()
+            .unwrap()
+            .iter()
+            .any(|(_, k)| *k == kind::MOVE_BEGIN)
+        {
             break std::time::Instant::now();
         }
         tokio::time::sleep(Duration::from_micros(200)).await;
@@ -472,23 +495,42 @@ async fn an_estop_overtakes_a_queued_motion_on_the_wire() {
     let pressed = std::time::Instant::now();
     driver.stop();
     let ended = tokio::time::timeout(Duration::from_secs(2), motion).await;
-    let refused = ended.expect("the motion ended").unwrap().unwrap_err().to_string();
+    let refused = ended
+        .expect("the motion ended")
+        .unwrap()
+        .unwrap_err()
+        .to_string();
     assert!(refused.contains("not started"), "{refused}");
     let log = log.lock().unwrap().clone();
-    let estop = log.iter().position(|(_, k)| *k == kind::ESTOP).expect("ESTOP reached the device");
+    let estop = log
+        .iter()
+        .position(|(_, k)| *k == kind::ESTOP)
+        .expect("ESTOP reached the device");
     let on_wire_ms = (log[estop].0 - pressed).as_secs_f64() * 1e3;
-    let segments_after = log[estop..].iter().filter(|(_, k)| *k == kind::MOVE_SEGMENTS).count();
-    let segments_before = log[..estop].iter().filter(|(_, k)| *k == kind::MOVE_SEGMENTS).count();
+    let segments_after = log[estop..]
+        .iter()
+        .filter(|(_, k)| *k == kind::MOVE_SEGMENTS)
+        .count();
+    let segments_before = log[..estop]
+        .iter()
+        .filter(|(_, k)| *k == kind::MOVE_SEGMENTS)
+        .count();
     eprintln!(
         "e-stop: stop() to the ESTOP frame read at the device {on_wire_ms:.2} ms; {segments_before} segment frames before it, {segments_after} after (of 4); MOVE_BEGIN seen {:.1} ms before the press",
         (pressed - begun).as_secs_f64() * 1e3
     );
-    assert!(segments_before < 4, "the e-stop went out before the motion was all queued: {log:?}");
+    assert!(
+        segments_before < 4,
+        "the e-stop went out before the motion was all queued: {log:?}"
+    );
     assert!(
         !log.iter().any(|(_, k)| *k == kind::MOVE_START),
         "the motion was never started: {log:?}"
     );
-    assert!(segments_after <= 1, "at most the frame in flight went after it: {log:?}");
+    assert!(
+        segments_after <= 1,
+        "at most the frame in flight went after it: {log:?}"
+    );
     assert!(on_wire_ms < 20.0, "{on_wire_ms:.2} ms");
     drop(driver);
     device_task.abort();
@@ -519,7 +561,10 @@ async fn answers_out_of_order_fail_the_line() {
                         firmware: "0".into(),
                         protocol: PROTOCOL_VERSION,
                     }),
-                    kind::READ_LIMITS => ArmMessage::Limits { speed: [1.0; 6], accel: [2.0; 6] },
+                    kind::READ_LIMITS => ArmMessage::Limits {
+                        speed: [1.0; 6],
+                        accel: [2.0; 6],
+                    },
                     kind::READ_STATE => ArmMessage::State(ArmState {
                         t_s: 0.0,
                         joints: [0.0; 6],

@@ -55,7 +55,10 @@ async fn wait_link(addr: std::net::SocketAddr, token: &str, device: &str, up: bo
         }
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    panic!("the {device}'s link did not go {want} in 10 s: {}", h["devices"]);
+    panic!(
+        "the {device}'s link did not go {want} in 10 s: {}",
+        h["devices"]
+    );
 }
 
 async fn wait_end(addr: std::net::SocketAddr, token: &str, id: i64) -> Value {
@@ -152,7 +155,11 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
     let cases: [(&str, &str, &str); 5] = [
         ("bad CRC", "crc-error-rate=1", "bad frame"),
         ("garbage", "garbage-rate=1", "not frames"),
-        ("stops answering", "stall-ms=1500,stall-at-s=0", "sent nothing"),
+        (
+            "stops answering",
+            "stall-ms=1500,stall-at-s=0",
+            "sent nothing",
+        ),
         ("reports a fault", "fault-at-s=0", "fault 1"),
         ("cable pulled", "drop-after-s=0", "EOF"),
     ];
@@ -171,16 +178,33 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
         let stop_ms = stop.await.unwrap();
         assert_eq!(job["state"], "failed", "{name}: {job}");
         let reason = job["reason"].as_str().unwrap().to_string();
-        assert!(reason.contains(says), "{name}: the reason names the fault: {reason}");
-        assert!(stop_ms < STOP_LIMIT_MS, "{name}: the arm stopped {stop_ms:.0} ms after");
-        let short = (sim.physical_joints()[0] - target.to_radians()).abs().to_degrees();
-        assert!(short > 5.0, "{name}: the fault stopped the sweep ({short:.1}° short of it)");
-        eprintln!("{name}: arm stopped {stop_ms:.0} ms after the fault, {short:.0}° short; job failed after {failed_ms:.0} ms: {reason}");
+        assert!(
+            reason.contains(says),
+            "{name}: the reason names the fault: {reason}"
+        );
+        assert!(
+            stop_ms < STOP_LIMIT_MS,
+            "{name}: the arm stopped {stop_ms:.0} ms after"
+        );
+        let short = (sim.physical_joints()[0] - target.to_radians())
+            .abs()
+            .to_degrees();
+        assert!(
+            short > 5.0,
+            "{name}: the fault stopped the sweep ({short:.1}° short of it)"
+        );
+        eprintln!(
+            "{name}: arm stopped {stop_ms:.0} ms after the fault, {short:.0}° short; job failed after {failed_ms:.0} ms: {reason}"
+        );
         // Latched, audited, the server serving and the link shown down (or found again).
         let estop = get(addr, &token, "/api/v1/estop").await;
         assert_eq!(estop["latched"], true, "{name}: {estop}");
         let audit = get(addr, &token, "/api/v1/audit?action=device.fault").await;
-        let rows = audit["items"].as_array().or(audit["entries"].as_array()).unwrap().clone();
+        let rows = audit["items"]
+            .as_array()
+            .or(audit["entries"].as_array())
+            .unwrap()
+            .clone();
         assert!(
             rows.iter().any(|r| r["details"]["running_job"] == id),
             "{name}: device.fault audited with the job: {audit}"
@@ -197,7 +221,10 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
         let found = Instant::now();
         wait_link(addr, &token, "arm", true).await;
         wait_link(addr, &token, "triad", true).await;
-        eprintln!("{name}: link up again {:.0} ms after the device was well", found.elapsed().as_secs_f64() * 1e3);
+        eprintln!(
+            "{name}: link up again {:.0} ms after the device was well",
+            found.elapsed().as_secs_f64() * 1e3
+        );
         // Nothing resumed by itself: the arm is where it stopped until a new job moves it.
         let (status, body) = common::http_auth(addr, "DELETE", "/api/v1/estop", None, &token).await;
         assert_eq!(status, 200, "{body}");

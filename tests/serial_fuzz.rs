@@ -22,7 +22,9 @@ use tubedock::engine::planning::trajectory::TimedTrajectory;
 /// A frame of a random kind (the arm's replies and unsolicited messages, and others) with
 /// random params, its CRC good.
 fn random_frame(rng: &mut ChaCha8Rng, host_motions: &[u16]) -> Frame {
-    let kinds = [0x80, 0x81, 0x82, 0x83, 0x8F, 0xA0, 0xA1, 0xA2, 0xA3, 0x84, 0x55, 0xFF];
+    let kinds = [
+        0x80, 0x81, 0x82, 0x83, 0x8F, 0xA0, 0xA1, 0xA2, 0xA3, 0x84, 0x55, 0xFF,
+    ];
     let kind = kinds[rng.random::<u32>() as usize % kinds.len()];
     let n = rng.random::<u32>() as usize % 120;
     let mut params: Vec<u8> = (0..n).map(|_| rng.random()).collect();
@@ -42,7 +44,11 @@ fn random_frame(rng: &mut ChaCha8Rng, host_motions: &[u16]) -> Frame {
         .params;
     }
     Frame {
-        id: if rng.random::<f64>() < 0.95 { id::ARM } else { rng.random() },
+        id: if rng.random::<f64>() < 0.95 {
+            id::ARM
+        } else {
+            rng.random()
+        },
         kind,
         seq: rng.random(),
         params,
@@ -50,8 +56,7 @@ fn random_frame(rng: &mut ChaCha8Rng, host_motions: &[u16]) -> Frame {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn a_driver_fed_random_bytes_for_a_minute_never_panics_nor_reports_a_motion_it_did_not_get()
-{
+async fn a_driver_fed_random_bytes_for_a_minute_never_panics_nor_reports_a_motion_it_did_not_get() {
     let seconds: f64 = std::env::var("TUBEDOCK_FUZZ_S")
         .ok()
         .and_then(|s| s.parse().ok())
@@ -120,7 +125,9 @@ async fn a_driver_fed_random_bytes_for_a_minute_never_panics_nor_reports_a_motio
             }
             let host = seen.lock().unwrap().clone();
             let bytes: Vec<u8> = match rng.random::<u32>() % 4 {
-                0 => (0..rng.random::<u32>() % 64).map(|_| rng.random()).collect(),
+                0 => (0..rng.random::<u32>() % 64)
+                    .map(|_| rng.random())
+                    .collect(),
                 1 => {
                     let mut b = encode(&random_frame(&mut rng, &host)).unwrap();
                     let i = rng.random::<u32>() as usize % b.len();
@@ -174,5 +181,8 @@ async fn a_driver_fed_random_bytes_for_a_minute_never_panics_nor_reports_a_motio
     );
     let begun = motions.lock().unwrap().len();
     eprintln!("fuzz: {begun} motions reached the device as MOVE_BEGIN");
-    assert!(begun > 0, "the noise let some motions begin, so their ends were fuzzed too");
+    assert!(
+        begun > 0,
+        "the noise let some motions begin, so their ends were fuzzed too"
+    );
 }

@@ -106,17 +106,19 @@ pub fn trial(args: TrialArgs) -> anyhow::Result<()> {
             );
         }
     };
+    let hardware = match args.hardware {
+        Hardware::Direct => eval::trial::TrialHardware::Direct,
+        Hardware::Sim => eval::trial::TrialHardware::Sim,
+        Hardware::Emulated => eval::trial::TrialHardware::Emulated,
+    };
     let report = eval::trial::bench_trial(
         &cell,
         args.runs,
         args.seed,
         args.bow_deg,
         threads,
-        match args.hardware {
-            Hardware::Direct => eval::driven::TrialHardware::Direct,
-            Hardware::Sim => eval::driven::TrialHardware::Sim,
-            Hardware::Emulated => eval::driven::TrialHardware::Emulated,
-        },
+        hardware,
+        &eval::driven::runner(hardware),
         &progress,
     )
     .map_err(flat)?;

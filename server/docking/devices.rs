@@ -13,14 +13,20 @@ use crate::store::audit::{Actor, AuditEntry};
 use crate::store::audit_queue::AuditQueue;
 
 /// Watches the hardware's fault channel until the runtime's hardware is gone.
-pub fn spawn_fault_watcher(runtime: Arc<Runtime>, audit: AuditQueue) -> tokio::task::JoinHandle<()> {
+pub fn spawn_fault_watcher(
+    runtime: Arc<Runtime>,
+    audit: AuditQueue,
+) -> tokio::task::JoinHandle<()> {
     let mut faults = runtime.hardware.faults.subscribe();
     tokio::spawn(async move {
         loop {
             let fault = match faults.recv().await {
                 Ok(f) => f,
                 Err(RecvError::Lagged(n)) => {
-                    tracing::error!(missed = n, "device faults came faster than they were handled");
+                    tracing::error!(
+                        missed = n,
+                        "device faults came faster than they were handled"
+                    );
                     continue;
                 }
                 Err(RecvError::Closed) => return,

@@ -1,6 +1,7 @@
 //! Hardware drivers: the traits the docking procedures talk to, and their implementations —
-//! the simulator ([`sim`]) now, serial devices later (their wire, framing and messages, is
-//! [`serial`]). Nothing above this module knows which it talks to.
+//! the simulator ([`sim`]), the serial devices ([`serial`]: the arm controller and the
+//! range-sensor box) and the network camera ([`http_camera`]). Nothing above this module knows
+//! which it talks to; each reports its link ([`DeviceStatus`]) and its faults ([`DeviceFault`]).
 //!
 //! Units: joints in radians, ranges in metres, time in seconds of the hardware's clock (for the
 //! simulator, simulated time).

@@ -13,8 +13,8 @@ use rand_chacha::ChaCha8Rng;
 use tokio::sync::watch;
 
 use super::{
-    Arm, BoxFuture, Camera, DeviceStatus, DriverError, GrayImage, Hardware, JointState, MotionOutcome,
-    RangeTriad, TriadRaw,
+    Arm, BoxFuture, Camera, DeviceStatus, DriverError, GrayImage, Hardware, JointState,
+    MotionOutcome, RangeTriad, TriadRaw,
 };
 use crate::engine::kinematics::Joints;
 use crate::engine::planning::trajectory::TimedTrajectory;

@@ -4,7 +4,7 @@
 import './style.css';
 import { Viewer, type ViewName } from './viewer';
 import { Link, type Snapshot } from './stream';
-import { getToken, initToken } from './api';
+import { api, getToken, initToken } from './api';
 import { byId } from './dom';
 import { ReplayMode } from './replay-mode';
 import { Access } from './panels/access';
@@ -23,7 +23,7 @@ import { SensorsPanel } from './panels/sensors';
 import { SignInPanel } from './panels/signin';
 import { TrajectoryPanel } from './panels/trajectory';
 import { ViewControls } from './panels/view-controls';
-import type { StreamMessage } from './types';
+import type { Health, StreamMessage } from './types';
 
 initToken();
 const canvas = byId<HTMLCanvasElement>('view');
@@ -99,6 +99,16 @@ function applySnapshot(s: Snapshot): void {
   refreshCellState();
   ready = true;
 }
+
+// Each device's link, from the server's health every 2 s (a live cell's: a replay has none).
+async function pollDevices(): Promise<void> {
+  if (!access.replay) {
+    const r = await api<Health>('GET', '/api/v1/health');
+    if (r.ok && r.data?.devices) sensors.showDevices(r.data.devices);
+  }
+  setTimeout(() => void pollDevices(), 2000);
+}
+void pollDevices();
 
 function onMessage(m: StreamMessage): void {
   switch (m.type) {

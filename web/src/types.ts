@@ -450,7 +450,24 @@ export interface Health {
   db: string;
   /** `sim` or `serial`; `replay` under `tubedock replay`. */
   hardware: 'sim' | 'serial' | 'replay';
+  /** Each device's link (`server/protocol`'s `Devices`). */
+  devices: Devices;
   uptime_s: number;
+}
+
+/** One device's link state and error counters. */
+export interface DeviceStatus {
+  link: 'up' | 'down';
+  /** Why the link is down (absent while up). */
+  why?: string;
+  last_frame_age_ms?: number;
+  errors: Record<string, number>;
+}
+
+export interface Devices {
+  arm: DeviceStatus;
+  triad: DeviceStatus;
+  camera: DeviceStatus;
 }
 
 // ---------------------------------------------------------------- checked against the server's types

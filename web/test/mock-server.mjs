@@ -39,6 +39,12 @@ export function startMock({ port = 0, stream = true, truth = false, jobs = [] } 
   const state = {
     joints: [...scene.arm.joints_rad], auth: [], firstMessages: [], jobs: [...jobs], answers: [], estops: 0,
     estop: { latched: false, by: null }, lease: null,
+    // As GET /api/v1/health reports them (a test may change them).
+    devices: {
+      arm: { link: 'up', last_frame_age_ms: 12, errors: {} },
+      triad: { link: 'up', last_frame_age_ms: 140, errors: {} },
+      camera: { link: 'up', errors: {} },
+    },
   };
   const json = (res, code, body) => {
     res.writeHead(code, { 'content-type': 'application/json' });
@@ -47,7 +53,7 @@ export function startMock({ port = 0, stream = true, truth = false, jobs = [] } 
   const server = http.createServer((req, res) => {
     const url = new URL(req.url, 'http://x');
     const p = url.pathname;
-    if (p === '/api/v1/health') return json(res, 200, { status: 'ok', version: 'mock', db: 'ok', hardware: 'sim', uptime_s: 1 });
+    if (p === '/api/v1/health') return json(res, 200, { status: 'ok', version: 'mock', db: 'ok', hardware: 'sim', devices: state.devices, uptime_s: 1 });
     if (p === '/api/v1/scene') return json(res, 200, { ...scene, arm: { ...scene.arm, joints_rad: state.joints } });
     if (p === '/api/v1/arm.urdf') {
       res.writeHead(200, { 'content-type': 'application/xml' });

@@ -65,6 +65,16 @@ test('the truth overlay toggles, and the hole panel shows the model error', asyn
   assert.match(await page.locator('#hole-info').textContent(), /model error1\.000 mm/);
 });
 
+test("each device's link is shown from the server's health, and a link down says why", async () => {
+  await page.waitForFunction(() => document.querySelectorAll('#devices tbody tr[data-device]').length === 3, null, { timeout: 5000 });
+  assert.match(await page.locator('#devices tr[data-device=arm]').textContent(), /up/);
+  mock.state.devices.triad = { link: 'down', why: 'the triad has sent nothing for 1000 ms', errors: { timeouts: 3, disconnects: 1 } };
+  await page.waitForFunction(() => /down: the triad has sent nothing/.test(document.querySelector('#devices tr[data-device=triad]')?.textContent ?? ''), null, { timeout: 5000 });
+  assert.match(await page.locator('#devices tr[data-device=triad]').textContent(), /timeouts 3, disconnects 1/);
+  mock.state.devices.triad = { link: 'up', last_frame_age_ms: 90, errors: { timeouts: 3, disconnects: 1 } };
+  await page.waitForFunction(() => /^triadup/.test(document.querySelector('#devices tr[data-device=triad]')?.textContent ?? ''), null, { timeout: 5000 });
+});
+
 test('range readings fill the triad table', async () => {
   mock.send({
     type: 'range_reading',

@@ -98,7 +98,9 @@ impl Inner {
     }
 
     async fn refresh(&self) -> Result<(), DriverError> {
-        let line = lock(&self.line).upgrade().ok_or_else(|| DriverError::Io("the arm's driver is gone".into()))?;
+        let line = lock(&self.line)
+            .upgrade()
+            .ok_or_else(|| DriverError::Io("the arm's driver is gone".into()))?;
         match ask(&line, ArmCommand::ReadLimits).await? {
             ArmMessage::Limits { speed, accel } => *lock(&self.limits) = (speed, accel),
             other => return Err(unexpected("READ_LIMITS", &other)),

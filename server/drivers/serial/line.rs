@@ -131,7 +131,6 @@ pub struct Line {
     task: Mutex<Option<tokio::task::JoinHandle<()>>>,
 }
 
-
 fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
     m.lock().unwrap_or_else(|p| p.into_inner())
 }
@@ -181,7 +180,8 @@ impl Line {
         if let Some(t) = lock(&self.task).take() {
             t.abort();
         }
-        self.state.send_replace(State::Down("closed by the host".into()));
+        self.state
+            .send_replace(State::Down("closed by the host".into()));
     }
 
     /// Waits until the line is up (`Ok`) or, having been opened, fails (`Err` with why); at
@@ -204,11 +204,9 @@ impl Line {
             }
         })
         .await;
-        waited.unwrap_or_else(|_| {
-            Err(DriverError::Timeout {
-                seconds: limit.as_secs_f64(),
-            })
-        })
+        waited.unwrap_or(Err(DriverError::Timeout {
+            seconds: limit.as_secs_f64(),
+        }))
     }
 
     /// Sends `frame` (its `seq` is assigned here) and waits for its answer; a timed-out
@@ -330,9 +328,8 @@ async fn supervise(
         while urgent.try_recv().is_ok() {}
         let port = match (once.take(), &path) {
             (Some(port), _) => Ok(port),
-            (None, Some((path, baud))) => open_path(path, *baud).map_err(|e| {
-                format!("cannot open the {device}'s line {}: {e}", path.display())
-            }),
+            (None, Some((path, baud))) => open_path(path, *baud)
+                .map_err(|e| format!("cannot open the {device}'s line {}: {e}", path.display())),
             (None, None) => return,
         };
         let failed = match port {

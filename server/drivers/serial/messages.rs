@@ -289,10 +289,19 @@ pub enum TriadMessage {
 /// The replies both devices send alike: `ACK`, `NAK`, `IDENTITY` and the unsolicited `FAULT`.
 #[derive(Debug, Clone, PartialEq)]
 enum Common {
-    Ack { of: u8 },
-    Nak { of: u8, refusal: Refusal, message: String },
+    Ack {
+        of: u8,
+    },
+    Nak {
+        of: u8,
+        refusal: Refusal,
+        message: String,
+    },
     Identity(Identity),
-    Fault { code: u8, message: String },
+    Fault {
+        code: u8,
+        message: String,
+    },
 }
 
 /// Reads a common reply; `None` when `kind` is none of them.

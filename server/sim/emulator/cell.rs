@@ -19,8 +19,8 @@ use super::arm::ControllerConfig;
 use super::faults::{FaultPlan, PlanSource};
 use super::shell::serve_arm;
 use super::triad::serve_triad;
-use crate::drivers::sim::SimCell;
 use crate::drivers::serial::messages::{Identity, PROTOCOL_VERSION};
+use crate::drivers::sim::SimCell;
 
 /// Which devices to emulate, and how.
 #[derive(Debug, Clone, Default)]
@@ -169,10 +169,16 @@ fn pty() -> std::io::Result<(SerialStream, SerialStream, PathBuf)> {
 
 impl EmulatedCell {
     /// Starts the devices asked for on `sim`'s true world.
-    pub async fn start(sim: &Arc<SimCell>, options: EmulateOptions) -> std::io::Result<EmulatedCell> {
+    pub async fn start(
+        sim: &Arc<SimCell>,
+        options: EmulateOptions,
+    ) -> std::io::Result<EmulatedCell> {
         if let Some(dir) = &options.link_dir {
             std::fs::create_dir_all(dir).map_err(|e| {
-                std::io::Error::new(e.kind(), format!("cannot make the link folder {}: {e}", dir.display()))
+                std::io::Error::new(
+                    e.kind(),
+                    format!("cannot make the link folder {}: {e}", dir.display()),
+                )
             })?;
         }
         let hardware = sim.hardware();
@@ -199,10 +205,10 @@ impl EmulatedCell {
                 limits: hardware.arm.limits(),
                 watchdog_s: 0.1,
             };
-            let (arm, faults): (_, PlanSource) = (hardware.arm.clone(), cell.arm_faults.subscribe());
-            let (path, device) = spawn_device("arm", move |master| {
-                serve_arm(master, arm, config, faults)
-            })?;
+            let (arm, faults): (_, PlanSource) =
+                (hardware.arm.clone(), cell.arm_faults.subscribe());
+            let (path, device) =
+                spawn_device("arm", move |master| serve_arm(master, arm, config, faults))?;
             cell.devices.push(device);
             cell.announcement.arm = Some(stable("arm", &path)?);
         }
@@ -221,7 +227,10 @@ impl EmulatedCell {
                 .camera_addr
                 .unwrap_or_else(|| std::net::SocketAddr::from(([127, 0, 0, 1], 0)));
             let listener = tokio::net::TcpListener::bind(addr).await.map_err(|e| {
-                std::io::Error::new(e.kind(), format!("the emulated camera cannot listen on {addr}: {e}"))
+                std::io::Error::new(
+                    e.kind(),
+                    format!("the emulated camera cannot listen on {addr}: {e}"),
+                )
             })?;
             let url = format!("http://{}/snapshot.png", listener.local_addr()?);
             let camera = hardware.camera.clone();

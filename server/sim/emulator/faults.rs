@@ -266,7 +266,10 @@ mod tests {
         let mut crc = Injector::new(fixed("crc-error-rate=1".parse().unwrap()));
         let mut d = Decoder::new();
         d.push(&crc.outgoing(encode(&frame).unwrap()));
-        assert!(matches!(d.next_frame(), Some(Err(FrameError::BadCrc { .. }))));
+        assert!(matches!(
+            d.next_frame(),
+            Some(Err(FrameError::BadCrc { .. }))
+        ));
         let mut garbage = Injector::new(fixed("garbage-rate=1,seed=2".parse().unwrap()));
         let mut d = Decoder::new();
         let bytes = garbage.outgoing(encode(&frame).unwrap());

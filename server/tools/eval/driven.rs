@@ -15,7 +15,10 @@ use std::time::Duration;
 
 use serde_json::Value;
 
-use super::trial::{JudgedIo, TRUTH_TOLERANCE_M, TrialError, TrialRun, run_on, truth_model};
+use super::trial::{
+    JudgedIo, TRUTH_TOLERANCE_M, TrialError, TrialHardware, TrialRun, run_on, run_trial,
+    truth_model,
+};
 use crate::docking::procedure::{CellIo, Image, Stop};
 use crate::drivers::serial::arm::SerialArm;
 use crate::drivers::serial::line::Opener;
@@ -30,19 +33,6 @@ use crate::engine::planning::trajectory::TimedTrajectory;
 use crate::setup::Cell;
 use crate::sim::emulator::cell::{EmulateOptions, EmulatedCell};
 use crate::sim::world::TrueWorld;
-
-/// What a trial's cell is played on.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize)]
-#[serde(rename_all = "snake_case")]
-pub enum TrialHardware {
-    /// The trial's own synchronous cell (the fastest; its draws are its own).
-    #[default]
-    Direct,
-    /// The simulator behind the driver traits, in process.
-    Sim,
-    /// The simulator behind the wire: emulated devices, serial and HTTP drivers.
-    Emulated,
-}
 
 /// How long the drivers have to find the emulated devices.
 const CONNECT: Duration = Duration::from_secs(5);
@@ -153,6 +143,16 @@ impl JudgedIo for DriverIo {
     }
 }
 
+/// How a run is played on `hardware` (for [`super::trial::bench_trial`]).
+pub fn runner(
+    hardware: TrialHardware,
+) -> impl Fn(&Cell, u64, Option<f64>) -> Result<TrialRun, TrialError> + Sync {
+    move |cell, seed, bow_deg| match hardware {
+        TrialHardware::Direct => run_trial(cell, seed, bow_deg),
+        driven => run_driven(cell, seed, bow_deg, driven),
+    }
+}
+
 /// One run through the drivers: `Sim` or `Emulated`.
 pub fn run_driven(
     cell: &Cell,
@@ -220,10 +220,7 @@ async fn wire(sim: &Arc<SimCell>) -> Result<(Hardware, Option<EmulatedCell>), Tr
         path: p.to_path_buf(),
         baud,
     };
-    let arm = SerialArm::open(
-        path(arm, crate::config::DEFAULT_ARM_BAUD),
-        faults.clone(),
-    );
+    let arm = SerialArm::open(path(arm, crate::config::DEFAULT_ARM_BAUD), faults.clone());
     let triad = SerialTriad::open(
         path(triad, crate::config::DEFAULT_TRIAD_BAUD),
         faults.clone(),

@@ -58,7 +58,6 @@ use crate::sim::triad::read_triad;
 use crate::sim::world::{TrueWorld, WorldError, model_status};
 use crate::tools::Report;
 use crate::tools::eval::range_sim::gaussian;
-use crate::tools::eval::driven::{TrialHardware, run_driven};
 use crate::tools::eval::{ArgumentError, check_count_and_bow};
 
 /// Why a trial could not be run or judged (a run that aborts or collides is an outcome, not
@@ -537,7 +536,24 @@ pub struct RunOutcome {
 
 impl Report for TrialReport {}
 
-/// The benchmark: `runs` trials from `seed` on `threads` threads; progress on `progress`.
+/// What the cell of a trial is played on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TrialHardware {
+    /// The trial's own synchronous cell (the fastest; its draws are its own).
+    #[default]
+    Direct,
+    /// The simulator behind the driver traits, in process.
+    Sim,
+    /// The simulator behind the wire: emulated devices, serial and HTTP drivers.
+    Emulated,
+}
+
+/// One run of a trial: the cell, the run's seed, the bow.
+pub type RunOne = dyn Fn(&Cell, u64, Option<f64>) -> Result<TrialRun, TrialError> + Sync;
+
+/// The benchmark: `runs` trials from `seed` on `threads` threads, each played by `run_one` on
+/// `hardware`; progress on `progress`.
 #[allow(clippy::too_many_arguments)]
 pub fn bench_trial(
     cell: &Cell,
@@ -546,6 +562,7 @@ pub fn bench_trial(
     bow_deg: Option<f64>,
     threads: usize,
     hardware: TrialHardware,
+    run_one: &RunOne,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> Result<TrialReport, TrialError> {
     check_count_and_bow("runs", runs, bow_deg)?;
@@ -562,10 +579,7 @@ pub fn bench_trial(
                         break;
                     }
                     let run_seed = seed.wrapping_mul(1_000_003).wrapping_add(i as u64);
-                    let r = match hardware {
-                        TrialHardware::Direct => run_trial(cell, run_seed, bow_deg),
-                        driven => run_driven(cell, run_seed, bow_deg, driven),
-                    };
+                    let r = run_one(cell, run_seed, bow_deg);
                     if let Ok(mut v) = results.lock() {
                         v[i] = Some(r);
                     }

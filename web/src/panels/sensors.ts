@@ -1,14 +1,35 @@
-// The sensors panel: the latest range triad reading (one row per beam: range, status, why) and
-// the latest camera frame with the detected circles drawn over it.
+// The sensors panel: each device's link (up or down and why, the age of its last frame, its
+// error counts; from the server's health), the latest range triad reading (one row per beam:
+// range, status, why) and the latest camera frame with the detected circles drawn over it.
 import { byId, fill, h } from '../dom';
 import { MM_PER_M } from '../frames';
 import { STATUS_COLOURS } from '../tubesheet';
-import type { Beam, CameraFrameMessage } from '../types';
+import type { Beam, CameraFrameMessage, Devices } from '../types';
 
 const CIRCLE_COLOURS: Record<string, string> = { ...STATUS_COLOURS, unknown: '#facc15' };
 
 export class SensorsPanel {
+  private readonly devices = byId('devices').querySelector('tbody') ?? byId('devices');
   private readonly triad = byId('triad').querySelector('tbody') ?? byId('triad');
+
+  showDevices(d: Devices): void {
+    const rows = (['arm', 'triad', 'camera'] as const).map((name) => {
+      const s = d[name];
+      const errors = Object.entries(s.errors)
+        .map(([k, n]) => `${k} ${n}`)
+        .join(', ');
+      const age = s.last_frame_age_ms === undefined ? '—' : `${(s.last_frame_age_ms / 1000).toFixed(1)} s ago`;
+      return h(
+        'tr',
+        { 'data-device': name },
+        h('td', null, name),
+        h('td', { class: s.link === 'up' ? 'st-ok' : 'st-failed', title: s.why ?? '' }, s.link === 'up' ? 'up' : `down: ${s.why ?? ''}`),
+        h('td', { class: 'mono' }, age),
+        h('td', null, errors || 'none'),
+      );
+    });
+    fill(this.devices, rows);
+  }
   private readonly info = byId('camera-info');
 
   showTriad(beams: Beam[]): void {
