@@ -199,14 +199,20 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
         // Latched, audited, the server serving and the link shown down (or found again).
         let estop = get(addr, &token, "/api/v1/estop").await;
         assert_eq!(estop["latched"], true, "{name}: {estop}");
-        let audit = get(addr, &token, "/api/v1/audit?action=device.fault").await;
-        let rows = audit["items"]
-            .as_array()
-            .or(audit["entries"].as_array())
-            .unwrap()
-            .clone();
+        // The audit row is queued, written when the database takes it (at once, here).
+        let mut audited = false;
+        let mut audit = Value::Null;
+        for _ in 0..40 {
+            audit = get(addr, &token, "/api/v1/audit?action=device.fault").await;
+            let rows = audit["entries"].as_array().cloned().unwrap_or_default();
+            if rows.iter().any(|r| r["details"]["running_job"] == id) {
+                audited = true;
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(50)).await;
+        }
         assert!(
-            rows.iter().any(|r| r["details"]["running_job"] == id),
+            audited,
             "{name}: device.fault audited with the job: {audit}"
         );
         // The device is well again (a pulled cable: the emulator comes back on the same

@@ -70,13 +70,14 @@ fn lock<T>(m: &Mutex<T>) -> std::sync::MutexGuard<'_, T> {
 impl Inner {
     /// Fails the motion running (if any) and tells the runtime.
     fn fault(&self, error: DriverError) {
-        for (_, w) in lock(&self.motions).drain() {
-            let _ = w.send(Err(error.clone()));
-        }
+        // The runtime first (it reads the job running), then the motion, which ends the job.
         let _ = self.faults.send(DeviceFault {
             device: "arm",
             reason: error.to_string(),
         });
+        for (_, w) in lock(&self.motions).drain() {
+            let _ = w.send(Err(error.clone()));
+        }
     }
 
     fn heard(self: &Arc<Self>, event: LineEvent) {

@@ -64,6 +64,42 @@ pub fn open_path(path: &std::path::Path, baud: u32) -> std::io::Result<Box<dyn P
     Ok(Box::new(port))
 }
 
+/// The runtime the lines opened by path run on: one thread, started on first use; `None`
+/// (the caller's runtime is used) if it cannot be started.
+fn serial_runtime() -> Option<tokio::runtime::Handle> {
+    static RUNTIME: std::sync::OnceLock<Option<tokio::runtime::Handle>> =
+        std::sync::OnceLock::new();
+    RUNTIME
+        .get_or_init(|| {
+            let (tx, rx) = std::sync::mpsc::channel();
+            let started = std::thread::Builder::new()
+                .name("tubedock-serial".into())
+                .spawn(move || {
+                    let runtime = match tokio::runtime::Builder::new_current_thread()
+                        .enable_all()
+                        .build()
+                    {
+                        Ok(r) => r,
+                        Err(e) => {
+                            tracing::error!(error = %e, "cannot start the serial lines' runtime");
+                            let _ = tx.send(None);
+                            return;
+                        }
+                    };
+                    let _ = tx.send(Some(runtime.handle().clone()));
+                    runtime.block_on(std::future::pending::<()>());
+                });
+            match started {
+                Ok(_) => rx.recv().ok().flatten(),
+                Err(e) => {
+                    tracing::error!(error = %e, "cannot start the serial lines' thread");
+                    None
+                }
+            }
+        })
+        .clone()
+}
+
 /// A device's line timing (its protocol document states them).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct LineConfig {
@@ -162,7 +198,14 @@ impl Line {
         });
         let held = line.clone();
         let run = move |opener: Opener, listener: Listener| {
-            let task = tokio::spawn(supervise(
+            // A device's line (its heartbeat, its silence rule) must not wait behind the
+            // server's other work: lines opened by path run on a thread of their own. A port
+            // given open stays with the runtime it was made on.
+            let on = match (&opener, serial_runtime()) {
+                (Opener::Path { .. }, Some(handle)) => handle,
+                _ => tokio::runtime::Handle::current(),
+            };
+            let task = on.spawn(supervise(
                 Arc::downgrade(&held),
                 opener,
                 listener,
@@ -335,13 +378,18 @@ async fn supervise(
         let failed = match port {
             Ok(port) => {
                 l.state.send_replace(State::Connecting);
-                let reason = serve(&l, port, &listener, &mut rx, &mut urgent).await;
+                let (reason, waiting) = serve(&l, port, &listener, &mut rx, &mut urgent).await;
                 let was_up = *l.state.borrow() == State::Up;
                 l.state.send_replace(State::Down(reason.clone()));
                 l.count("disconnects", 1);
+                // The device layer hears of it (and tells the runtime, which reads the job
+                // running) before any command waiting fails and lets that job end.
                 if was_up {
                     tracing::error!(device, reason, "a device's line is down");
                     listener(LineEvent::Failed(reason.clone()));
+                }
+                for a in waiting {
+                    let _ = a.send(Err(DriverError::Io(reason.clone())));
                 }
                 reason
             }
@@ -378,14 +426,15 @@ struct Pending {
 /// How often the task looks for answers past their time and for a silent device.
 const CHECK: Duration = Duration::from_millis(5);
 
-/// Serves one open port until it fails; returns why.
+/// Serves one open port until it fails; returns why, and the commands still waiting for an
+/// answer (the caller fails them).
 async fn serve(
     line: &Line,
     mut port: Box<dyn Port>,
     listener: &Listener,
     rx: &mut mpsc::UnboundedReceiver<Outgoing>,
     urgent: &mut mpsc::UnboundedReceiver<Frame>,
-) -> String {
+) -> (String, Vec<Answer>) {
     let config = line.config;
     let device = config.device;
     let mut decoder = Decoder::new();
@@ -441,6 +490,9 @@ async fn serve(
             }
             continue;
         }
+        // In this order: the e-stop first; what arrived before the silence check, so that a task
+        // that was not scheduled for a while reads what waits for it before it judges the
+        // device silent.
         tokio::select! {
             biased;
             Some(f) = urgent.recv() => queue.push_front(Outgoing {
@@ -478,26 +530,6 @@ async fn serve(
                     }
                     Ok(Err(e)) => break format!("the {device} does not answer IDENTIFY: {e}"),
                     Err(_) => break format!("the {device}'s IDENTIFY was dropped"),
-                }
-            }
-            _ = check.tick() => {
-                let now = Instant::now();
-                while let Some(i) = pending.iter().position(|p| p.deadline <= now) {
-                    let Some(p) = pending.remove(i) else { break };
-                    line.count("timeouts", 1);
-                    expired.push_back(p.seq);
-                    if expired.len() > 32 {
-                        expired.pop_front();
-                    }
-                    if let Some(a) = p.answer {
-                        let _ = a.send(Err(DriverError::Timeout { seconds: config.reply_timeout.as_secs_f64() }));
-                    }
-                }
-                if now.duration_since(last_heard) > config.silence {
-                    break format!(
-                        "the {device} has sent nothing for {} ms",
-                        config.silence.as_millis()
-                    );
                 }
             }
             read = port.read(&mut buf) => {
@@ -569,6 +601,26 @@ async fn serve(
                     }
                 }
             }
+            _ = check.tick() => {
+                let now = Instant::now();
+                while let Some(i) = pending.iter().position(|p| p.deadline <= now) {
+                    let Some(p) = pending.remove(i) else { break };
+                    line.count("timeouts", 1);
+                    expired.push_back(p.seq);
+                    if expired.len() > 32 {
+                        expired.pop_front();
+                    }
+                    if let Some(a) = p.answer {
+                        let _ = a.send(Err(DriverError::Timeout { seconds: config.reply_timeout.as_secs_f64() }));
+                    }
+                }
+                if now.duration_since(last_heard) > config.silence {
+                    break format!(
+                        "the {device} has sent nothing for {} ms",
+                        config.silence.as_millis()
+                    );
+                }
+            }
         }
     };
     if let Some(kind) = config.last_words {
@@ -582,15 +634,10 @@ async fn serve(
             let _ = tokio::time::timeout(config.reply_timeout, port.write_all(&bytes)).await;
         }
     }
-    for p in pending {
-        if let Some(a) = p.answer {
-            let _ = a.send(Err(DriverError::Io(reason.clone())));
-        }
-    }
-    for o in queue {
-        if let Some(a) = o.answer {
-            let _ = a.send(Err(DriverError::Io(reason.clone())));
-        }
-    }
-    reason
+    let waiting = pending
+        .into_iter()
+        .filter_map(|p| p.answer)
+        .chain(queue.into_iter().filter_map(|o| o.answer))
+        .collect();
+    (reason, waiting)
 }

@@ -100,7 +100,10 @@ pub async fn serve_arm<P: AsyncRead + AsyncWrite + Unpin>(
         }
         let stalled = faults.stalled(now_s());
         let mut out = Output::default();
+        // What arrived first, so that a controller not scheduled for a while reads the
+        // host's frames before its watchdog judges the host silent.
         tokio::select! {
+            biased;
             read = async { port.as_mut().expect("guarded").read(&mut buf).await }, if port.is_some() && !stalled => {
                 let n = match read {
                     Ok(n) => n,
