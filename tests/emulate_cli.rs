@@ -8,7 +8,6 @@ use std::io::BufRead;
 use std::time::Duration;
 
 use serde_json::Value;
-use tubedock::config::{HardwareConfig, SerialHardware, ServeConfig};
 
 /// Kills the emulator when the test ends, however it ends.
 struct Child(std::process::Child);
@@ -83,20 +82,7 @@ async fn calibrate_and_autodock_succeed_over_the_wire_against_emulate_cell() {
     }
     let camera_url = announced["camera_url"].as_str().unwrap().to_string();
     assert!(camera_url.starts_with("http://127.0.0.1:"), "{camera_url}");
-    let config = ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        db: dir.path().join("tubedock.db"),
-        lease_timeout_s: 3600.0,
-        hardware: HardwareConfig::Serial(SerialHardware {
-            arm_port: links.join("arm"),
-            triad_port: links.join("triad"),
-            arm_baud: 1_000_000,
-            triad_baud: 115_200,
-            camera_url,
-            camera_timeout: Duration::from_secs(30),
-        }),
-        ..ServeConfig::default()
-    };
+    let config = common::serial_config(dir.path(), &links, camera_url);
     let server = tubedock::serve::start(&config, false).await.unwrap();
     let (addr, token) = (server.addr, server.initial_admin_token.clone().unwrap());
     let mut health = Value::Null;

@@ -564,16 +564,15 @@ async fn stream_answer(addr: SocketAddr, token: Option<&str>) -> String {
     let (mut ws, _) = tokio_tungstenite::connect_async(format!("ws://{addr}/api/v1/stream"))
         .await
         .unwrap();
+    // Without a token, a first message that is not `auth` at all.
     let hello = match token {
-        Some(t) => serde_json::to_value(tubedock::protocol::ClientMessage::Auth {
+        Some(t) => serde_json::to_string(&tubedock::protocol::ClientMessage::Auth {
             token: t.to_string(),
         })
         .unwrap(),
-        None => serde_json::json!({"type": "hello"}),
+        None => "hello".to_string(),
     };
-    ws.send(Message::Text(hello.to_string().into()))
-        .await
-        .unwrap();
+    ws.send(Message::Text(hello.into())).await.unwrap();
     loop {
         let next = tokio::time::timeout(std::time::Duration::from_secs(10), ws.next())
             .await

@@ -361,24 +361,9 @@ async fn a_lost_answer_to_a_query_is_asked_again() {
                         if identifies.len() == 1 {
                             continue;
                         }
-                        ArmMessage::Identity(Identity {
-                            vendor: "test".into(),
-                            model: "forgetful".into(),
-                            firmware: "0".into(),
-                            protocol: PROTOCOL_VERSION,
-                        })
+                        stub_answer(f.kind, "forgetful")
                     }
-                    kind::READ_LIMITS => ArmMessage::Limits {
-                        speed: [1.0; 6],
-                        accel: [2.0; 6],
-                    },
-                    kind::READ_STATE => ArmMessage::State(ArmState {
-                        t_s: 0.0,
-                        joints: [0.0; 6],
-                        moving: false,
-                        latched: false,
-                    }),
-                    other => ArmMessage::Ack { of: other },
+                    other => stub_answer(other, "forgetful"),
                 };
                 device
                     .write_all(&encode(&answer.frame(f.seq)).unwrap())
@@ -395,6 +380,31 @@ async fn a_lost_answer_to_a_query_is_asked_again() {
     assert_ne!(identifies[0], identifies[1], "a new sequence number");
 }
 
+/// What a stub controller called `model` answers to a command of kind `of`: who it is, limits
+/// of 1 rad/s and 2 rad/s², the arm at rest at zero, and `ACK` for the rest.
+fn stub_answer(of: u8, model: &str) -> ArmMessage {
+    use tubedock::drivers::serial::messages::kind;
+    match of {
+        kind::IDENTIFY => ArmMessage::Identity(Identity {
+            vendor: "test".into(),
+            model: model.into(),
+            firmware: "0".into(),
+            protocol: PROTOCOL_VERSION,
+        }),
+        kind::READ_LIMITS => ArmMessage::Limits {
+            speed: [1.0; 6],
+            accel: [2.0; 6],
+        },
+        kind::READ_STATE => ArmMessage::State(ArmState {
+            t_s: 0.0,
+            joints: [0.0; 6],
+            moving: false,
+            latched: false,
+        }),
+        other => ArmMessage::Ack { of: other },
+    }
+}
+
 /// A stub controller on a pty: answers IDENTIFY, READ_LIMITS and READ_STATE, ACKs the rest
 /// after `ack_delay` (a slow controller, so that commands queue behind one another), and logs
 /// every frame with when it was read (its reader never waits on its answers).
@@ -409,27 +419,14 @@ async fn stub(
     let answerer = tokio::spawn(async move {
         while let Some(f) = to_answer.recv().await {
             let answer = match f.kind {
-                kind::IDENTIFY => ArmMessage::Identity(Identity {
-                    vendor: "test".into(),
-                    model: "slow".into(),
-                    firmware: "0".into(),
-                    protocol: PROTOCOL_VERSION,
-                }),
-                kind::READ_LIMITS => ArmMessage::Limits {
-                    speed: [1.0; 6],
-                    accel: [2.0; 6],
-                },
-                kind::READ_STATE => ArmMessage::State(ArmState {
-                    t_s: 0.0,
-                    joints: [0.0; 6],
-                    moving: false,
-                    latched: false,
-                }),
+                kind::IDENTIFY
+                | kind::READ_LIMITS
+                | kind::READ_STATE
+                | kind::HEARTBEAT
+                | kind::ESTOP => stub_answer(f.kind, "slow"),
                 other => {
-                    if other != kind::HEARTBEAT && other != kind::ESTOP {
-                        tokio::time::sleep(ack_delay).await;
-                    }
-                    ArmMessage::Ack { of: other }
+                    tokio::time::sleep(ack_delay).await;
+                    stub_answer(other, "slow")
                 }
             };
             if tx
@@ -554,25 +551,7 @@ async fn answers_out_of_order_fail_the_line() {
             };
             d.push(&buf[..n]);
             while let Some(Ok(f)) = d.next_frame() {
-                let answer = match f.kind {
-                    kind::IDENTIFY => ArmMessage::Identity(Identity {
-                        vendor: "test".into(),
-                        model: "swapper".into(),
-                        firmware: "0".into(),
-                        protocol: PROTOCOL_VERSION,
-                    }),
-                    kind::READ_LIMITS => ArmMessage::Limits {
-                        speed: [1.0; 6],
-                        accel: [2.0; 6],
-                    },
-                    kind::READ_STATE => ArmMessage::State(ArmState {
-                        t_s: 0.0,
-                        joints: [0.0; 6],
-                        moving: false,
-                        latched: false,
-                    }),
-                    other => ArmMessage::Ack { of: other },
-                };
+                let answer = stub_answer(f.kind, "swapper");
                 let frame = answer.frame(f.seq);
                 // The first heartbeat's answer is held back and sent after the next one's.
                 if f.kind == kind::HEARTBEAT && held.is_none() {

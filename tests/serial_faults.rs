@@ -12,7 +12,6 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use serde_json::Value;
-use tubedock::config::{HardwareConfig, SerialHardware, ServeConfig};
 use tubedock::drivers::sim::{SimCell, SimClock};
 use tubedock::sim::emulator::cell::{EmulateOptions, EmulatedCell};
 use tubedock::sim::emulator::faults::FaultPlan;
@@ -127,20 +126,7 @@ async fn every_device_fault_fails_the_job_stops_the_arm_and_the_driver_reconnect
     let sim = sim(1.0);
     let mut emulator = emulate(&sim, &links, true).await;
     let camera_url = emulator.announcement.camera_url.clone().unwrap();
-    let config = ServeConfig {
-        addr: "127.0.0.1:0".parse().unwrap(),
-        db: dir.path().join("tubedock.db"),
-        lease_timeout_s: 600.0,
-        hardware: HardwareConfig::Serial(SerialHardware {
-            arm_port: links.join("arm"),
-            triad_port: links.join("triad"),
-            arm_baud: 1_000_000,
-            triad_baud: 115_200,
-            camera_url,
-            camera_timeout: Duration::from_secs(10),
-        }),
-        ..ServeConfig::default()
-    };
+    let config = common::serial_config(dir.path(), &links, camera_url);
     let server = tubedock::serve::start(&config, false).await.unwrap();
     let (addr, token) = (server.addr, server.initial_admin_token.clone().unwrap());
     let health = wait_link(addr, &token, "arm", true).await;

@@ -61,9 +61,9 @@ pub struct SimCell {
     pub rate_hz: f64,
     /// Every triad reading with its truth, for judging (never read by the engine).
     pub triad_log: Mutex<Vec<SimTriadReading>>,
-    /// When each device (arm, triad, camera) last reported, ms after `started` plus one
+    /// When the triad (0) and the camera (1) last reported, ms after `started` plus one
     /// (0: never), for [`crate::drivers::DeviceStatus`].
-    seen: [AtomicU64; 3],
+    seen: [AtomicU64; 2],
     started: std::time::Instant,
 }
 
@@ -104,7 +104,7 @@ impl SimCell {
             rng: Mutex::new(ChaCha8Rng::seed_from_u64(seed ^ 0x5349_4d41_524d)),
             rate_hz: 50.0,
             triad_log: Mutex::new(Vec::new()),
-            seen: [AtomicU64::new(1), AtomicU64::new(0), AtomicU64::new(0)],
+            seen: [AtomicU64::new(0), AtomicU64::new(0)],
             started: std::time::Instant::now(),
         }))
     }
@@ -289,7 +289,6 @@ impl Arm for SimArm {
                     s.t_s
                 };
                 let moving = k < steps && !stopped;
-                cell.saw(0);
                 cell.states_tx.send_replace(JointState {
                     t_s: now,
                     joints: q,
@@ -321,9 +320,8 @@ impl Arm for SimArm {
     }
 
     fn status(&self) -> DeviceStatus {
-        // The simulated arm reports whenever it is asked: its state is always fresh.
-        self.0.saw(0);
-        self.0.status(0)
+        // The simulated arm is in process: its state is always fresh.
+        DeviceStatus::up(Some(0))
     }
 }
 
@@ -341,13 +339,13 @@ impl RangeTriad for SimTriad {
                 .lock()
                 .unwrap_or_else(|p| p.into_inner())
                 .push(reading);
-            cell.saw(1);
+            cell.saw(0);
             Ok(TriadRaw { t_s, ranges_m })
         })
     }
 
     fn status(&self) -> DeviceStatus {
-        self.0.status(1)
+        self.0.status(0)
     }
 }
 
@@ -362,7 +360,7 @@ impl Camera for SimCamera {
                 .capture(&cell.renderer, &cell.target, &physical, cell.next_seed())
                 .map_err(|e| DriverError::Io(format!("simulated camera: {e}")))?;
             let t_s = cell.advance(CAMERA_CAPTURE_S);
-            cell.saw(2);
+            cell.saw(1);
             Ok(GrayImage {
                 t_s,
                 width: frame.width,
@@ -373,6 +371,6 @@ impl Camera for SimCamera {
     }
 
     fn status(&self) -> DeviceStatus {
-        self.0.status(2)
+        self.0.status(1)
     }
 }

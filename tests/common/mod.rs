@@ -110,3 +110,27 @@ pub async fn call(
     let v = serde_json::from_str(&text).unwrap_or(serde_json::Value::String(text));
     (status, v)
 }
+
+/// A server on serial hardware (`[hardware]` serial) at a free port, its database in `dir`:
+/// the arm and the triad at `links/arm` and `links/triad` (an emulated cell's links), the
+/// camera at `camera_url`; the lease outlives these REST-only tests' gaps.
+pub fn serial_config(
+    dir: &std::path::Path,
+    links: &std::path::Path,
+    camera_url: String,
+) -> tubedock::config::ServeConfig {
+    tubedock::config::ServeConfig {
+        addr: "127.0.0.1:0".parse().unwrap(),
+        db: dir.join("tubedock.db"),
+        lease_timeout_s: 3600.0,
+        hardware: tubedock::config::HardwareConfig::Serial(tubedock::config::SerialHardware {
+            arm_port: links.join("arm"),
+            triad_port: links.join("triad"),
+            arm_baud: tubedock::config::DEFAULT_ARM_BAUD,
+            triad_baud: tubedock::config::DEFAULT_TRIAD_BAUD,
+            camera_url,
+            camera_timeout: std::time::Duration::from_secs(30),
+        }),
+        ..tubedock::config::ServeConfig::default()
+    }
+}

@@ -16,8 +16,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 use super::trial::{
-    JudgedIo, TRUTH_TOLERANCE_M, TrialError, TrialHardware, TrialRun, run_on, run_trial,
-    truth_model,
+    JudgedIo, TrialError, TrialHardware, TrialRun, check_truth, run_on, run_trial, truth_model,
 };
 use crate::docking::procedure::{CellIo, Image, Stop};
 use crate::drivers::serial::arm::SerialArm;
@@ -78,26 +77,8 @@ impl CellIo for DriverIo {
         if let Some(last) = path.last_mut() {
             *last = self.sim.physical_joints();
         }
-        match self
-            .truth_scene
-            .check_trajectory(&path, None, TRUTH_TOLERANCE_M)
-        {
-            Ok(TrajectoryCheck::Free { .. }) => Ok(end),
-            Ok(TrajectoryCheck::Collision { collision, .. }) => {
-                let what = format!(
-                    "{} touched {} ({:.2} mm deep)",
-                    collision.link,
-                    collision.obstacle,
-                    collision.depth_m * 1e3
-                );
-                self.contact = Some(what.clone());
-                Err(Stop::Device(format!("truth collision: {what}")))
-            }
-            Err(e) => {
-                self.contact = Some(format!("truth check failed: {e}"));
-                Err(Stop::Device(format!("truth check failed: {e}")))
-            }
-        }
+        check_truth(&self.truth_scene, &path, &mut self.contact)?;
+        Ok(end)
     }
 
     fn read_triad(&mut self) -> Result<[Option<f64>; 3], Stop> {

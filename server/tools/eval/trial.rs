@@ -88,7 +88,7 @@ pub enum TrialError {
 }
 
 /// Tolerance of the truth's continuous check, m.
-pub(crate) const TRUTH_TOLERANCE_M: f64 = 0.1e-3;
+const TRUTH_TOLERANCE_M: f64 = 0.1e-3;
 
 /// A model of the true sheet for the truth's collision check (module docs).
 pub(crate) fn truth_model(world: &TrueWorld) -> Result<TubesheetModel, TrialError> {
@@ -205,26 +205,7 @@ impl CellIo for TrialIo<'_> {
         if let Some(last) = path.last_mut() {
             *last = physical_end;
         }
-        match self
-            .truth_scene
-            .check_trajectory(&path, None, TRUTH_TOLERANCE_M)
-        {
-            Ok(TrajectoryCheck::Free { .. }) => {}
-            Ok(TrajectoryCheck::Collision { collision, .. }) => {
-                let what = format!(
-                    "{} touched {} ({:.2} mm deep)",
-                    collision.link,
-                    collision.obstacle,
-                    collision.depth_m * 1e3
-                );
-                self.contact = Some(what.clone());
-                return Err(Stop::Device(format!("truth collision: {what}")));
-            }
-            Err(e) => {
-                self.contact = Some(format!("truth check failed: {e}"));
-                return Err(Stop::Device(format!("truth check failed: {e}")));
-            }
-        }
+        check_truth(&self.truth_scene, &path, &mut self.contact)?;
         self.sim_s += trajectory.duration_s();
         self.reported = end;
         self.physical = physical_end;
@@ -263,6 +244,32 @@ impl CellIo for TrialIo<'_> {
 
     fn confirm(&mut self, _prompt: &str, _data: Value) -> Result<bool, Stop> {
         Ok(true)
+    }
+}
+
+/// Checks an executed path (the true arm's) against the truth; a contact is kept in `contact`
+/// and ends the run.
+pub(crate) fn check_truth(
+    scene: &CollisionScene,
+    path: &[Joints],
+    contact: &mut Option<String>,
+) -> Result<(), Stop> {
+    match scene.check_trajectory(path, None, TRUTH_TOLERANCE_M) {
+        Ok(TrajectoryCheck::Free { .. }) => Ok(()),
+        Ok(TrajectoryCheck::Collision { collision, .. }) => {
+            let what = format!(
+                "{} touched {} ({:.2} mm deep)",
+                collision.link,
+                collision.obstacle,
+                collision.depth_m * 1e3
+            );
+            *contact = Some(what.clone());
+            Err(Stop::Device(format!("truth collision: {what}")))
+        }
+        Err(e) => {
+            *contact = Some(format!("truth check failed: {e}"));
+            Err(Stop::Device(format!("truth check failed: {e}")))
+        }
     }
 }
 
