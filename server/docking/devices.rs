@@ -31,7 +31,9 @@ pub fn spawn_fault_watcher(
                 }
                 Err(RecvError::Closed) => return,
             };
-            let running_job = runtime.current_job();
+            // The job running when the driver saw the fault: by the time this task runs, the
+            // failed device call may have ended it.
+            let running_job = runtime.job_running_at(fault.at);
             let was_latched = runtime.estopped_by().is_some();
             if !was_latched {
                 runtime.estop(&format!("the {} ({})", fault.device, fault.reason));

@@ -119,6 +119,8 @@ pub struct DeviceFault {
     /// `arm`, `triad` or `camera`.
     pub device: &'static str,
     pub reason: String,
+    /// When the driver saw it (before it failed the call waiting on the device).
+    pub at: std::time::Instant,
 }
 
 /// The hardware a server or trial runs with.

@@ -132,6 +132,7 @@ impl Runtime {
         }
         let ran = self.run_begun(store, id, &cancel).await;
         *lock(&self.jobs.current) = None;
+        *lock(&self.jobs.last_ended) = Some((id, std::time::Instant::now()));
         // A cancel or abort that came after the motion ended (or before it began) still
         // stopped the arm: clear it, and forget an abort reason no path took.
         if cancel.load(Ordering::SeqCst) && self.estopped_by().is_none() {

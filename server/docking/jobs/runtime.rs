@@ -23,6 +23,8 @@ pub struct JobControl {
     pub(super) tx: mpsc::UnboundedSender<i64>,
     pub(super) rx: Mutex<Option<mpsc::UnboundedReceiver<i64>>>,
     pub(super) current: Mutex<Option<(i64, Arc<AtomicBool>)>>,
+    /// The last job the runner ended, and when: what was running at a moment just past.
+    pub(super) last_ended: Mutex<Option<(i64, std::time::Instant)>>,
     /// Who pressed e-stop, while it is latched.
     pub(super) estop: Mutex<Option<String>>,
     /// Why the running job was aborted ([`Runtime::abort`]), with its id.
@@ -101,6 +103,7 @@ impl JobControl {
             tx,
             rx: Mutex::new(Some(rx)),
             current: Mutex::new(None),
+            last_ended: Mutex::new(None),
             estop: Mutex::new(None),
             abort: Mutex::new(None),
             scenes: Arc::new(SceneCache::default()),
@@ -187,6 +190,16 @@ impl Runtime {
     /// The id of the job running now.
     pub fn current_job(&self) -> Option<i64> {
         lock(&self.jobs.current).as_ref().map(|(id, _)| *id)
+    }
+
+    /// The id of the job that was running at `at` (a moment just past): the one running now,
+    /// or the last one, if it ended after `at`.
+    pub fn job_running_at(&self, at: std::time::Instant) -> Option<i64> {
+        self.current_job().or_else(|| {
+            lock(&self.jobs.last_ended)
+                .filter(|(_, ended)| *ended >= at)
+                .map(|(id, _)| id)
+        })
     }
 
     /// Who latched the e-stop, if it is latched.

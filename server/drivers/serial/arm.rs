@@ -74,6 +74,7 @@ impl Inner {
         let _ = self.faults.send(DeviceFault {
             device: "arm",
             reason: error.to_string(),
+            at: std::time::Instant::now(),
         });
         for (_, w) in lock(&self.motions).drain() {
             let _ = w.send(Err(error.clone()));

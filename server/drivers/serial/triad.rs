@@ -88,6 +88,7 @@ impl SerialTriad {
             let _ = faults.send(DeviceFault {
                 device: "triad",
                 reason,
+                at: std::time::Instant::now(),
             });
         };
         let line = Line::start(opener, line_config(), Arc::new(listener));
